@@ -1,0 +1,30 @@
+//! avavla-model: AVA-VLA and its OpenVLA-OFT baseline on candle.
+//!
+//! Layout mirrors the model: [`vit`] (dual-branch vision backbone), [`projector`] (vision
+//! and proprio projectors), [`llm`] (bidirectional Llama / Qwen2 decoder with the AVA
+//! attention modulation), [`ava`] (the Active Visual Attention module V), [`action_head`]
+//! (MLPResNet L1 head), [`vla`] (assembly of one step on a batch, token pruning),
+//! [`policy`] (the recurrent policy step used by evaluation and serving), [`checkpoint`]
+//! (directories, parameter creation, validation), [`tokenizer`], [`config`], [`ops`]
+//! (numeric building blocks) and [`bench`] (FLOPs and latency).
+
+pub mod action_head;
+pub mod ava;
+pub mod bench;
+pub mod checkpoint;
+pub mod config;
+pub mod error;
+pub mod llm;
+pub mod ops;
+pub mod policy;
+pub mod projector;
+pub mod tokenizer;
+pub mod vit;
+pub mod vla;
+
+pub use config::VlaConfig;
+pub use error::{ModelError, Result};
+pub use policy::{
+    CameraImage, EpisodeState, Observation, OmegaGrid, Policy, StepOptions, StepOutput, VlaModel,
+};
+pub use tokenizer::PromptTokenizer;

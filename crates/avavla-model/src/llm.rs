@@ -1,0 +1,148 @@
+//! The Llama / Qwen2 decoder stack run with BIDIRECTIONAL attention (OpenVLA-OFT parallel
+//! decoding) and the Active Visual Attention modulation in every layer.
+//!
+//! The paper's modulation A_ij = exp(C_ij) U_ij / sum_l exp(C_il) U_il is computed as an
+//! additive bias log U_ij on the raw scores before the softmax (identical maths, one
+//! broadcast add); the bias is built once per step by `Vla` and shared by all layers.
+//! Parameter names follow HF: `language_model.model.layers.N.self_attn.{q,k,v,o}_proj`,
+//! `mlp.{gate,up,down}_proj`, `input_layernorm`, `post_attention_layernorm`, `norm`,
+//! `embed_tokens`.
+
+use candle_core::{Module, Result, Tensor};
+use candle_nn::{Embedding, VarBuilder};
+
+use crate::config::LlmConfig;
+use crate::ops::{self, Linear, RmsNorm};
+
+#[derive(Debug, Clone)]
+struct DecoderLayer {
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    o_proj: Linear,
+    gate_proj: Linear,
+    up_proj: Linear,
+    down_proj: Linear,
+    input_layernorm: RmsNorm,
+    post_attention_layernorm: RmsNorm,
+    heads: usize,
+    kv_heads: usize,
+}
+
+impl DecoderLayer {
+    fn new(vb: VarBuilder, cfg: &LlmConfig) -> Result<Self> {
+        let (d, hd) = (cfg.hidden, cfg.head_dim());
+        let att = vb.pp("self_attn");
+        let mlp = vb.pp("mlp");
+        Ok(Self {
+            q_proj: Linear::new(att.pp("q_proj"), d, cfg.heads * hd, cfg.qkv_bias)?,
+            k_proj: Linear::new(att.pp("k_proj"), d, cfg.kv_heads * hd, cfg.qkv_bias)?,
+            v_proj: Linear::new(att.pp("v_proj"), d, cfg.kv_heads * hd, cfg.qkv_bias)?,
+            o_proj: Linear::new(att.pp("o_proj"), cfg.heads * hd, d, false)?,
+            gate_proj: Linear::new(mlp.pp("gate_proj"), d, cfg.mlp_hidden, false)?,
+            up_proj: Linear::new(mlp.pp("up_proj"), d, cfg.mlp_hidden, false)?,
+            down_proj: Linear::new(mlp.pp("down_proj"), cfg.mlp_hidden, d, false)?,
+            input_layernorm: RmsNorm::new(vb.pp("input_layernorm"), d, cfg.rms_eps)?,
+            post_attention_layernorm: RmsNorm::new(
+                vb.pp("post_attention_layernorm"),
+                d,
+                cfg.rms_eps,
+            )?,
+            heads: cfg.heads,
+            kv_heads: cfg.kv_heads,
+        })
+    }
+
+    fn forward(
+        &self,
+        x: &Tensor,
+        rope: &(Tensor, Tensor),
+        bias: Option<&Tensor>,
+    ) -> Result<Tensor> {
+        let h = self.input_layernorm.forward(x)?;
+        let q = ops::split_heads(&self.q_proj.forward(&h)?, self.heads)?;
+        let k = ops::split_heads(&self.k_proj.forward(&h)?, self.kv_heads)?;
+        let v = ops::split_heads(&self.v_proj.forward(&h)?, self.kv_heads)?;
+        let q = ops::apply_rope(&q, &rope.0, &rope.1)?;
+        let k = ops::apply_rope(&k, &rope.0, &rope.1)?;
+        let n_rep = self.heads / self.kv_heads;
+        let k = ops::repeat_kv(&k, n_rep)?;
+        let v = ops::repeat_kv(&v, n_rep)?;
+        let attn = ops::attention(&q, &k, &v, bias)?;
+        let x = (x + self.o_proj.forward(&ops::merge_heads(&attn)?)?)?;
+        let h = self.post_attention_layernorm.forward(&x)?;
+        let mlp = (self.gate_proj.forward(&h)?.silu()? * self.up_proj.forward(&h)?)?;
+        x + self.down_proj.forward(&mlp)?
+    }
+}
+
+/// Output of the decoder: final hidden states (after the final norm) and the raw output of
+/// one intermediate layer (the recurrent state's source).
+pub struct LlmOutput {
+    pub last: Tensor,
+    pub tapped: Tensor,
+}
+
+#[derive(Debug, Clone)]
+pub struct Llm {
+    embed_tokens: Embedding,
+    layers: Vec<DecoderLayer>,
+    norm: RmsNorm,
+    cfg: LlmConfig,
+}
+
+impl Llm {
+    /// `vb` points at `language_model`.
+    pub fn new(vb: VarBuilder, cfg: &LlmConfig) -> Result<Self> {
+        let m = vb.pp("model");
+        let table = m.pp("embed_tokens").get_with_hints(
+            (cfg.vocab_size, cfg.hidden),
+            "weight",
+            ops::WEIGHT_INIT,
+        )?;
+        let layers = (0..cfg.layers)
+            .map(|i| DecoderLayer::new(m.pp(format!("layers.{i}")), cfg))
+            .collect::<Result<Vec<_>>>()?;
+        Ok(Self {
+            embed_tokens: Embedding::new(table, cfg.hidden),
+            layers,
+            norm: RmsNorm::new(m.pp("norm"), cfg.hidden, cfg.rms_eps)?,
+            cfg: cfg.clone(),
+        })
+    }
+
+    pub fn embed(&self, ids: &Tensor) -> Result<Tensor> {
+        self.embed_tokens.forward(ids)
+    }
+
+    /// `x`: (B, L, d) input embeddings; `positions`: (B, L) u32 RoPE positions;
+    /// `bias`: optional (B, 1, L, L) additive score bias (padding mask + log U).
+    /// `tap_layer`: index of the layer whose raw output is returned as `tapped`.
+    pub fn forward(
+        &self,
+        x: &Tensor,
+        positions: &Tensor,
+        bias: Option<&Tensor>,
+        tap_layer: usize,
+    ) -> Result<LlmOutput> {
+        let rope = ops::rope_tables(positions, self.cfg.head_dim(), self.cfg.rope_theta)?;
+        let mut x = x.clone();
+        let mut tapped = None;
+        for (i, layer) in self.layers.iter().enumerate() {
+            x = layer.forward(&x, &rope, bias)?;
+            if i == tap_layer {
+                tapped = Some(x.clone());
+            }
+        }
+        let tapped = tapped.ok_or_else(|| {
+            candle_core::Error::Msg(format!(
+                "tap layer {tap_layer} out of range for {} layers",
+                self.layers.len()
+            ))
+        })?;
+        Ok(LlmOutput {
+            last: self.norm.forward(&x)?,
+            tapped,
+        })
+    }
+}

@@ -1,0 +1,340 @@
+//! The recurrent policy step: the single entry point that evaluation and serving use.
+//!
+//! [`VlaModel`] is a loaded checkpoint (weights, config, tokenizer), shareable between
+//! threads. The recurrent state of an episode lives in an [`EpisodeState`] owned by the
+//! caller, so a server can step many episodes together with [`VlaModel::step_batch`],
+//! each with its own state. [`Policy`] bundles one model handle with one episode's state
+//! for the common single-episode case: `step` returns the action chunk (L_c x D, in the
+//! normalised action space) and omega per camera as a patch grid; `reset` starts a new
+//! episode (r^{-1} = 0).
+
+use std::path::Path;
+use std::sync::Arc;
+
+use candle_core::{DType, Device, Tensor};
+
+use crate::checkpoint;
+use crate::config::VlaConfig;
+use crate::error::{ModelError, Result};
+use crate::tokenizer::PromptTokenizer;
+use crate::vla::{ForwardOptions, StepInputs, Vla};
+
+/// One camera image, HWC, 8-bit.
+#[derive(Debug, Clone, PartialEq)]
+pub struct CameraImage {
+    pub width: usize,
+    pub height: usize,
+    pub channels: usize,
+    pub pixels: Vec<u8>,
+}
+
+/// What the policy sees at one control step.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Observation {
+    /// One image per configured camera, in the config's camera order.
+    pub images: Vec<CameraImage>,
+    /// Proprioception, already normalised with the dataset statistics.
+    pub proprio: Vec<f32>,
+    pub instruction: String,
+}
+
+/// omega over one camera's patch grid, row-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct OmegaGrid {
+    pub camera: String,
+    pub rows: usize,
+    pub cols: usize,
+    pub values: Vec<f32>,
+}
+
+#[derive(Debug, Clone, PartialEq)]
+pub struct StepOutput {
+    /// L_c x D actions in the normalised space.
+    pub actions: Vec<Vec<f32>>,
+    /// omega^t per camera, `None` when the model runs without AVA.
+    pub omega: Option<Vec<OmegaGrid>>,
+    /// LLM sequence length of this step (shorter with pruning).
+    pub seq_len: usize,
+}
+
+/// The recurrent state of one episode; empty means r^{-1} = 0 (episode start).
+#[derive(Debug, Clone, Default)]
+pub struct EpisodeState {
+    r: Option<Tensor>,
+}
+
+impl EpisodeState {
+    pub fn reset(&mut self) {
+        self.r = None;
+    }
+
+    pub fn is_fresh(&self) -> bool {
+        self.r.is_none()
+    }
+}
+
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepOptions {
+    /// Fraction of visual tokens removed from the LLM sequence, in [0, 1).
+    pub prune_ratio: f64,
+}
+
+impl Default for StepOptions {
+    fn default() -> Self {
+        Self { prune_ratio: 0.0 }
+    }
+}
+
+/// A loaded model: weights, config and tokenizer.
+#[derive(Debug, Clone)]
+pub struct VlaModel {
+    cfg: VlaConfig,
+    vla: Vla,
+    tokenizer: PromptTokenizer,
+    device: Device,
+}
+
+impl VlaModel {
+    pub fn new(cfg: VlaConfig, vla: Vla, tokenizer: PromptTokenizer, device: Device) -> Self {
+        Self {
+            cfg,
+            vla,
+            tokenizer,
+            device,
+        }
+    }
+
+    /// A randomly initialised model for inference (benchmarks, tests, `init`).
+    pub fn random(
+        cfg: &VlaConfig,
+        tokenizer: PromptTokenizer,
+        seed: u64,
+        device: &Device,
+    ) -> Result<Self> {
+        let (_, varmap) = checkpoint::init_model(cfg, &tokenizer, seed, device)?;
+        let vla = checkpoint::frozen_model(cfg, &varmap, &tokenizer, device)?;
+        Ok(Self::new(cfg.clone(), vla, tokenizer, device.clone()))
+    }
+
+    pub fn load(dir: &Path, device: &Device) -> Result<Self> {
+        let (cfg, vla, tokenizer) = checkpoint::load_checkpoint(dir, device)?;
+        Ok(Self::new(cfg, vla, tokenizer, device.clone()))
+    }
+
+    pub fn config(&self) -> &VlaConfig {
+        &self.cfg
+    }
+
+    pub fn tokenizer(&self) -> &PromptTokenizer {
+        &self.tokenizer
+    }
+
+    pub fn vla(&self) -> &Vla {
+        &self.vla
+    }
+
+    pub fn device(&self) -> &Device {
+        &self.device
+    }
+
+    /// Checks an observation against the config; the error names the camera / field.
+    pub fn validate(&self, obs: &Observation) -> Result<()> {
+        let cfg = &self.cfg;
+        let bad = |m: String| Err(ModelError::Observation(m));
+        if obs.images.len() != cfg.cameras.len() {
+            return bad(format!(
+                "expected {} camera images ({}), found {}",
+                cfg.cameras.len(),
+                cfg.cameras.join(", "),
+                obs.images.len()
+            ));
+        }
+        for (img, name) in obs.images.iter().zip(&cfg.cameras) {
+            if img.channels != 3 {
+                return bad(format!(
+                    "camera {name:?}: expected 3 channels (RGB), found {}",
+                    img.channels
+                ));
+            }
+            if img.width != cfg.image_size || img.height != cfg.image_size {
+                return bad(format!(
+                    "camera {name:?}: expected a {s}x{s} image, found {}x{}",
+                    img.width,
+                    img.height,
+                    s = cfg.image_size
+                ));
+            }
+            let want = img.width * img.height * img.channels;
+            if img.pixels.len() != want {
+                return bad(format!(
+                    "camera {name:?}: {}x{}x{} image needs {want} bytes, found {}",
+                    img.height,
+                    img.width,
+                    img.channels,
+                    img.pixels.len()
+                ));
+            }
+        }
+        if obs.proprio.len() != cfg.proprio_dim {
+            return bad(format!(
+                "proprio: expected {} values, found {}",
+                cfg.proprio_dim,
+                obs.proprio.len()
+            ));
+        }
+        if let Some(i) = obs.proprio.iter().position(|v| !v.is_finite()) {
+            return bad(format!("proprio[{i}] is not finite ({})", obs.proprio[i]));
+        }
+        if obs.instruction.trim().is_empty() {
+            return bad("instruction is empty".to_string());
+        }
+        Ok(())
+    }
+
+    /// Validates and converts observations into the batch tensors of one step.
+    pub fn inputs(&self, obs: &[Observation]) -> Result<StepInputs> {
+        let cfg = &self.cfg;
+        let (s, cams) = (cfg.image_size, cfg.cameras.len());
+        let mut pixels = Vec::with_capacity(obs.len() * cams * 3 * s * s);
+        let mut proprio = Vec::with_capacity(obs.len() * cfg.proprio_dim);
+        let mut prompts = Vec::with_capacity(obs.len());
+        for o in obs {
+            self.validate(o)?;
+            for img in &o.images {
+                // HWC u8 -> CHW f32 in [0, 1].
+                for c in 0..3 {
+                    pixels.extend(img.pixels[c..].iter().step_by(3).map(|&p| p as f32 / 255.0));
+                }
+            }
+            proprio.extend_from_slice(&o.proprio);
+            prompts.push(self.tokenizer.encode_instruction(&o.instruction)?);
+        }
+        let b = obs.len();
+        let ls = prompts.iter().map(Vec::len).max().unwrap_or(0);
+        let mut ids = Vec::with_capacity(b * ls);
+        for p in &prompts {
+            ids.extend(std::iter::repeat_n(self.tokenizer.pad, ls - p.len()));
+            ids.extend_from_slice(p);
+        }
+        let dev = &self.device;
+        Ok(StepInputs {
+            pixels: Tensor::from_vec(pixels, (b, cams, 3, s, s), dev)?,
+            proprio: Tensor::from_vec(proprio, (b, cfg.proprio_dim), dev)?,
+            prompt_ids: Tensor::from_vec(ids, (b, ls), dev)?,
+            prompt_lens: prompts.iter().map(Vec::len).collect(),
+        })
+    }
+
+    /// Steps `obs.len()` episodes together, each with its own state (updated in place).
+    pub fn step_batch(
+        &self,
+        obs: &[Observation],
+        states: &mut [EpisodeState],
+        opts: &StepOptions,
+    ) -> Result<Vec<StepOutput>> {
+        if obs.len() != states.len() {
+            return Err(ModelError::Observation(format!(
+                "{} observations but {} episode states",
+                obs.len(),
+                states.len()
+            )));
+        }
+        if obs.is_empty() {
+            return Ok(Vec::new());
+        }
+        if !(0.0..1.0).contains(&opts.prune_ratio) {
+            return Err(ModelError::Observation(format!(
+                "prune ratio must be in [0, 1), found {}",
+                opts.prune_ratio
+            )));
+        }
+        if opts.prune_ratio > 0.0 && !self.cfg.use_ava {
+            return Err(ModelError::Unsupported(
+                "token pruning ranks visual tokens by omega: this model has use_ava = false"
+                    .to_string(),
+            ));
+        }
+        let inputs = self.inputs(obs)?;
+        let (l_a, d) = (self.cfg.action_tokens(), self.cfg.llm.hidden);
+        let zero = Tensor::zeros((l_a, d), DType::F32, &self.device)?;
+        let r_prev = states
+            .iter()
+            .map(|s| s.r.clone().unwrap_or_else(|| zero.clone()))
+            .collect::<Vec<_>>();
+        let r_prev = Tensor::stack(&r_prev, 0)?;
+        let fwd = self.vla.forward(
+            &inputs,
+            &r_prev,
+            &ForwardOptions {
+                tau: self.cfg.ava.tau,
+                prune_ratio: opts.prune_ratio,
+            },
+        )?;
+        let actions = fwd.actions.to_vec3::<f32>()?;
+        let omega = fwd.omega.as_ref().map(|o| o.to_vec2::<f32>()).transpose()?;
+        if let Some(next) = &fwd.next_state {
+            for (i, s) in states.iter_mut().enumerate() {
+                s.r = Some(next.get(i)?);
+            }
+        }
+        let grid = self.cfg.grid();
+        Ok(actions
+            .into_iter()
+            .enumerate()
+            .map(|(i, actions)| StepOutput {
+                actions,
+                omega: omega.as_ref().map(|o| {
+                    self.cfg
+                        .cameras
+                        .iter()
+                        .zip(o[i].chunks(grid * grid))
+                        .map(|(camera, values)| OmegaGrid {
+                            camera: camera.clone(),
+                            rows: grid,
+                            cols: grid,
+                            values: values.to_vec(),
+                        })
+                        .collect()
+                }),
+                seq_len: fwd.seq_len,
+            })
+            .collect())
+    }
+}
+
+/// One episode: a model handle plus that episode's recurrent state.
+#[derive(Debug, Clone)]
+pub struct Policy {
+    model: Arc<VlaModel>,
+    state: EpisodeState,
+    pub options: StepOptions,
+}
+
+impl Policy {
+    pub fn new(model: Arc<VlaModel>) -> Self {
+        Self {
+            model,
+            state: EpisodeState::default(),
+            options: StepOptions::default(),
+        }
+    }
+
+    pub fn model(&self) -> &Arc<VlaModel> {
+        &self.model
+    }
+
+    /// Predicts the action chunk for `obs` and advances the recurrent state.
+    pub fn step(&mut self, obs: &Observation) -> Result<StepOutput> {
+        let mut out = self.model.step_batch(
+            std::slice::from_ref(obs),
+            std::slice::from_mut(&mut self.state),
+            &self.options,
+        )?;
+        Ok(out.remove(0))
+    }
+
+    /// Starts a new episode: r^{-1} = 0.
+    pub fn reset(&mut self) {
+        self.state.reset();
+    }
+}

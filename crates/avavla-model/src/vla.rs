@@ -1,0 +1,362 @@
+//! `Vla`: the whole network for one policy step on a batch, as tensors in and out. This is
+//! where the parts meet: vision -> projector -> [AVA scores omega] -> sequence assembly
+//! (with optional token pruning) -> LLM with the modulation bias -> action head, and the
+//! recurrent-state MLP B producing r^t for the next step.
+//!
+//! Sequence layout per item (OpenVLA-OFT):
+//! `[BOS][visual tokens][proprio][pad..][prompt][L_A action placeholders][EOS]`.
+//! Prompts of different lengths in a batch are LEFT-padded inside the prompt region so the
+//! placeholders sit at the same index for every item; padded keys are masked and padded
+//! slots get no RoPE position, so every real token has exactly the position it would have
+//! alone (the batched step equals per-episode steps). Pruned visual tokens are removed
+//! from the sequence; the kept ones keep their original RoPE positions.
+
+use candle_core::{DType, Device, Module, Result, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::action_head::ActionHead;
+use crate::ava::AvaModule;
+use crate::config::VlaConfig;
+use crate::llm::Llm;
+use crate::ops::SiluMlp;
+use crate::projector::{ProprioProjector, VisionProjector};
+use crate::vit::VisionBackbone;
+
+/// Score bias for masked (padded) keys; finite so that no softmax row can become NaN.
+const MASKED: f32 = -1e9;
+
+/// A batch of observations, already as tensors.
+#[derive(Debug, Clone)]
+pub struct StepInputs {
+    /// (B, cameras, 3, H, W), RGB in [0, 1].
+    pub pixels: Tensor,
+    /// (B, proprio_dim), normalised.
+    pub proprio: Tensor,
+    /// (B, Ls) u32 prompt token ids, left-padded with the pad id.
+    pub prompt_ids: Tensor,
+    /// Number of real (non-pad) prompt tokens per item.
+    pub prompt_lens: Vec<usize>,
+}
+
+#[derive(Debug, Clone, Copy)]
+pub struct ForwardOptions {
+    /// Softmax temperature of the AVA score head.
+    pub tau: f64,
+    /// Fraction of visual tokens removed from the LLM sequence, in [0, 1).
+    pub prune_ratio: f64,
+}
+
+/// What one step returns for the batch.
+#[derive(Debug, Clone)]
+pub struct StepForward {
+    /// (B, L_c, D) normalised action chunk.
+    pub actions: Tensor,
+    /// (B, L_I) omega^t, when `use_ava`.
+    pub omega: Option<Tensor>,
+    /// (B, L_A, d) r^t = B(h^t), when the model is recurrent.
+    pub next_state: Option<Tensor>,
+    /// Indices of the visual tokens that stayed in the sequence, per item, ascending.
+    pub kept_tokens: Vec<Vec<usize>>,
+    /// LLM sequence length that was run.
+    pub seq_len: usize,
+}
+
+/// Token ids the sequence needs besides the prompt.
+#[derive(Debug, Clone, Copy)]
+pub struct SpecialTokens {
+    pub bos: u32,
+    pub eos: u32,
+}
+
+#[derive(Debug, Clone)]
+pub struct Vla {
+    cfg: VlaConfig,
+    vision: VisionBackbone,
+    projector: VisionProjector,
+    proprio_projector: ProprioProjector,
+    llm: Llm,
+    action_head: ActionHead,
+    ava: Option<AvaModule>,
+    /// B: the recurrent-state MLP, r^{t-1} = B(h^{t-1}).
+    recurrent_state_mlp: Option<SiluMlp>,
+    special: SpecialTokens,
+}
+
+impl Vla {
+    pub fn new(vb: VarBuilder, cfg: &VlaConfig, special: SpecialTokens) -> Result<Self> {
+        let d = cfg.llm.hidden;
+        let ava = if cfg.use_ava {
+            Some(AvaModule::new(vb.pp("ava"), cfg)?)
+        } else {
+            None
+        };
+        let recurrent_state_mlp = if cfg.recurrent() {
+            Some(SiluMlp::new(
+                vb.pp("recurrent_state_mlp"),
+                (d, cfg.ava.state_mlp_hidden, d),
+                false,
+            )?)
+        } else {
+            None
+        };
+        Ok(Self {
+            cfg: cfg.clone(),
+            vision: VisionBackbone::new(vb.clone(), cfg)?,
+            projector: VisionProjector::new(
+                vb.pp("projector"),
+                cfg.vision_dim(),
+                cfg.projector_hidden,
+                d,
+            )?,
+            proprio_projector: ProprioProjector::new(
+                vb.pp("proprio_projector"),
+                cfg.proprio_dim,
+                d,
+            )?,
+            llm: Llm::new(vb.pp("language_model"), &cfg.llm)?,
+            action_head: ActionHead::new(vb.pp("action_head"), cfg)?,
+            ava,
+            recurrent_state_mlp,
+            special,
+        })
+    }
+
+    pub fn config(&self) -> &VlaConfig {
+        &self.cfg
+    }
+
+    /// One policy step for a batch. `state`: (B, L_A, d) r^{t-1} (zeros at an episode start).
+    pub fn forward(
+        &self,
+        inputs: &StepInputs,
+        state: &Tensor,
+        opts: &ForwardOptions,
+    ) -> Result<StepForward> {
+        let cfg = &self.cfg;
+        let dev = inputs.pixels.device();
+        let (b, cams, c, h, w) = inputs.pixels.dims5()?;
+        let (l_i, l_a, d) = (cfg.visual_tokens(), cfg.action_tokens(), cfg.llm.hidden);
+
+        // z_I^t: (B, L_I, d), cameras in order, patches row-major inside each camera.
+        let feats = self
+            .vision
+            .forward(&inputs.pixels.reshape((b * cams, c, h, w))?)?;
+        let feats = feats.reshape((b, l_i, cfg.vision_dim()))?;
+        let visual = self.projector.forward(&feats)?;
+
+        let prompt = self.llm.embed(&inputs.prompt_ids)?;
+        let ls = inputs.prompt_ids.dim(1)?;
+        let prompt_mask = prompt_mask(&inputs.prompt_lens, ls, dev)?;
+
+        let omega = match &self.ava {
+            Some(ava) => Some(
+                ava.forward(&visual, &prompt, &prompt_mask, state, opts.tau)?
+                    .omega,
+            ),
+            None => None,
+        };
+
+        let kept_tokens = select_tokens(omega.as_ref(), b, l_i, opts.prune_ratio)?;
+        let keep = kept_tokens[0].len();
+        let (visual, kept_omega) = if keep == l_i {
+            (visual, omega.clone())
+        } else {
+            let gather = |x: &Tensor| -> Result<Tensor> {
+                let rows = kept_tokens
+                    .iter()
+                    .enumerate()
+                    .map(|(i, idx)| {
+                        let idx = Tensor::from_iter(idx.iter().map(|&j| j as u32), dev)?;
+                        x.get(i)?.index_select(&idx, 0)
+                    })
+                    .collect::<Result<Vec<_>>>()?;
+                Tensor::stack(&rows, 0)
+            };
+            (gather(&visual)?, omega.as_ref().map(&gather).transpose()?)
+        };
+
+        let special = |id: u32| -> Result<Tensor> {
+            self.llm
+                .embed(&Tensor::from_slice(&[id], 1, dev)?)?
+                .unsqueeze(0)?
+                .broadcast_as((b, 1, d))
+        };
+        let proprio = self
+            .proprio_projector
+            .forward(&inputs.proprio)?
+            .unsqueeze(1)?;
+        let placeholders = if cfg.state_init {
+            state.clone()
+        } else {
+            Tensor::zeros((b, l_a, d), DType::F32, dev)?
+        };
+        let x = Tensor::cat(
+            &[
+                &special(self.special.bos)?,
+                &visual,
+                &proprio,
+                &prompt,
+                &placeholders,
+                &special(self.special.eos)?,
+            ],
+            1,
+        )?;
+        let seq_len = x.dim(1)?;
+        let first_placeholder = 2 + keep + ls;
+
+        let positions = positions(&kept_tokens, &inputs.prompt_lens, ls, l_i, l_a, dev)?;
+        let bias = attention_bias(
+            kept_omega.as_ref(),
+            &inputs.prompt_lens,
+            ls,
+            keep,
+            seq_len,
+            dev,
+        )?;
+        let out = self
+            .llm
+            .forward(&x, &positions, bias.as_ref(), cfg.ava.state_layer)?;
+
+        // The action head and B read the positions one to the left of each placeholder.
+        let read = |h: &Tensor| h.narrow(1, first_placeholder - 1, l_a);
+        let actions = self.action_head.forward(&read(&out.last)?)?;
+        let next_state = match &self.recurrent_state_mlp {
+            Some(mlp) => Some(mlp.forward(&read(&out.tapped)?)?),
+            None => None,
+        };
+        Ok(StepForward {
+            actions,
+            omega,
+            next_state,
+            kept_tokens,
+            seq_len,
+        })
+    }
+}
+
+/// (B, Ls) 1.0 at real prompt tokens, 0.0 at the left padding.
+fn prompt_mask(lens: &[usize], ls: usize, dev: &Device) -> Result<Tensor> {
+    let data: Vec<f32> = lens
+        .iter()
+        .flat_map(|&n| (0..ls).map(move |j| if j >= ls - n { 1.0 } else { 0.0 }))
+        .collect();
+    Tensor::from_vec(data, (lens.len(), ls), dev)
+}
+
+/// Number of visual tokens kept at `prune_ratio`.
+pub fn kept_count(visual_tokens: usize, prune_ratio: f64) -> usize {
+    (((1.0 - prune_ratio) * visual_tokens as f64).round() as usize).clamp(1, visual_tokens)
+}
+
+/// Visual token indices that stay in the sequence: all of them without pruning, otherwise
+/// the top (1 - ratio) by omega (ties to the lower index), in ascending index order.
+fn select_tokens(
+    omega: Option<&Tensor>,
+    batch: usize,
+    visual_tokens: usize,
+    prune_ratio: f64,
+) -> Result<Vec<Vec<usize>>> {
+    if !(0.0..1.0).contains(&prune_ratio) {
+        candle_core::bail!("prune_ratio must be in [0, 1), found {prune_ratio}");
+    }
+    let keep = kept_count(visual_tokens, prune_ratio);
+    if keep == visual_tokens {
+        return Ok(vec![(0..visual_tokens).collect(); batch]);
+    }
+    let Some(omega) = omega else {
+        candle_core::bail!(
+            "token pruning ranks visual tokens by omega, which needs use_ava = true"
+        );
+    };
+    omega
+        .to_vec2::<f32>()?
+        .into_iter()
+        .map(|row| {
+            let mut order: Vec<usize> = (0..visual_tokens).collect();
+            order.sort_by(|&a, &b| row[b].total_cmp(&row[a]).then(a.cmp(&b)));
+            let mut kept = order[..keep].to_vec();
+            kept.sort_unstable();
+            Ok(kept)
+        })
+        .collect()
+}
+
+/// RoPE positions (B, L): what each token would have in the unpadded, unpruned sequence.
+fn positions(
+    kept: &[Vec<usize>],
+    prompt_lens: &[usize],
+    ls: usize,
+    visual_tokens: usize,
+    action_tokens: usize,
+    dev: &Device,
+) -> Result<Tensor> {
+    let mut data = Vec::new();
+    for (kept, &n) in kept.iter().zip(prompt_lens) {
+        data.push(0u32);
+        data.extend(kept.iter().map(|&j| 1 + j as u32));
+        let proprio = 1 + visual_tokens as u32;
+        data.push(proprio);
+        data.extend(std::iter::repeat_n(0u32, ls - n));
+        // Prompt, placeholders and EOS follow the proprio token contiguously.
+        let start = proprio + 1;
+        data.extend(start..start + (n + action_tokens + 1) as u32);
+    }
+    let len = data.len() / kept.len();
+    Tensor::from_vec(data, (kept.len(), len), dev)
+}
+
+/// The additive score bias (B, 1, L, L) shared by all LLM layers for the sequence layout
+/// above (visual keys at 1..1+keep, the prompt region after the proprio token), or `None` when there is
+/// nothing to add (no AVA, no padding).
+///
+/// bias_ij = log U_ij + mask_j with U_ij = omega_j for a visual key j != i and 1 otherwise
+/// (the paper's diagonal rule: a token's weight on itself is never modulated), and
+/// mask_j = MASKED for padded keys.
+pub fn attention_bias(
+    kept_omega: Option<&Tensor>,
+    prompt_lens: &[usize],
+    ls: usize,
+    keep: usize,
+    seq_len: usize,
+    dev: &Device,
+) -> Result<Option<Tensor>> {
+    let b = prompt_lens.len();
+    let padded = prompt_lens.iter().any(|&n| n < ls);
+    if kept_omega.is_none() && !padded {
+        return Ok(None);
+    }
+    let mut bias = Tensor::zeros((b, seq_len, seq_len), DType::F32, dev)?;
+    if let Some(omega) = kept_omega {
+        // log omega, floored so that omega = 0 (allowed by some score configs) stays finite.
+        let log_w = omega.clamp(1e-12f32, f32::MAX)?.log()?;
+        let cols = Tensor::cat(
+            &[
+                &Tensor::zeros((b, 1), DType::F32, dev)?,
+                &log_w,
+                &Tensor::zeros((b, seq_len - 1 - keep), DType::F32, dev)?,
+            ],
+            1,
+        )?;
+        let off_diagonal = (Tensor::ones((seq_len, seq_len), DType::F32, dev)?
+            - Tensor::eye(seq_len, DType::F32, dev)?)?;
+        bias = cols.unsqueeze(1)?.broadcast_mul(&off_diagonal)?;
+    }
+    if padded {
+        let mask: Vec<f32> = prompt_lens
+            .iter()
+            .flat_map(|&n| {
+                (0..seq_len).map(move |j| {
+                    let in_pad = j >= 2 + keep && j < 2 + keep + (ls - n);
+                    if in_pad {
+                        MASKED
+                    } else {
+                        0.0
+                    }
+                })
+            })
+            .collect();
+        let mask = Tensor::from_vec(mask, (b, 1, seq_len), dev)?;
+        bias = bias.broadcast_add(&mask)?;
+    }
+    Ok(Some(bias.unsqueeze(1)?.contiguous()?))
+}

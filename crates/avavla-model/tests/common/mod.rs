@@ -1,0 +1,54 @@
+//! Shared fixtures: a tiny model built in memory and random observations.
+
+use std::sync::Arc;
+
+use avavla_model::{CameraImage, Observation, PromptTokenizer, VlaConfig, VlaModel};
+use candle_core::Device;
+use rand::{Rng, SeedableRng};
+
+pub const WORDS: &str = "put pick place press open close the a red green blue yellow block bowl plate button cup drawer in on into of";
+
+pub fn tiny_config(use_ava: bool, state_init: bool) -> VlaConfig {
+    let mut cfg = VlaConfig::preset("tiny").unwrap();
+    cfg.use_ava = use_ava;
+    cfg.state_init = state_init;
+    cfg
+}
+
+pub fn tokenizer() -> PromptTokenizer {
+    PromptTokenizer::word_level(WORDS.split(' ')).unwrap()
+}
+
+/// A randomly initialised inference model (plain tensors, fused kernels).
+pub fn build(cfg: &VlaConfig, seed: u64) -> Arc<VlaModel> {
+    Arc::new(VlaModel::random(cfg, tokenizer(), seed, &Device::Cpu).unwrap())
+}
+
+pub fn observation(cfg: &VlaConfig, seed: u64, instruction: &str) -> Observation {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let s = cfg.image_size;
+    Observation {
+        images: cfg
+            .cameras
+            .iter()
+            .map(|_| CameraImage {
+                width: s,
+                height: s,
+                channels: 3,
+                pixels: (0..s * s * 3).map(|_| rng.random()).collect(),
+            })
+            .collect(),
+        proprio: (0..cfg.proprio_dim)
+            .map(|_| rng.random_range(-1.0..1.0))
+            .collect(),
+        instruction: instruction.to_string(),
+    }
+}
+
+pub fn max_abs_diff(a: &[Vec<f32>], b: &[Vec<f32>]) -> f32 {
+    a.iter()
+        .flatten()
+        .zip(b.iter().flatten())
+        .map(|(x, y)| (x - y).abs())
+        .fold(0.0, f32::max)
+}

@@ -1,0 +1,602 @@
+//! Numerics and behaviour of the model against naive references on random inputs.
+
+mod common;
+
+use std::sync::Arc;
+
+use avavla_model::checkpoint::{
+    frozen_model, init_model, parameter_shapes, save_checkpoint, varmap_tensors,
+};
+use avavla_model::vla::{attention_bias, kept_count, ForwardOptions};
+use avavla_model::{ops, EpisodeState, ModelError, Policy, StepOptions, VlaConfig, VlaModel};
+use candle_core::{Device, Tensor, Var};
+use common::*;
+use rand::{Rng, SeedableRng};
+
+/// Tolerance for comparing f32 attention outputs with the f64 loop reference.
+const ATTN_TOL: f32 = 1e-5;
+
+/// The paper's formula as a plain loop:
+/// A_ij = exp(C_ij) U_ij / sum_l exp(C_il) U_il with U_ii = 1, U_ij = omega_j for visual
+/// j != i, 1 otherwise; masked keys take no weight. Returns A V for one head.
+fn naive_modulated_attention(
+    q: &[Vec<f64>],
+    k: &[Vec<f64>],
+    v: &[Vec<f64>],
+    weight_of: impl Fn(usize) -> Option<f64>,
+    masked: impl Fn(usize) -> bool,
+) -> Vec<Vec<f64>> {
+    let l = q.len();
+    let scale = 1.0 / (q[0].len() as f64).sqrt();
+    (0..l)
+        .map(|i| {
+            let c: Vec<f64> = (0..l)
+                .map(|j| q[i].iter().zip(&k[j]).map(|(a, b)| a * b).sum::<f64>() * scale)
+                .collect();
+            let u: Vec<f64> = (0..l)
+                .map(|j| {
+                    if masked(j) {
+                        0.0
+                    } else if i == j {
+                        1.0
+                    } else {
+                        weight_of(j).unwrap_or(1.0)
+                    }
+                })
+                .collect();
+            let cmax = c.iter().cloned().fold(f64::MIN, f64::max);
+            let num: Vec<f64> = (0..l).map(|j| (c[j] - cmax).exp() * u[j]).collect();
+            let den: f64 = num.iter().sum();
+            (0..v[0].len())
+                .map(|d| (0..l).map(|j| num[j] / den * v[j][d]).sum())
+                .collect()
+        })
+        .collect()
+}
+
+fn random_matrix(rng: &mut impl Rng, rows: usize, cols: usize) -> Vec<Vec<f64>> {
+    (0..rows)
+        .map(|_| (0..cols).map(|_| rng.random_range(-2.0..2.0)).collect())
+        .collect()
+}
+
+fn to_tensor(m: &[Vec<f64>]) -> Tensor {
+    let rows = m.len();
+    let cols = m[0].len();
+    let flat: Vec<f32> = m.iter().flatten().map(|&x| x as f32).collect();
+    Tensor::from_vec(flat, (1, 1, rows, cols), &Device::Cpu).unwrap()
+}
+
+/// Layout used below: [BOS][keep visual][proprio][ls prompt][rest]; prompt of `n` real
+/// tokens left-padded to `ls`.
+fn check_modulated_attention(keep: usize, ls: usize, n: usize, rest: usize, seed: u64) {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
+    let l = 1 + keep + 1 + ls + rest;
+    let hd = 8;
+    let (q, k, v) = (
+        random_matrix(&mut rng, l, hd),
+        random_matrix(&mut rng, l, hd),
+        random_matrix(&mut rng, l, hd),
+    );
+    let omega: Vec<f64> = (0..keep).map(|_| rng.random_range(0.1..1.9)).collect();
+    let omega_t = Tensor::from_vec(
+        omega.iter().map(|&x| x as f32).collect::<Vec<_>>(),
+        (1, keep),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let bias = attention_bias(Some(&omega_t), &[n], ls, keep, l, &Device::Cpu)
+        .unwrap()
+        .unwrap();
+    let got = ops::attention(&to_tensor(&q), &to_tensor(&k), &to_tensor(&v), Some(&bias))
+        .unwrap()
+        .squeeze(0)
+        .unwrap()
+        .squeeze(0)
+        .unwrap()
+        .to_vec2::<f32>()
+        .unwrap();
+    let pad = 2 + keep..2 + keep + (ls - n);
+    let want = naive_modulated_attention(
+        &q,
+        &k,
+        &v,
+        |j| (1..1 + keep).contains(&j).then(|| omega[j - 1]),
+        |j| pad.contains(&j),
+    );
+    for i in 0..l {
+        if pad.contains(&i) {
+            continue; // padded queries are never read
+        }
+        for d in 0..hd {
+            let diff = (got[i][d] as f64 - want[i][d]).abs() as f32;
+            assert!(
+                diff < ATTN_TOL,
+                "row {i} dim {d}: {} vs {}",
+                got[i][d],
+                want[i][d]
+            );
+        }
+    }
+}
+
+#[test]
+fn modulated_attention_matches_the_paper_formula_loop() {
+    for seed in 0..5 {
+        check_modulated_attention(12, 5, 5, 9, seed);
+    }
+}
+
+#[test]
+fn modulated_attention_with_padding_matches_the_loop() {
+    for seed in 0..5 {
+        check_modulated_attention(10, 7, 3, 6, 100 + seed);
+    }
+}
+
+#[test]
+fn diagonal_rule_matters() {
+    // The diagonal exception changes the result: a bias without it (U_ii = omega_i) gives
+    // different rows for visual queries. Guards against an implementation that drops it.
+    let keep = 6;
+    let l = 1 + keep + 1 + 3 + 2;
+    let omega = Tensor::from_vec(
+        vec![0.1f32, 1.9, 0.5, 1.2, 0.3, 1.7],
+        (1, keep),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let bias = attention_bias(Some(&omega), &[3], 3, keep, l, &Device::Cpu)
+        .unwrap()
+        .unwrap();
+    let bias = bias
+        .squeeze(0)
+        .unwrap()
+        .squeeze(0)
+        .unwrap()
+        .to_vec2::<f32>()
+        .unwrap();
+    for (i, row) in bias.iter().enumerate() {
+        assert_eq!(row[i], 0.0, "diagonal of row {i} must stay unmodulated");
+    }
+    assert!((bias[0][1] - 0.1f32.ln()).abs() < 1e-6);
+    assert!((bias[2][1] - 0.1f32.ln()).abs() < 1e-6);
+}
+
+#[test]
+fn omega_one_everywhere_is_plain_attention() {
+    let mut rng = rand::rngs::StdRng::seed_from_u64(7);
+    let (keep, ls) = (16, 4);
+    let l = 1 + keep + 1 + ls + 5;
+    let q = to_tensor(&random_matrix(&mut rng, l, 16));
+    let k = to_tensor(&random_matrix(&mut rng, l, 16));
+    let v = to_tensor(&random_matrix(&mut rng, l, 16));
+    let ones = Tensor::ones((1, keep), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let bias = attention_bias(Some(&ones), &[ls], ls, keep, l, &Device::Cpu)
+        .unwrap()
+        .unwrap();
+    let modulated = ops::attention(&q, &k, &v, Some(&bias)).unwrap();
+    let plain = ops::attention(&q, &k, &v, None).unwrap();
+    let diff = (modulated - plain)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap();
+    assert!(diff < 1e-6, "max diff {diff}");
+}
+
+#[test]
+fn omega_stays_in_the_score_range_and_sinks_are_clamped() {
+    // LIBERO scores (1.9, 0.1, 0) and CALVIN scores (1, -1, 1).
+    for (s_pos, s_neg, bias) in [(1.9, 0.1, 0.0), (1.0, -1.0, 1.0)] {
+        let mut cfg = tiny_config(true, true);
+        cfg.ava.s_pos = s_pos;
+        cfg.ava.s_neg = s_neg;
+        cfg.ava.bias = bias;
+        cfg.ava.tau = 0.05;
+        let model = build(&cfg, 3);
+        let (lo, hi) = cfg.ava.omega_range();
+        let mut policy = Policy::new(model);
+        for step in 0..3 {
+            let out = policy
+                .step(&observation(&cfg, step, "put the red block in the bowl"))
+                .unwrap();
+            let omega: Vec<f32> = out
+                .omega
+                .unwrap()
+                .iter()
+                .flat_map(|g| g.values.clone())
+                .collect();
+            assert_eq!(omega.len(), cfg.visual_tokens());
+            for (i, &w) in omega.iter().enumerate() {
+                assert!(
+                    w >= lo as f32 - 1e-6 && w <= hi as f32 + 1e-6,
+                    "omega[{i}] = {w} outside [{lo}, {hi}]"
+                );
+                if cfg.ava.sink_tokens.contains(&i) {
+                    assert!(w >= 1.0 - 1e-6, "sink token {i} has omega {w} < 1");
+                }
+            }
+        }
+    }
+}
+
+#[test]
+fn prune_ratio_zero_changes_nothing_and_pruning_keeps_the_top_k() {
+    let cfg = tiny_config(true, true);
+    let model = build(&cfg, 11);
+    let obs = observation(&cfg, 1, "press the green button");
+    let mut state = vec![EpisodeState::default()];
+    let full = model
+        .step_batch(
+            std::slice::from_ref(&obs),
+            &mut state,
+            &StepOptions::default(),
+        )
+        .unwrap();
+
+    let inputs = model.inputs(std::slice::from_ref(&obs)).unwrap();
+    let zero = Tensor::zeros(
+        (1, cfg.action_tokens(), cfg.llm.hidden),
+        candle_core::DType::F32,
+        &Device::Cpu,
+    )
+    .unwrap();
+    let run = |ratio: f64| {
+        model
+            .vla()
+            .forward(
+                &inputs,
+                &zero,
+                &ForwardOptions {
+                    tau: cfg.ava.tau,
+                    prune_ratio: ratio,
+                },
+            )
+            .unwrap()
+    };
+    let base = run(0.0);
+    assert_eq!(
+        base.kept_tokens[0],
+        (0..cfg.visual_tokens()).collect::<Vec<_>>()
+    );
+    assert_eq!(base.actions.to_vec3::<f32>().unwrap()[0], full[0].actions);
+
+    let omega = base
+        .omega
+        .as_ref()
+        .unwrap()
+        .to_vec2::<f32>()
+        .unwrap()
+        .remove(0);
+    for ratio in [0.5, 0.7, 0.9] {
+        let pruned = run(ratio);
+        let k = kept_count(cfg.visual_tokens(), ratio);
+        let kept = &pruned.kept_tokens[0];
+        assert_eq!(kept.len(), k);
+        assert_eq!(pruned.seq_len, base.seq_len - (cfg.visual_tokens() - k));
+        // Every kept token has omega >= every removed token.
+        let min_kept = kept.iter().map(|&i| omega[i]).fold(f32::MAX, f32::min);
+        let max_removed = (0..cfg.visual_tokens())
+            .filter(|i| !kept.contains(i))
+            .map(|i| omega[i])
+            .fold(f32::MIN, f32::max);
+        assert!(
+            min_kept >= max_removed,
+            "ratio {ratio}: kept min {min_kept} < removed max {max_removed}"
+        );
+        let actions = pruned.actions.to_vec3::<f32>().unwrap().remove(0);
+        assert!(actions.iter().flatten().all(|a| a.is_finite()));
+    }
+}
+
+#[test]
+fn baseline_is_memoryless_and_the_recurrent_model_is_not() {
+    let obs = observation(&tiny_config(false, false), 5, "open the drawer");
+    // OFT baseline: identical actions on repeated observations.
+    let model = build(&tiny_config(false, false), 1);
+    let mut policy = Policy::new(model);
+    let a = policy.step(&obs).unwrap();
+    let b = policy.step(&obs).unwrap();
+    assert_eq!(a.actions, b.actions);
+    assert!(a.omega.is_none());
+
+    for (ava, init) in [(true, true), (true, false), (false, true)] {
+        let model = build(&tiny_config(ava, init), 1);
+        let mut policy = Policy::new(model);
+        let first = policy.step(&obs).unwrap();
+        let second = policy.step(&obs).unwrap();
+        assert_ne!(
+            first.actions, second.actions,
+            "ava={ava} state_init={init}: the recurrent state had no effect"
+        );
+        if ava {
+            // The state reaches the scores directly (the step is deterministic, so any
+            // difference comes from r^0 != r^-1).
+            assert_ne!(
+                first.omega, second.omega,
+                "ava={ava} state_init={init}: omega ignored the state"
+            );
+        }
+        policy.reset();
+        let again = policy.step(&obs).unwrap();
+        assert_eq!(
+            first.actions, again.actions,
+            "reset() must restore r^-1 = 0"
+        );
+    }
+}
+
+#[test]
+fn batched_step_equals_per_episode_steps() {
+    let cfg = tiny_config(true, true);
+    let model = build(&cfg, 21);
+    let instructions = [
+        "put the red block in the blue bowl",
+        "press the button",
+        "open the drawer",
+    ];
+    let seqs: Vec<Vec<_>> = (0..3)
+        .map(|e| {
+            (0..3)
+                .map(|t| observation(&cfg, 100 * e + t, instructions[e as usize]))
+                .collect()
+        })
+        .collect();
+    for ratio in [0.0, 0.5] {
+        let opts = StepOptions { prune_ratio: ratio };
+        let mut single: Vec<Vec<Vec<Vec<f32>>>> = Vec::new();
+        for seq in &seqs {
+            let mut p = Policy::new(model.clone());
+            p.options = opts;
+            single.push(seq.iter().map(|o| p.step(o).unwrap().actions).collect());
+        }
+        let mut states = vec![EpisodeState::default(); 3];
+        for t in 0..3 {
+            let batch: Vec<_> = seqs.iter().map(|s| s[t].clone()).collect();
+            let out = model.step_batch(&batch, &mut states, &opts).unwrap();
+            for e in 0..3 {
+                let diff = max_abs_diff(&out[e].actions, &single[e][t]);
+                assert!(
+                    diff < 1e-4,
+                    "ratio {ratio} episode {e} step {t}: batched differs by {diff}"
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn checkpoint_round_trip_is_bit_exact() {
+    let cfg = tiny_config(true, true);
+    let tok = tokenizer();
+    let (_, varmap) = init_model(&cfg, &tok, 9, &Device::Cpu).unwrap();
+    let vla = frozen_model(&cfg, &varmap, &tok, &Device::Cpu).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("ckpt");
+    let tensors = varmap_tensors(&varmap);
+    save_checkpoint(&ckpt, &cfg, &tensors, &tok).unwrap();
+    let loaded = VlaModel::load(&ckpt, &Device::Cpu).unwrap();
+    assert_eq!(loaded.config(), &cfg);
+    let original = Arc::new(VlaModel::new(cfg.clone(), vla, tok, Device::Cpu));
+    let reread =
+        candle_core::safetensors::load(ckpt.join("model.safetensors"), &Device::Cpu).unwrap();
+    assert_eq!(reread.len(), tensors.len());
+    for (name, t) in &tensors {
+        let a = t.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let b = reread[name]
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        assert!(
+            a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits()),
+            "{name} changed"
+        );
+    }
+    let obs = observation(&cfg, 2, "pick the yellow cup");
+    let mut p1 = Policy::new(original);
+    let mut p2 = Policy::new(Arc::new(loaded));
+    for _ in 0..2 {
+        assert_eq!(p1.step(&obs).unwrap(), p2.step(&obs).unwrap());
+    }
+}
+
+#[test]
+fn loading_names_every_bad_tensor() {
+    let cfg = tiny_config(true, true);
+    let tok = tokenizer();
+    let (_, varmap) = init_model(&cfg, &tok, 9, &Device::Cpu).unwrap();
+    let mut tensors = varmap_tensors(&varmap);
+    tensors.remove("projector.fc1.weight");
+    tensors.insert(
+        "projector.fc2.bias".into(),
+        Tensor::zeros(3, candle_core::DType::F32, &Device::Cpu).unwrap(),
+    );
+    tensors.insert(
+        "something.else".into(),
+        Tensor::zeros(2, candle_core::DType::F32, &Device::Cpu).unwrap(),
+    );
+    let dir = tempfile::tempdir().unwrap();
+    let ckpt = dir.path().join("bad");
+    save_checkpoint(&ckpt, &cfg, &tensors, &tok).unwrap();
+    let err = VlaModel::load(&ckpt, &Device::Cpu).unwrap_err().to_string();
+    assert!(err.contains("missing tensor projector.fc1.weight"), "{err}");
+    assert!(
+        err.contains("tensor projector.fc2.bias: expected shape [64], found [3]"),
+        "{err}"
+    );
+    assert!(err.contains("unexpected tensor something.else"), "{err}");
+
+    std::fs::write(ckpt.join("model.safetensors"), b"not a safetensors file").unwrap();
+    let err = VlaModel::load(&ckpt, &Device::Cpu).unwrap_err().to_string();
+    assert!(
+        err.contains("model.safetensors is not a readable safetensors file"),
+        "{err}"
+    );
+    std::fs::write(ckpt.join("config.toml"), "name = \"x\"\nbogus_key = 1\n").unwrap();
+    let err = VlaModel::load(&ckpt, &Device::Cpu).unwrap_err().to_string();
+    assert!(
+        err.contains("config.toml") && err.contains("bogus_key"),
+        "{err}"
+    );
+}
+
+#[test]
+fn bad_observations_get_named_errors() {
+    let cfg = tiny_config(true, true);
+    let model = build(&cfg, 1);
+    let mut policy = Policy::new(model);
+    let good = observation(&cfg, 0, "put the red block in the bowl");
+    let check = |mutate: &dyn Fn(&mut avavla_model::Observation), expect: &str| {
+        let mut obs = good.clone();
+        mutate(&mut obs);
+        let mut p = policy.clone();
+        match p.step(&obs) {
+            Err(ModelError::Observation(m)) => {
+                assert!(m.contains(expect), "{m:?} lacks {expect:?}")
+            }
+            other => panic!("expected an observation error containing {expect:?}, got {other:?}"),
+        }
+    };
+    check(
+        &|o| {
+            o.images[1].width = 16;
+            o.images[1].height = 16;
+            o.images[1].pixels.truncate(16 * 16 * 3)
+        },
+        "camera \"wrist_image\": expected a 32x32 image, found 16x16",
+    );
+    check(
+        &|o| {
+            o.images[0].channels = 4;
+        },
+        "camera \"image\": expected 3 channels (RGB), found 4",
+    );
+    check(
+        &|o| {
+            o.images[0].pixels.pop();
+        },
+        "needs 3072 bytes, found 3071",
+    );
+    check(
+        &|o| {
+            o.images.pop();
+        },
+        "expected 2 camera images",
+    );
+    check(
+        &|o| {
+            o.proprio.push(0.0);
+        },
+        "proprio: expected 8 values, found 9",
+    );
+    check(
+        &|o| {
+            o.proprio[3] = f32::NAN;
+        },
+        "proprio[3] is not finite",
+    );
+    check(
+        &|o| {
+            o.instruction = "  ".into();
+        },
+        "instruction is empty",
+    );
+    // The policy still works after rejecting inputs.
+    assert!(policy.step(&good).is_ok());
+    policy.options.prune_ratio = 1.0;
+    assert!(policy.step(&good).is_err());
+}
+
+#[test]
+fn every_trainable_parameter_gets_a_gradient() {
+    // Two recurrent steps so that B and the AVA state path are exercised: at t = 0 the
+    // state is r^-1 = 0, at t = 1 it is B(h^0).
+    let cfg = tiny_config(true, true);
+    let tok = tokenizer();
+    let (vla, varmap) = init_model(&cfg, &tok, 4, &Device::Cpu).unwrap();
+    let model = VlaModel::new(cfg.clone(), vla, tok, Device::Cpu);
+    let obs: Vec<_> = (0..2)
+        .map(|i| observation(&cfg, i, "put the red block in the bowl"))
+        .collect();
+    let inputs = model.inputs(&obs).unwrap();
+    let mut state = Tensor::zeros(
+        (2, cfg.action_tokens(), cfg.llm.hidden),
+        candle_core::DType::F32,
+        &Device::Cpu,
+    )
+    .unwrap();
+    let mut loss = Tensor::new(0f32, &Device::Cpu).unwrap();
+    for _ in 0..2 {
+        let out = model
+            .vla()
+            .forward(
+                &inputs,
+                &state,
+                &ForwardOptions {
+                    tau: 1.0,
+                    prune_ratio: 0.0,
+                },
+            )
+            .unwrap();
+        loss = (loss + out.actions.abs().unwrap().mean_all().unwrap()).unwrap();
+        loss = (loss + out.omega.unwrap().mean_all().unwrap()).unwrap();
+        state = out.next_state.unwrap();
+    }
+    let grads = loss.backward().unwrap();
+    let vars = varmap.data().lock().unwrap();
+    let mut missing = Vec::new();
+    for (name, var) in vars.iter() {
+        let v: &Var = var;
+        let norm = grads
+            .get(v.as_tensor())
+            .map(|g| {
+                g.sqr()
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+                    .to_scalar::<f32>()
+                    .unwrap()
+            })
+            .unwrap_or(0.0);
+        if !(norm > 0.0) {
+            missing.push(name.clone());
+        }
+    }
+    missing.sort();
+    assert!(missing.is_empty(), "no gradient for: {missing:?}");
+}
+
+#[test]
+fn presets_parse_and_the_7b_dry_run_counts_parameters() {
+    for (name, _) in avavla_model::config::PRESETS {
+        VlaConfig::preset(name).unwrap();
+    }
+    let count = |cfg: &VlaConfig, pred: &dyn Fn(&str) -> bool| -> usize {
+        parameter_shapes(cfg)
+            .unwrap()
+            .iter()
+            .filter(|(n, _)| pred(n))
+            .map(|(_, s)| s.iter().product::<usize>())
+            .sum()
+    };
+    let tiny = VlaConfig::preset("tiny").unwrap();
+    assert!(count(&tiny, &|_| true) < 3_000_000);
+    let small = VlaConfig::preset("small").unwrap();
+    let n = count(&small, &|_| true);
+    assert!((20_000_000..=60_000_000).contains(&n), "small has {n}");
+    let big = VlaConfig::preset("openvla-oft-7b").unwrap();
+    let total = count(&big, &|_| true);
+    let ava = count(&big, &|n| {
+        n.starts_with("ava.") || n.starts_with("recurrent_state_mlp.")
+    });
+    assert!(
+        (7_300_000_000..7_800_000_000).contains(&total),
+        "7b total {total}"
+    );
+    assert!(ava < 50_000_000, "AVA adds {ava}");
+}

@@ -1,0 +1,492 @@
+//! Task suites, scene generation, instructions and success checks.
+//!
+//! A [`TaskSpec`] is static data (name, suite, chance level, episode limit). [`build`]
+//! samples one episode's scene from a seed: the layout (object positions, colours) comes
+//! from ChaCha stream 0 of the seed and the hidden answer (which object is the target)
+//! from stream 1, so that the same layout can be replayed with every answer (that is how
+//! the tests prove the memory tasks hide the answer). [`apply_schedule`] drives the
+//! scripted cue (lights, cups lowering) as a pure function of the frame index, and
+//! [`outcome`] decides success or failure from the world state. Choosing a wrong
+//! candidate (pressing a wrong button, lifting a wrong cup, dropping a block into a
+//! wrong bowl) ends the episode as a failure; otherwise a policy could just try every
+//! candidate and the chance level would mean nothing.
+
+use crate::world::*;
+use rand::seq::SliceRandom;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use std::fmt;
+use std::str::FromStr;
+
+pub const RED: Rgb = [0.86, 0.10, 0.08];
+pub const GREEN: Rgb = [0.10, 0.72, 0.15];
+pub const BLUE: Rgb = [0.10, 0.30, 0.95];
+pub const YELLOW: Rgb = [0.95, 0.82, 0.05];
+/// Body colour of the identical candidates of the memory tasks.
+pub const NEUTRAL: Rgb = [0.80, 0.80, 0.82];
+/// Emissive colour of a lit button / flashing bowl.
+pub const GLOW: Rgb = [1.0, 0.95, 0.2];
+
+/// Named colours of the fully observable tasks, with their instruction words.
+pub const PALETTE: [(&str, Rgb); 4] = [
+    ("red", RED),
+    ("green", GREEN),
+    ("blue", BLUE),
+    ("yellow", YELLOW),
+];
+
+/// Fingertip pose at the start of every episode.
+pub const START_POS: Vec3 = [0.0, -0.2, 0.12];
+
+/// Frames (from 0) during which a memory task's cue is visible. Exactly one policy step
+/// of an 8-action chunk: the first chunk is planned while the cue is up, the second one
+/// already has to come from memory.
+pub const CUE_FRAMES: usize = 8;
+
+/// Where the signal lamp of `color_match` stands (behind the candidates).
+const LAMP_POS: [f32; 2] = [0.0, 0.26];
+/// Centre region objects are sampled in: x range, y range.
+type Region = ((f32, f32), (f32, f32));
+const REGION: Region = ((-0.19, 0.19), (-0.04, 0.16));
+/// The shell game's cups stand side by side: a hovering cup in front of another would
+/// hide the block under it from the third-person camera.
+const ROW: Region = ((-0.19, 0.19), (0.02, 0.09));
+/// Free space kept between footprints.
+const MARGIN: f32 = 0.035;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum Suite {
+    /// Fully observable: the instruction names the target by colour.
+    Mdp,
+    /// The target is shown only during the first [`CUE_FRAMES`] frames.
+    Memory,
+}
+
+impl Suite {
+    pub const ALL: [Suite; 2] = [Suite::Mdp, Suite::Memory];
+
+    /// The suite's tasks, in a fixed order.
+    pub fn tasks(&self) -> Vec<TaskSpec> {
+        TASKS.iter().filter(|t| t.suite == *self).copied().collect()
+    }
+
+    pub fn name(&self) -> &'static str {
+        match self {
+            Suite::Mdp => "mdp",
+            Suite::Memory => "memory",
+        }
+    }
+}
+
+impl fmt::Display for Suite {
+    fn fmt(&self, f: &mut fmt::Formatter<'_>) -> fmt::Result {
+        f.write_str(self.name())
+    }
+}
+
+#[derive(Debug, Clone, PartialEq, Eq, thiserror::Error)]
+#[error("unknown suite {0:?} (expected \"mdp\" or \"memory\")")]
+pub struct UnknownSuite(pub String);
+
+impl FromStr for Suite {
+    type Err = UnknownSuite;
+    fn from_str(s: &str) -> Result<Suite, UnknownSuite> {
+        match s.trim().to_ascii_lowercase().as_str() {
+            "mdp" => Ok(Suite::Mdp),
+            "memory" => Ok(Suite::Memory),
+            _ => Err(UnknownSuite(s.to_string())),
+        }
+    }
+}
+
+/// What a task asks for; decides the scene, the instruction and the expert's skill.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
+pub enum TaskKind {
+    /// "put the {c} block in the {c} bowl": 2 blocks, 2 bowls, 4 distinct colours.
+    PickPlace,
+    /// "press the {c} button": 3 buttons of distinct colours.
+    PressButton,
+    /// "lift the {c} cup": 3 cups of distinct colours.
+    LiftCup,
+    /// "press the button that lit up": 3 identical buttons, one glows during the cue.
+    LitButton,
+    /// "lift the cup hiding the block": 3 identical cups hover, one above a red block,
+    /// and all lower at once to cover it.
+    ShellGame,
+    /// "put the block in the bowl that flashed": the gripper starts holding a red block;
+    /// 3 identical bowls, one glows during the cue.
+    FlashBowl,
+    /// "press the button with the color of the lamp": red, green and blue buttons; a
+    /// lamp shows one of those colours during the cue, then goes dark.
+    ColorMatch,
+}
+
+impl TaskKind {
+    /// Instruction template; each `{}` takes a colour word.
+    pub fn template(&self) -> &'static str {
+        match self {
+            TaskKind::PickPlace => "put the {} block in the {} bowl",
+            TaskKind::PressButton => "press the {} button",
+            TaskKind::LiftCup => "lift the {} cup",
+            TaskKind::LitButton => "press the button that lit up",
+            TaskKind::ShellGame => "lift the cup hiding the block",
+            TaskKind::FlashBowl => "put the block in the bowl that flashed",
+            TaskKind::ColorMatch => "press the button with the color of the lamp",
+        }
+    }
+}
+
+/// Static description of a task.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub struct TaskSpec {
+    pub name: &'static str,
+    pub suite: Suite,
+    pub kind: TaskKind,
+    /// Best success rate a policy without memory (current frame, proprio and
+    /// instruction only) can reach: 1.0 for fully observable tasks, a uniform guess
+    /// among the identical candidates (1 / `num_candidates`) for memory tasks. For the
+    /// latter this is a hard bound for any such policy whose open-loop action chunks
+    /// are at most `cue_frames` long: the arm is locked during the cue, and afterwards
+    /// frames and proprio do not depend on the answer until a candidate is chosen.
+    pub chance: f64,
+    /// Number of possible hidden answers (`Env::with_answer` takes `0..num_candidates`).
+    pub num_candidates: usize,
+    /// Frames during which the cue is visible (0 for fully observable tasks).
+    pub cue_frames: usize,
+    /// Episode limit in env steps; the expert needs well under it.
+    pub max_steps: usize,
+}
+
+const fn spec(
+    name: &'static str,
+    suite: Suite,
+    kind: TaskKind,
+    num_candidates: usize,
+    max_steps: usize,
+) -> TaskSpec {
+    let memory = matches!(suite, Suite::Memory);
+    TaskSpec {
+        name,
+        suite,
+        kind,
+        chance: if memory {
+            1.0 / num_candidates as f64
+        } else {
+            1.0
+        },
+        num_candidates,
+        cue_frames: if memory { CUE_FRAMES } else { 0 },
+        max_steps,
+    }
+}
+
+/// Every task of every suite.
+pub const TASKS: [TaskSpec; 7] = [
+    spec("pick_place", Suite::Mdp, TaskKind::PickPlace, 4, 100),
+    spec("press_button", Suite::Mdp, TaskKind::PressButton, 3, 50),
+    spec("lift_cup", Suite::Mdp, TaskKind::LiftCup, 3, 64),
+    spec("lit_button", Suite::Memory, TaskKind::LitButton, 3, 60),
+    spec("shell_game", Suite::Memory, TaskKind::ShellGame, 3, 72),
+    spec("flash_bowl", Suite::Memory, TaskKind::FlashBowl, 3, 64),
+    spec("color_match", Suite::Memory, TaskKind::ColorMatch, 3, 60),
+];
+
+/// Look a task up by name.
+pub fn task_by_name(name: &str) -> Option<TaskSpec> {
+    TASKS.iter().find(|t| t.name == name).copied()
+}
+
+/// Every word any instruction can contain, sorted and without duplicates.
+pub fn vocabulary() -> Vec<&'static str> {
+    let mut v: Vec<&'static str> = TASKS
+        .iter()
+        .flat_map(|t| t.kind.template().split_whitespace())
+        .filter(|w| *w != "{}")
+        .chain(PALETTE.iter().map(|(n, _)| *n))
+        .collect();
+    v.sort_unstable();
+    v.dedup();
+    v
+}
+
+/// What has to happen for success, in indices into `World::objects`.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum Goal {
+    Place { block: usize, bowl: usize },
+    Press { button: usize },
+    Lift { cup: usize },
+}
+
+/// A freshly sampled episode.
+pub(crate) struct Setup {
+    pub world: World,
+    pub goal: Goal,
+    pub instruction: String,
+    pub answer: usize,
+}
+
+fn footprint(kind: ObjectKind) -> f32 {
+    match kind {
+        ObjectKind::Block => BLOCK_SIZE * std::f32::consts::FRAC_1_SQRT_2,
+        ObjectKind::Bowl => BOWL_R,
+        ObjectKind::Button => BUTTON_R,
+        ObjectKind::Cup => CUP_R_BOTTOM,
+        ObjectKind::Lamp => LAMP_W / 2.0,
+    }
+}
+
+/// Non-overlapping positions by rejection sampling; falls back to a fixed spread-out
+/// layout (never reached in practice) so that generation always terminates.
+fn sample_positions(rng: &mut ChaCha8Rng, kinds: &[ObjectKind], region: Region) -> Vec<[f32; 2]> {
+    let ((x0, x1), (y0, y1)) = region;
+    'restart: for _ in 0..200 {
+        let mut out: Vec<[f32; 2]> = Vec::with_capacity(kinds.len());
+        for &k in kinds {
+            let mut placed = false;
+            for _ in 0..200 {
+                let p = [rng.random_range(x0..x1), rng.random_range(y0..y1)];
+                let ok = out.iter().zip(kinds).all(|(q, &kq)| {
+                    let d = ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt();
+                    d >= footprint(k) + footprint(kq) + MARGIN
+                });
+                if ok {
+                    out.push(p);
+                    placed = true;
+                    break;
+                }
+            }
+            if !placed {
+                continue 'restart;
+            }
+        }
+        return out;
+    }
+    let n = kinds.len().max(1) as f32;
+    (0..kinds.len())
+        .map(|i| {
+            let x = x0 + (x1 - x0) * (i as f32 + 0.5) / n;
+            let y = if i % 2 == 0 { y0 } else { y1 };
+            [x, y]
+        })
+        .collect()
+}
+
+fn objects_at(kinds: &[ObjectKind], pos: &[[f32; 2]], colors: &[Rgb]) -> Vec<Object> {
+    kinds
+        .iter()
+        .zip(pos)
+        .zip(colors)
+        .map(|((&k, p), &c)| Object::new(k, p[0], p[1], c))
+        .collect()
+}
+
+fn fill(template: &str, words: &[&str]) -> String {
+    let mut s = String::new();
+    let mut it = words.iter();
+    for (i, part) in template.split("{}").enumerate() {
+        if i > 0 {
+            s.push_str(it.next().copied().unwrap_or(""));
+        }
+        s.push_str(part);
+    }
+    s
+}
+
+/// Sample the scene of `task` for `seed`; `answer` overrides the hidden answer (taken
+/// modulo the number of candidates).
+pub(crate) fn build(task: &TaskSpec, seed: u64, answer: Option<usize>, max_step: f32) -> Setup {
+    let mut layout = ChaCha8Rng::seed_from_u64(seed);
+    layout.set_stream(0);
+    let mut hidden = ChaCha8Rng::seed_from_u64(seed);
+    hidden.set_stream(1);
+    let n = task.num_candidates.max(1);
+    let answer = answer.unwrap_or_else(|| hidden.random_range(0..n)) % n;
+
+    let mut colors: Vec<usize> = (0..PALETTE.len()).collect();
+    colors.shuffle(&mut layout);
+    let col = |i: usize| PALETTE[colors[i]].1;
+    let word = |i: usize| PALETTE[colors[i]].0;
+
+    use ObjectKind::*;
+    let mut gripper = Gripper {
+        pos: START_POS,
+        open: 1.0,
+        held: None,
+    };
+    // Pressing is done with a closed gripper; those tasks start closed so that nothing
+    // has to happen while the arm is locked during a cue.
+    if matches!(
+        task.kind,
+        TaskKind::PressButton | TaskKind::LitButton | TaskKind::ColorMatch
+    ) {
+        gripper.open = 0.0;
+    }
+    let (objects, goal, instruction) = match task.kind {
+        TaskKind::PickPlace => {
+            let kinds = [Bowl, Bowl, Block, Block];
+            let pos = sample_positions(&mut layout, &kinds, REGION);
+            let objs = objects_at(&kinds, &pos, &[col(0), col(1), col(2), col(3)]);
+            let (block, bowl) = (2 + answer / 2, answer % 2);
+            let text = fill(task.kind.template(), &[word(block), word(bowl)]);
+            (objs, Goal::Place { block, bowl }, text)
+        }
+        TaskKind::PressButton | TaskKind::LiftCup => {
+            let (k, g) = if task.kind == TaskKind::PressButton {
+                (Button, Goal::Press { button: answer })
+            } else {
+                (Cup, Goal::Lift { cup: answer })
+            };
+            let kinds = [k; 3];
+            let pos = sample_positions(&mut layout, &kinds, REGION);
+            let objs = objects_at(&kinds, &pos, &[col(0), col(1), col(2)]);
+            (objs, g, fill(task.kind.template(), &[word(answer)]))
+        }
+        TaskKind::LitButton => {
+            let kinds = [Button; 3];
+            let pos = sample_positions(&mut layout, &kinds, REGION);
+            let mut objs = objects_at(&kinds, &pos, &[NEUTRAL; 3]);
+            objs.iter_mut().for_each(|o| o.glow = GLOW);
+            let goal = Goal::Press { button: answer };
+            (objs, goal, task.kind.template().to_string())
+        }
+        TaskKind::ShellGame => {
+            let kinds = [Cup; 3];
+            let pos = sample_positions(&mut layout, &kinds, ROW);
+            let mut objs = objects_at(&kinds, &pos, &[NEUTRAL; 3]);
+            let p = pos[answer];
+            objs.push(Object::new(Block, p[0], p[1], RED));
+            let goal = Goal::Lift { cup: answer };
+            (objs, goal, task.kind.template().to_string())
+        }
+        TaskKind::FlashBowl => {
+            let kinds = [Bowl; 3];
+            let pos = sample_positions(&mut layout, &kinds, REGION);
+            let mut objs = objects_at(&kinds, &pos, &[NEUTRAL; 3]);
+            objs.iter_mut().for_each(|o| o.glow = GLOW);
+            let mut block = Object::new(Block, START_POS[0], START_POS[1], RED);
+            block.pos[2] = START_POS[2];
+            objs.push(block);
+            gripper.open = 0.0;
+            gripper.held = Some(3);
+            let goal = Goal::Place {
+                block: 3,
+                bowl: answer,
+            };
+            (objs, goal, task.kind.template().to_string())
+        }
+        TaskKind::ColorMatch => {
+            let kinds = [Button; 3];
+            let pos = sample_positions(&mut layout, &kinds, REGION);
+            // Buttons are always red, green, blue (in random places); the answer is the
+            // colour the lamp shows.
+            let mut order = [0usize, 1, 2];
+            order.shuffle(&mut layout);
+            let rgb = order.map(|i| PALETTE[i].1);
+            let mut objs = objects_at(&kinds, &pos, &rgb);
+            let button = order.iter().position(|&i| i == answer).unwrap_or(0);
+            let mut lamp = Object::new(Lamp, LAMP_POS[0], LAMP_POS[1], PALETTE[answer].1);
+            lamp.glow = PALETTE[answer].1;
+            objs.push(lamp);
+            (
+                objs,
+                Goal::Press { button },
+                task.kind.template().to_string(),
+            )
+        }
+    };
+    let mut world = World {
+        gripper,
+        objects,
+        max_step,
+    };
+    apply_schedule(task, &mut world, 0, answer);
+    Setup {
+        world,
+        goal,
+        instruction,
+        answer,
+    }
+}
+
+/// Height of the hovering cups of the shell game at frame `t`: up for the first frames
+/// (the block is visible under one of them), lowered together, down from frame 6 on.
+fn cup_hover(t: usize) -> f32 {
+    0.12 * ((6.0 - t as f32) / 4.0).clamp(0.0, 1.0)
+}
+
+/// Scripted, answer-driven state for frame `t` (the cue). After the cue phase it leaves
+/// nothing behind that depends on the answer.
+pub(crate) fn apply_schedule(task: &TaskSpec, world: &mut World, t: usize, answer: usize) {
+    let cue = t < task.cue_frames;
+    match task.kind {
+        TaskKind::LitButton | TaskKind::FlashBowl => {
+            let kind = if task.kind == TaskKind::LitButton {
+                ObjectKind::Button
+            } else {
+                ObjectKind::Bowl
+            };
+            for (i, o) in world
+                .objects
+                .iter_mut()
+                .filter(|o| o.kind == kind)
+                .enumerate()
+            {
+                o.lit = cue && i == answer;
+            }
+        }
+        TaskKind::ColorMatch => {
+            for o in world
+                .objects
+                .iter_mut()
+                .filter(|o| o.kind == ObjectKind::Lamp)
+            {
+                o.lit = cue;
+            }
+        }
+        TaskKind::ShellGame if cue => {
+            let held = world.gripper.held;
+            for (i, o) in world.objects.iter_mut().enumerate() {
+                if o.kind == ObjectKind::Cup && held != Some(i) {
+                    o.pos[2] = cup_hover(t);
+                }
+            }
+        }
+        _ => {}
+    }
+}
+
+/// `Some(true)` on success, `Some(false)` once a wrong candidate was chosen, `None`
+/// while undecided.
+pub(crate) fn outcome(world: &World, goal: &Goal) -> Option<bool> {
+    let objs = &world.objects;
+    match *goal {
+        Goal::Place { block, bowl } => {
+            for (i, b) in objs.iter().enumerate() {
+                if b.kind != ObjectKind::Block || !world.is_resting(i) {
+                    continue;
+                }
+                for (j, w) in objs.iter().enumerate() {
+                    let d = ((b.pos[0] - w.pos[0]).powi(2) + (b.pos[1] - w.pos[1]).powi(2)).sqrt();
+                    if w.kind == ObjectKind::Bowl && d < BOWL_INNER_R {
+                        return Some(i == block && j == bowl);
+                    }
+                }
+            }
+            None
+        }
+        Goal::Press { button } => {
+            if objs[button].pressed {
+                return Some(true);
+            }
+            let wrong = objs
+                .iter()
+                .any(|o| o.kind == ObjectKind::Button && o.pressed);
+            wrong.then_some(false)
+        }
+        Goal::Lift { cup } => {
+            // Only a carried cup counts: during the shell game's cue the cups hover.
+            let h = world.gripper.held?;
+            (objs[h].kind == ObjectKind::Cup && objs[h].pos[2] > CUP_LIFTED).then_some(h == cup)
+        }
+    }
+}
