@@ -1,0 +1,528 @@
+//! The LeRobot v3.0 dataset format: the pieces shared by the reader and the writer.
+//!
+//! This module owns the parsed `meta/info.json` ([`Info`], [`Feature`]), the path templates
+//! and fixed file names of the layout, the [`FeatureMap`] that says which features feed the
+//! model (cameras in model order, proprio state, action), and a pyarrow-style rendering of
+//! Arrow types for error messages. The layout itself (one directory):
+//!
+//! ```text
+//! meta/info.json                              codebase_version "v3.0", fps, features, templates, totals
+//! meta/stats.json                             per feature min/max/mean/std/count/q01..q99
+//! meta/tasks.parquet                          task_index: int64, task: string
+//! meta/episodes/chunk-000/file-000.parquet    one row per episode
+//! data/chunk-XXX/file-XXX.parquet             one row per frame, many episodes per file
+//! ```
+
+pub mod reader;
+pub mod writer;
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use arrow::datatypes::DataType;
+use serde::{Deserialize, Serialize};
+use serde_json::{Map, Value};
+
+use crate::error::{DataError, Result};
+
+/// The only codebase version read and written.
+pub const CODEBASE_VERSION: &str = "v3.0";
+pub const INFO_PATH: &str = "meta/info.json";
+pub const STATS_PATH: &str = "meta/stats.json";
+pub const TASKS_PATH: &str = "meta/tasks.parquet";
+pub const EPISODES_DIR: &str = "meta/episodes";
+pub const DEFAULT_DATA_PATH: &str = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
+pub const DEFAULT_EPISODES_PATH: &str =
+    "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
+pub const DEFAULT_CHUNKS_SIZE: u64 = 1000;
+
+/// Per-frame bookkeeping columns every LeRobot data file has, besides the features.
+pub const INDEX_COLUMNS: [&str; 5] = [
+    "timestamp",
+    "frame_index",
+    "episode_index",
+    "index",
+    "task_index",
+];
+
+/// One entry of `info.json`'s `features`.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Feature {
+    /// `"image"`, `"video"`, `"float32"`, `"int64"`, ...
+    pub dtype: String,
+    pub shape: Vec<usize>,
+    /// LeRobot writes a list of names, a map (`{"motors": [...]}`) or null; kept verbatim.
+    pub names: Value,
+    /// Any other keys (for example `info` of video features), kept verbatim.
+    pub extra: Map<String, Value>,
+}
+
+impl Feature {
+    pub fn new(dtype: &str, shape: Vec<usize>, names: Value) -> Self {
+        Feature {
+            dtype: dtype.to_string(),
+            shape,
+            names,
+            extra: Map::new(),
+        }
+    }
+
+    /// `(height, width)` of an image feature whose shape is `[H, W, 3]` (LeRobot's order)
+    /// or `[3, H, W]` (older exports, recognised by their `names`).
+    pub fn image_hw(&self) -> Option<(usize, usize)> {
+        let channels_first = self
+            .names
+            .as_array()
+            .and_then(|n| n.first())
+            .and_then(Value::as_str)
+            .is_some_and(|n| n.starts_with("channel"));
+        match self.shape.as_slice() {
+            [3, h, w] if channels_first => Some((*h, *w)),
+            [h, w, 3] => Some((*h, *w)),
+            _ => None,
+        }
+    }
+
+    fn to_json(&self) -> Value {
+        let mut obj = Map::new();
+        obj.insert("dtype".into(), Value::from(self.dtype.clone()));
+        obj.insert("shape".into(), Value::from(self.shape.clone()));
+        obj.insert("names".into(), self.names.clone());
+        for (k, v) in &self.extra {
+            obj.insert(k.clone(), v.clone());
+        }
+        Value::Object(obj)
+    }
+}
+
+/// Parsed `meta/info.json`. Keys this crate does not interpret are kept in `extra` and
+/// written back unchanged.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Info {
+    pub codebase_version: String,
+    pub robot_type: Option<String>,
+    pub fps: f64,
+    pub features: BTreeMap<String, Feature>,
+    pub data_path: String,
+    pub video_path: Option<String>,
+    pub chunks_size: u64,
+    pub total_episodes: u64,
+    pub total_frames: u64,
+    pub total_tasks: u64,
+    pub splits: BTreeMap<String, String>,
+    pub extra: Map<String, Value>,
+}
+
+impl Info {
+    /// Reads and validates `path` (a `meta/info.json`).
+    pub fn load(path: &Path) -> Result<Info> {
+        if !path.is_file() {
+            return Err(DataError::MissingFile {
+                path: path.to_path_buf(),
+                what: "not a LeRobot dataset, or one whose writer did not finish".into(),
+            });
+        }
+        let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
+        let value: Value = serde_json::from_str(&text).map_err(|source| DataError::Json {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        Info::from_json(path, &value)
+    }
+
+    /// Interprets an `info.json` document; `path` only names it in errors.
+    pub fn from_json(path: &Path, value: &Value) -> Result<Info> {
+        let obj = value
+            .as_object()
+            .ok_or_else(|| DataError::invalid(path, "(document)", "a JSON object", kind(value)))?;
+        let get = |key: &str| {
+            obj.get(key).ok_or_else(|| DataError::MissingKey {
+                path: path.to_path_buf(),
+                key: key.to_string(),
+            })
+        };
+        let version = get("codebase_version")?;
+        let version = version.as_str().ok_or_else(|| {
+            DataError::invalid(path, "codebase_version", "a string", kind(version))
+        })?;
+        if version != CODEBASE_VERSION {
+            return Err(DataError::UnsupportedVersion {
+                path: path.to_path_buf(),
+                found: version.to_string(),
+            });
+        }
+        let fps_v = get("fps")?;
+        let fps = fps_v.as_f64().filter(|f| *f > 0.0).ok_or_else(|| {
+            DataError::invalid(path, "fps", "a positive number", fps_v.to_string())
+        })?;
+        let features_v = get("features")?;
+        let features_obj = features_v
+            .as_object()
+            .ok_or_else(|| DataError::invalid(path, "features", "an object", kind(features_v)))?;
+        let mut features = BTreeMap::new();
+        for (name, fv) in features_obj {
+            features.insert(name.clone(), parse_feature(path, name, fv)?);
+        }
+        let data_path_v = get("data_path")?;
+        let data_path = data_path_v
+            .as_str()
+            .ok_or_else(|| DataError::invalid(path, "data_path", "a string", kind(data_path_v)))?
+            .to_string();
+        let video_path = match obj.get("video_path") {
+            None | Some(Value::Null) => None,
+            Some(Value::String(s)) => Some(s.clone()),
+            Some(v) => {
+                return Err(DataError::invalid(
+                    path,
+                    "video_path",
+                    "a string or null",
+                    kind(v),
+                ))
+            }
+        };
+        let robot_type = match obj.get("robot_type") {
+            None | Some(Value::Null) => None,
+            Some(Value::String(s)) => Some(s.clone()),
+            Some(v) => {
+                return Err(DataError::invalid(
+                    path,
+                    "robot_type",
+                    "a string or null",
+                    kind(v),
+                ))
+            }
+        };
+        let uint = |key: &str, default: u64| -> Result<u64> {
+            match obj.get(key) {
+                None => Ok(default),
+                Some(v) => v.as_u64().ok_or_else(|| {
+                    DataError::invalid(path, key, "a non-negative integer", v.to_string())
+                }),
+            }
+        };
+        let chunks_size = uint("chunks_size", DEFAULT_CHUNKS_SIZE)?;
+        let total_episodes = uint("total_episodes", 0)?;
+        let total_frames = uint("total_frames", 0)?;
+        let total_tasks = uint("total_tasks", 0)?;
+        let mut splits = BTreeMap::new();
+        if let Some(sv) = obj.get("splits") {
+            let so = sv
+                .as_object()
+                .ok_or_else(|| DataError::invalid(path, "splits", "an object", kind(sv)))?;
+            for (k, v) in so {
+                let s = v.as_str().ok_or_else(|| {
+                    DataError::invalid(path, format!("splits.{k}"), "a string \"a:b\"", kind(v))
+                })?;
+                splits.insert(k.clone(), s.to_string());
+            }
+        }
+        const KNOWN: [&str; 11] = [
+            "codebase_version",
+            "fps",
+            "features",
+            "data_path",
+            "video_path",
+            "robot_type",
+            "chunks_size",
+            "total_episodes",
+            "total_frames",
+            "total_tasks",
+            "splits",
+        ];
+        let extra = obj
+            .iter()
+            .filter(|(k, _)| !KNOWN.contains(&k.as_str()))
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect();
+        Ok(Info {
+            codebase_version: version.to_string(),
+            robot_type,
+            fps,
+            features,
+            data_path,
+            video_path,
+            chunks_size,
+            total_episodes,
+            total_frames,
+            total_tasks,
+            splits,
+            extra,
+        })
+    }
+
+    /// The `info.json` document (LeRobot writes `fps` as an integer; so do we when it is one).
+    pub fn to_json(&self) -> Value {
+        let mut obj = Map::new();
+        obj.insert(
+            "codebase_version".into(),
+            self.codebase_version.clone().into(),
+        );
+        obj.insert(
+            "robot_type".into(),
+            self.robot_type.clone().map_or(Value::Null, Value::from),
+        );
+        obj.insert("total_episodes".into(), self.total_episodes.into());
+        obj.insert("total_frames".into(), self.total_frames.into());
+        obj.insert("total_tasks".into(), self.total_tasks.into());
+        obj.insert("chunks_size".into(), self.chunks_size.into());
+        let fps = if self.fps.fract() == 0.0 && self.fps < u32::MAX as f64 {
+            Value::from(self.fps as u64)
+        } else {
+            Value::from(self.fps)
+        };
+        obj.insert("fps".into(), fps);
+        obj.insert(
+            "splits".into(),
+            Value::Object(
+                self.splits
+                    .iter()
+                    .map(|(k, v)| (k.clone(), Value::from(v.clone())))
+                    .collect(),
+            ),
+        );
+        obj.insert("data_path".into(), self.data_path.clone().into());
+        obj.insert(
+            "video_path".into(),
+            self.video_path.clone().map_or(Value::Null, Value::from),
+        );
+        obj.insert(
+            "features".into(),
+            Value::Object(
+                self.features
+                    .iter()
+                    .map(|(k, f)| (k.clone(), f.to_json()))
+                    .collect(),
+            ),
+        );
+        for (k, v) in &self.extra {
+            obj.insert(k.clone(), v.clone());
+        }
+        Value::Object(obj)
+    }
+
+    /// The data file path of `(chunk, file)` relative to the dataset root, from the
+    /// `data_path` template; on failure the offending template text.
+    pub(crate) fn data_file(&self, chunk: u64, file: u64) -> std::result::Result<String, String> {
+        format_template(&self.data_path, chunk, file)
+    }
+}
+
+fn parse_feature(path: &Path, name: &str, value: &Value) -> Result<Feature> {
+    let field = |k: &str| format!("features.\"{name}\".{k}");
+    let obj = value.as_object().ok_or_else(|| {
+        DataError::invalid(
+            path,
+            format!("features.\"{name}\""),
+            "an object",
+            kind(value),
+        )
+    })?;
+    let dtype_v = obj.get("dtype").ok_or_else(|| DataError::MissingKey {
+        path: path.to_path_buf(),
+        key: field("dtype"),
+    })?;
+    let dtype = dtype_v
+        .as_str()
+        .ok_or_else(|| DataError::invalid(path, field("dtype"), "a string", kind(dtype_v)))?;
+    let shape_v = obj.get("shape").ok_or_else(|| DataError::MissingKey {
+        path: path.to_path_buf(),
+        key: field("shape"),
+    })?;
+    let shape = shape_v
+        .as_array()
+        .and_then(|a| {
+            a.iter()
+                .map(|d| d.as_u64().map(|d| d as usize))
+                .collect::<Option<Vec<_>>>()
+        })
+        .ok_or_else(|| {
+            DataError::invalid(
+                path,
+                field("shape"),
+                "a list of non-negative integers",
+                shape_v.to_string(),
+            )
+        })?;
+    let names = obj.get("names").cloned().unwrap_or(Value::Null);
+    let extra = obj
+        .iter()
+        .filter(|(k, _)| !matches!(k.as_str(), "dtype" | "shape" | "names"))
+        .map(|(k, v)| (k.clone(), v.clone()))
+        .collect();
+    Ok(Feature {
+        dtype: dtype.to_string(),
+        shape,
+        names,
+        extra,
+    })
+}
+
+/// Expands Python-style `{chunk_index:03d}` / `{file_index:03d}` placeholders. On failure
+/// returns the offending template text.
+pub(crate) fn format_template(
+    template: &str,
+    chunk: u64,
+    file: u64,
+) -> std::result::Result<String, String> {
+    let mut out = String::new();
+    let mut rest = template;
+    let (mut saw_chunk, mut saw_file) = (false, false);
+    while let Some(open) = rest.find('{') {
+        out.push_str(&rest[..open]);
+        let close = rest[open..]
+            .find('}')
+            .ok_or_else(|| format!("\"{template}\" (unclosed '{{')"))?
+            + open;
+        let spec = &rest[open + 1..close];
+        let (name, fmt) = spec.split_once(':').unwrap_or((spec, ""));
+        let value = match name {
+            "chunk_index" => {
+                saw_chunk = true;
+                chunk
+            }
+            "file_index" => {
+                saw_file = true;
+                file
+            }
+            other => return Err(format!("\"{template}\" (unknown placeholder \"{other}\")")),
+        };
+        let width = match fmt.strip_suffix('d') {
+            _ if fmt.is_empty() => 0,
+            Some("") => 0,
+            Some(w) => w
+                .parse::<usize>()
+                .map_err(|_| format!("\"{template}\" (unsupported format \"{fmt}\")"))?,
+            None => return Err(format!("\"{template}\" (unsupported format \"{fmt}\")")),
+        };
+        out.push_str(&format!("{value:0width$}"));
+        rest = &rest[close + 1..];
+    }
+    out.push_str(rest);
+    if !(saw_chunk && saw_file) {
+        return Err(format!(
+            "\"{template}\" (needs both chunk_index and file_index)"
+        ));
+    }
+    Ok(out)
+}
+
+/// Which features feed the model: the cameras (feature keys, in the model's camera order),
+/// the proprio state and the action.
+///
+/// The default fits the datasets this project writes itself (`observation.images.image`,
+/// `observation.images.wrist_image`, `observation.state`, `action`); [`FeatureMap::lerobot_libero`]
+/// fits the public `lerobot/libero` (`observation.images.image`, `observation.images.image2`).
+/// In a config file every field may be left out (it then takes the default), but unknown
+/// fields are rejected so that a misspelt key is not silently ignored.
+#[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FeatureMap {
+    pub cameras: Vec<String>,
+    pub state: String,
+    pub action: String,
+}
+
+impl Default for FeatureMap {
+    fn default() -> Self {
+        FeatureMap {
+            cameras: vec![
+                "observation.images.image".into(),
+                "observation.images.wrist_image".into(),
+            ],
+            state: "observation.state".into(),
+            action: "action".into(),
+        }
+    }
+}
+
+impl FeatureMap {
+    /// Keys of the public `lerobot/libero` dataset (third-person camera, then wrist camera).
+    pub fn lerobot_libero() -> Self {
+        FeatureMap {
+            cameras: vec![
+                "observation.images.image".into(),
+                "observation.images.image2".into(),
+            ],
+            ..FeatureMap::default()
+        }
+    }
+
+    /// Parses a JSON feature-map document; `origin` (a file name) names it in errors.
+    pub fn from_json_str(text: &str, origin: &str) -> Result<Self> {
+        serde_json::from_str(text).map_err(|e| DataError::Config {
+            origin: origin.to_string(),
+            message: format!("feature map: {e}"),
+        })
+    }
+}
+
+/// A JSON value's kind, for "expected X, found Y".
+pub(crate) fn kind(v: &Value) -> String {
+    match v {
+        Value::Null => "null".into(),
+        Value::Bool(_) => "a boolean".into(),
+        Value::Number(n) => format!("the number {n}"),
+        Value::String(s) => format!("the string \"{s}\""),
+        Value::Array(_) => "a list".into(),
+        Value::Object(_) => "an object".into(),
+    }
+}
+
+/// An Arrow type written the way pyarrow prints it, minus field names
+/// (`fixed_size_list<float>[8]`, `list<double>`, `struct<bytes: binary, path: string>`).
+pub fn arrow_type_name(dt: &DataType) -> String {
+    match dt {
+        DataType::Null => "null".into(),
+        DataType::Boolean => "bool".into(),
+        DataType::Int8 => "int8".into(),
+        DataType::Int16 => "int16".into(),
+        DataType::Int32 => "int32".into(),
+        DataType::Int64 => "int64".into(),
+        DataType::UInt8 => "uint8".into(),
+        DataType::UInt16 => "uint16".into(),
+        DataType::UInt32 => "uint32".into(),
+        DataType::UInt64 => "uint64".into(),
+        DataType::Float16 => "halffloat".into(),
+        DataType::Float32 => "float".into(),
+        DataType::Float64 => "double".into(),
+        DataType::Utf8 => "string".into(),
+        DataType::LargeUtf8 => "large_string".into(),
+        DataType::Utf8View => "string_view".into(),
+        DataType::Binary => "binary".into(),
+        DataType::LargeBinary => "large_binary".into(),
+        DataType::BinaryView => "binary_view".into(),
+        DataType::List(f) => format!("list<{}>", arrow_type_name(f.data_type())),
+        DataType::LargeList(f) => format!("large_list<{}>", arrow_type_name(f.data_type())),
+        DataType::FixedSizeList(f, n) => {
+            format!("fixed_size_list<{}>[{n}]", arrow_type_name(f.data_type()))
+        }
+        DataType::Struct(fields) => format!(
+            "struct<{}>",
+            fields
+                .iter()
+                .map(|f| format!("{}: {}", f.name(), arrow_type_name(f.data_type())))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+        other => format!("{other:?}").to_lowercase(),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn template_expands_python_format_specs() {
+        assert_eq!(
+            format_template(DEFAULT_DATA_PATH, 2, 17).unwrap(),
+            "data/chunk-002/file-017.parquet"
+        );
+        assert_eq!(
+            format_template("d/{chunk_index}/{file_index:05d}.parquet", 1, 3).unwrap(),
+            "d/1/00003.parquet"
+        );
+        assert!(format_template("data/{episode_index}.parquet", 0, 0).is_err());
+        assert!(format_template("data/{chunk_index:03x}/{file_index}.parquet", 0, 0).is_err());
+    }
+}

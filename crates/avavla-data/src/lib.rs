@@ -1,0 +1,23 @@
+//! `avavla_data`: episode datasets for AVA-VLA training.
+//!
+//! - [`lerobot`]: reader and writer of the LeRobot v3.0 on-disk format (parquet with PNG
+//!   images), with a [`FeatureMap`] naming which features are the cameras, the proprio
+//!   state and the action.
+//! - [`windows`]: training windows of `T` consecutive policy steps, one every `L_c` frames,
+//!   each with its chunk target and padding mask; deterministic shuffling and batching.
+//! - [`stats`]: q01/q99 (and min/max/mean/std) statistics in OpenVLA's
+//!   `dataset_statistics.json` layout, and the q01/q99 normalisation of OpenVLA-OFT.
+//! - [`error`]: the error type; every message names the file and the field.
+
+pub mod error;
+mod fsutil;
+pub mod lerobot;
+pub mod stats;
+pub mod windows;
+
+pub use error::{DataError, Result};
+pub use lerobot::reader::{Dataset, EpisodeData, ReadOptions, RgbImage};
+pub use lerobot::writer::{CameraSpec, FrameRecord, LeRobotWriter, WriterConfig};
+pub use lerobot::{Feature, FeatureMap, Info};
+pub use stats::{DatasetStatistics, FeatureStats, UnnormStatistics};
+pub use windows::{Window, WindowConfig, WindowRef, WindowSampler, WindowStep};

@@ -1,0 +1,289 @@
+//! Normalisation statistics in OpenVLA's `dataset_statistics.json` layout, and the q01/q99
+//! normalisation that OpenVLA-OFT (and so AVA-VLA) applies to actions and proprio.
+//!
+//! The file is `{ "<unnorm_key>": { "action": {mean, std, max, min, q01, q99, mask},
+//! "proprio": {...}, "num_transitions": n, "num_trajectories": n } }`. Quantiles use
+//! numpy's default (linear interpolation between order statistics, `h = (n - 1) q`) so
+//! that statistics computed here match the released checkpoints' files bit for bit up to
+//! float rounding; `std` is the population standard deviation (numpy's `ddof = 0`).
+//! `mask[d] = false` leaves dimension `d` untouched in both directions (OpenVLA keeps the
+//! gripper action, already in [-1, 1], that way). Files are saved atomically.
+
+use std::collections::BTreeMap;
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+
+use crate::error::{DataError, Result};
+use crate::fsutil::write_atomic;
+use crate::lerobot::reader::Dataset;
+
+/// The `1e-8` OpenVLA adds to `q99 - q01` so that constant dimensions do not divide by 0.
+pub const NORM_EPS: f64 = 1e-8;
+
+/// The `q`-quantile (`0 <= q <= 1`) of ascending `sorted` values, with numpy's default
+/// linear interpolation. Returns NaN for an empty slice.
+pub fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let h = (sorted.len() - 1) as f64 * q.clamp(0.0, 1.0);
+    let lo = h.floor() as usize;
+    let hi = (lo + 1).min(sorted.len() - 1);
+    let t = h - lo as f64;
+    let (a, b) = (sorted[lo], sorted[hi]);
+    // numpy's _lerp: interpolate from the nearer end, which keeps q = 1 exact.
+    if t >= 0.5 {
+        b - (b - a) * (1.0 - t)
+    } else {
+        a + (b - a) * t
+    }
+}
+
+/// Statistics of one vector feature (`action` or `proprio`), one entry per dimension.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct FeatureStats {
+    pub mean: Vec<f64>,
+    pub std: Vec<f64>,
+    pub max: Vec<f64>,
+    pub min: Vec<f64>,
+    pub q01: Vec<f64>,
+    pub q99: Vec<f64>,
+    /// True = normalise this dimension. Absent in a file means all true.
+    #[serde(default)]
+    pub mask: Vec<bool>,
+}
+
+/// The default action mask: normalise every dimension but the last (the gripper).
+pub fn default_action_mask(dim: usize) -> Vec<bool> {
+    (0..dim).map(|d| d + 1 < dim).collect()
+}
+
+impl FeatureStats {
+    /// Statistics over `values`, `dim` numbers per row, rows back to back. `mask` defaults
+    /// to all true. Non-finite values are an error (they would poison every statistic).
+    pub fn compute(values: &[f32], dim: usize, mask: Option<Vec<bool>>) -> Result<FeatureStats> {
+        let ctx = "statistics";
+        if values.len().checked_rem(dim) != Some(0) {
+            return Err(DataError::input(
+                ctx,
+                format!("{} values are not rows of {dim}", values.len()),
+            ));
+        }
+        let rows = values.len() / dim;
+        if rows == 0 {
+            return Err(DataError::input(ctx, "no rows to compute statistics from"));
+        }
+        if let Some(i) = values.iter().position(|v| !v.is_finite()) {
+            return Err(DataError::input(
+                ctx,
+                format!(
+                    "non-finite value {} at row {} dimension {}",
+                    values[i],
+                    i / dim,
+                    i % dim
+                ),
+            ));
+        }
+        let mask = mask.unwrap_or_else(|| vec![true; dim]);
+        if mask.len() != dim {
+            return Err(DataError::input(
+                ctx,
+                format!("mask has {} entries, expected {dim}", mask.len()),
+            ));
+        }
+        let mut s = FeatureStats {
+            mean: Vec::with_capacity(dim),
+            std: Vec::with_capacity(dim),
+            max: Vec::with_capacity(dim),
+            min: Vec::with_capacity(dim),
+            q01: Vec::with_capacity(dim),
+            q99: Vec::with_capacity(dim),
+            mask,
+        };
+        let mut col = Vec::with_capacity(rows);
+        for d in 0..dim {
+            col.clear();
+            col.extend(values.iter().skip(d).step_by(dim).map(|&v| v as f64));
+            let mean = col.iter().sum::<f64>() / rows as f64;
+            let var = col.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / rows as f64;
+            col.sort_by(f64::total_cmp);
+            s.mean.push(mean);
+            s.std.push(var.sqrt());
+            s.min.push(col[0]);
+            s.max.push(col[rows - 1]);
+            s.q01.push(quantile_sorted(&col, 0.01));
+            s.q99.push(quantile_sorted(&col, 0.99));
+        }
+        Ok(s)
+    }
+
+    pub fn dim(&self) -> usize {
+        self.q01.len()
+    }
+
+    /// Whether dimension `d` is normalised.
+    pub fn normalised(&self, d: usize) -> bool {
+        self.mask.get(d).copied().unwrap_or(true)
+    }
+
+    fn check_rows(&self, x: &[f32], what: &str) -> Result<()> {
+        if x.len().checked_rem(self.dim()) != Some(0) {
+            return Err(DataError::input(
+                what,
+                format!("{} values are not rows of {}", x.len(), self.dim()),
+            ));
+        }
+        Ok(())
+    }
+
+    /// In place, row by row: `2 (x - q01) / (q99 - q01 + 1e-8) - 1`, clipped to [-1, 1],
+    /// where the mask is true.
+    pub fn normalize(&self, x: &mut [f32]) -> Result<()> {
+        self.check_rows(x, "normalize")?;
+        let dim = self.dim();
+        for (i, v) in x.iter_mut().enumerate() {
+            let d = i % dim;
+            if self.normalised(d) {
+                let (lo, hi) = (self.q01[d], self.q99[d]);
+                *v = (2.0 * (*v as f64 - lo) / (hi - lo + NORM_EPS) - 1.0).clamp(-1.0, 1.0) as f32;
+            }
+        }
+        Ok(())
+    }
+
+    /// In place, the inverse: `(x + 1) / 2 (q99 - q01 + 1e-8) + q01` where the mask is true.
+    pub fn unnormalize(&self, x: &mut [f32]) -> Result<()> {
+        self.check_rows(x, "unnormalize")?;
+        let dim = self.dim();
+        for (i, v) in x.iter_mut().enumerate() {
+            let d = i % dim;
+            if self.normalised(d) {
+                let (lo, hi) = (self.q01[d], self.q99[d]);
+                *v = ((*v as f64 + 1.0) / 2.0 * (hi - lo + NORM_EPS) + lo) as f32;
+            }
+        }
+        Ok(())
+    }
+
+    fn validate(&mut self, path: &Path, field: &str) -> Result<()> {
+        let dim = self.q01.len();
+        for (name, len) in [
+            ("mean", self.mean.len()),
+            ("std", self.std.len()),
+            ("max", self.max.len()),
+            ("min", self.min.len()),
+            ("q99", self.q99.len()),
+        ] {
+            if len != dim {
+                return Err(DataError::invalid(
+                    path,
+                    format!("{field}.{name}"),
+                    format!("{dim} entries (as q01)"),
+                    len.to_string(),
+                ));
+            }
+        }
+        if self.mask.is_empty() {
+            self.mask = vec![true; dim];
+        } else if self.mask.len() != dim {
+            return Err(DataError::invalid(
+                path,
+                format!("{field}.mask"),
+                format!("{dim} entries (as q01)"),
+                self.mask.len().to_string(),
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// The statistics of one dataset (one `unnorm_key`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct UnnormStatistics {
+    pub action: FeatureStats,
+    pub proprio: FeatureStats,
+    pub num_transitions: u64,
+    pub num_trajectories: u64,
+}
+
+/// `dataset_statistics.json`: statistics per `unnorm_key`.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(transparent)]
+pub struct DatasetStatistics(pub BTreeMap<String, UnnormStatistics>);
+
+impl DatasetStatistics {
+    /// Statistics of every frame of `dataset` under `unnorm_key`. `action_mask` defaults to
+    /// [`default_action_mask`]; proprio is normalised in every dimension.
+    pub fn from_dataset(
+        dataset: &Dataset,
+        unnorm_key: &str,
+        action_mask: Option<Vec<bool>>,
+    ) -> Result<Self> {
+        let mut actions = Vec::with_capacity(dataset.num_frames() * dataset.action_dim);
+        let mut states = Vec::with_capacity(dataset.num_frames() * dataset.state_dim);
+        for e in &dataset.episodes {
+            actions.extend_from_slice(&e.actions);
+            states.extend_from_slice(&e.states);
+        }
+        let mask = action_mask.unwrap_or_else(|| default_action_mask(dataset.action_dim));
+        let entry = UnnormStatistics {
+            action: FeatureStats::compute(&actions, dataset.action_dim, Some(mask))?,
+            proprio: FeatureStats::compute(&states, dataset.state_dim, None)?,
+            num_transitions: dataset.num_frames() as u64,
+            num_trajectories: dataset.episodes.len() as u64,
+        };
+        Ok(DatasetStatistics(BTreeMap::from([(
+            unnorm_key.to_string(),
+            entry,
+        )])))
+    }
+
+    /// The entry of `unnorm_key`; the error lists the keys there are.
+    pub fn get(&self, unnorm_key: &str) -> Result<&UnnormStatistics> {
+        self.0.get(unnorm_key).ok_or_else(|| {
+            DataError::input(
+                "dataset statistics",
+                format!(
+                    "no unnorm_key \"{unnorm_key}\" (keys: {})",
+                    self.0.keys().cloned().collect::<Vec<_>>().join(", ")
+                ),
+            )
+        })
+    }
+
+    /// Reads a `dataset_statistics.json` (OpenVLA's or ours) and checks its lengths.
+    pub fn load(path: impl AsRef<Path>) -> Result<Self> {
+        let path = path.as_ref();
+        let text = std::fs::read_to_string(path).map_err(|e| {
+            if e.kind() == std::io::ErrorKind::NotFound {
+                DataError::MissingFile {
+                    path: path.to_path_buf(),
+                    what: "dataset statistics".into(),
+                }
+            } else {
+                DataError::io(path, e)
+            }
+        })?;
+        let mut stats: DatasetStatistics =
+            serde_json::from_str(&text).map_err(|source| DataError::Json {
+                path: path.to_path_buf(),
+                source,
+            })?;
+        for (key, entry) in &mut stats.0 {
+            entry.action.validate(path, &format!("{key}.action"))?;
+            entry.proprio.validate(path, &format!("{key}.proprio"))?;
+        }
+        Ok(stats)
+    }
+
+    /// Writes the file atomically (temporary sibling, then rename).
+    pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
+        let path = path.as_ref();
+        let text = serde_json::to_string_pretty(self).map_err(|source| DataError::Json {
+            path: path.to_path_buf(),
+            source,
+        })?;
+        write_atomic(path, text.as_bytes())
+    }
+}

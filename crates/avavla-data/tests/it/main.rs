@@ -1,0 +1,10 @@
+//! Integration tests of `avavla_data`, one binary (link time on 2 cores matters):
+//! round trip through the writer and reader, the Python-made lerobot-like fixture,
+//! training windows, statistics and normalisation, and the error messages of bad input.
+
+mod common;
+mod errors;
+mod fixture;
+mod roundtrip;
+mod stats;
+mod windows;
