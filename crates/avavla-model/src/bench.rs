@@ -86,12 +86,13 @@ pub fn gemm_gflops(m: usize, k: usize, n: usize, iters: usize) -> Result<f64> {
     Ok(2.0 * (m * k * n) as f64 / median(times) / 1e9)
 }
 
-fn time_steps(
+/// Median latency and FLOPs of one policy step of `model` on `obs` at `ratio`, after one
+/// warm-up step.
+pub fn measure_step(
     model: &VlaModel,
     obs: &Observation,
     ratio: f64,
     iters: usize,
-    ava: bool,
 ) -> Result<BenchRow> {
     let opts = StepOptions { prune_ratio: ratio };
     let mut state = vec![EpisodeState::default()];
@@ -112,7 +113,7 @@ fn time_steps(
     let ms = median(times) * 1e3;
     let gflops = flops as f64 / 1e9;
     Ok(BenchRow {
-        ava,
+        ava: model.config().use_ava,
         prune_ratio: ratio,
         seq_len,
         gflops_per_step: gflops,
@@ -146,7 +147,7 @@ pub fn run(
         variant.state_init = ava;
         let model = VlaModel::random(&variant, tokenizer.clone(), 0, &dev)?;
         for &ratio in ratios {
-            let row = time_steps(&model, &obs, ratio, opts.iters, ava)?;
+            let row = measure_step(&model, &obs, ratio, opts.iters)?;
             seq_len = seq_len.max(row.seq_len);
             on_row(&row);
             rows.push(row);

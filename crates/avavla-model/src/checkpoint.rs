@@ -37,8 +37,11 @@ pub const TOKENIZER_FILE: &str = "tokenizer.json";
 
 /// Records every parameter the model asks for; hands out zero-stride views of one scalar
 /// so that building even a 7B model allocates nothing.
+/// (name, shape) of each parameter, in construction order.
+pub type ParamSpecs = Vec<(String, Vec<usize>)>;
+
 struct ShapeRecorder {
-    specs: Arc<Mutex<Vec<(String, Vec<usize>)>>>,
+    specs: Arc<Mutex<ParamSpecs>>,
 }
 
 impl SimpleBackend for ShapeRecorder {
@@ -65,7 +68,7 @@ impl SimpleBackend for ShapeRecorder {
 }
 
 /// Names and shapes of every parameter of `cfg`, in construction order.
-pub fn parameter_shapes(cfg: &VlaConfig) -> Result<Vec<(String, Vec<usize>)>> {
+pub fn parameter_shapes(cfg: &VlaConfig) -> Result<ParamSpecs> {
     let specs = Arc::new(Mutex::new(Vec::new()));
     let recorder = ShapeRecorder {
         specs: specs.clone(),

@@ -154,6 +154,10 @@ pub const PRESETS: &[(&str, &str)] = &[
     ("tiny", include_str!("../../../configs/tiny.toml")),
     ("small", include_str!("../../../configs/small.toml")),
     (
+        "quickstart",
+        include_str!("../../../configs/quickstart.toml"),
+    ),
+    (
         "qwen2.5-0.5b",
         include_str!("../../../configs/qwen2.5-0.5b.toml"),
     ),
@@ -226,14 +230,17 @@ impl VlaConfig {
         if self.cameras.is_empty() {
             problems.push("cameras: at least one camera is needed".to_string());
         }
-        if self.patch_size == 0 || self.image_size % self.patch_size != 0 {
+        if self.patch_size == 0 || !self.image_size.is_multiple_of(self.patch_size) {
             problems.push(format!(
                 "image_size {} is not a multiple of patch_size {}",
                 self.image_size, self.patch_size
             ));
         }
-        if self.vision.is_empty() {
-            problems.push("vision: at least one ViT branch is needed".to_string());
+        if self.vision.is_empty() || self.vision.len() > 2 {
+            problems.push(format!(
+                "vision: one or two ViT branches are supported (featurizer, fused_featurizer), found {}",
+                self.vision.len()
+            ));
         }
         for (i, v) in self.vision.iter().enumerate() {
             if v.layers < 2 {
@@ -242,7 +249,7 @@ impl VlaConfig {
                     v.layers
                 ));
             }
-            if v.heads == 0 || v.hidden % v.heads != 0 {
+            if v.heads == 0 || !v.hidden.is_multiple_of(v.heads) {
                 problems.push(format!(
                     "vision[{i}]: hidden {} not divisible by heads {}",
                     v.hidden, v.heads
@@ -250,20 +257,20 @@ impl VlaConfig {
             }
         }
         let l = &self.llm;
-        if l.heads == 0 || l.hidden % l.heads != 0 || l.head_dim() % 2 != 0 {
+        if l.heads == 0 || !l.hidden.is_multiple_of(l.heads) || !l.head_dim().is_multiple_of(2) {
             problems.push(format!(
                 "llm: hidden {} must split into {} heads of even width",
                 l.hidden, l.heads
             ));
         }
-        if l.kv_heads == 0 || l.heads % l.kv_heads != 0 {
+        if l.kv_heads == 0 || !l.heads.is_multiple_of(l.kv_heads) {
             problems.push(format!(
                 "llm: heads {} not a multiple of kv_heads {}",
                 l.heads, l.kv_heads
             ));
         }
         let a = &self.ava;
-        if a.heads == 0 || a.dim % a.heads != 0 || (a.dim / a.heads) % 2 != 0 {
+        if a.heads == 0 || !a.dim.is_multiple_of(a.heads) || !(a.dim / a.heads).is_multiple_of(2) {
             problems.push(format!(
                 "ava: dim {} must split into {} heads of even width",
                 a.dim, a.heads
@@ -275,7 +282,7 @@ impl VlaConfig {
                 a.state_layer, l.layers
             ));
         }
-        if !(a.tau > 0.0) {
+        if a.tau.is_nan() || a.tau <= 0.0 {
             problems.push(format!("ava.tau must be > 0, found {}", a.tau));
         }
         if let Some(bad) = a.sink_tokens.iter().find(|&&i| i >= self.visual_tokens()) {

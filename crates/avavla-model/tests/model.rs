@@ -563,7 +563,7 @@ fn every_trainable_parameter_gets_a_gradient() {
                     .unwrap()
             })
             .unwrap_or(0.0);
-        if !(norm > 0.0) {
+        if norm.is_nan() || norm <= 0.0 {
             missing.push(name.clone());
         }
     }
