@@ -2,9 +2,8 @@
 
 use std::sync::Arc;
 
-use avavla_model::{CameraImage, Observation, PromptTokenizer, VlaConfig, VlaModel};
+use avavla_model::{Observation, PromptTokenizer, VlaConfig, VlaModel};
 use candle_core::Device;
-use rand::{Rng, SeedableRng};
 
 pub const WORDS: &str = "put pick place press open close the a red green blue yellow block bowl plate button cup drawer in on into of";
 
@@ -24,25 +23,11 @@ pub fn build(cfg: &VlaConfig, seed: u64) -> Arc<VlaModel> {
     Arc::new(VlaModel::random(cfg, tokenizer(), seed, &Device::Cpu).unwrap())
 }
 
+/// A random observation (see `bench::random_observation`) with `instruction`.
 pub fn observation(cfg: &VlaConfig, seed: u64, instruction: &str) -> Observation {
-    let mut rng = rand::rngs::StdRng::seed_from_u64(seed);
-    let s = cfg.image_size;
-    Observation {
-        images: cfg
-            .cameras
-            .iter()
-            .map(|_| CameraImage {
-                width: s,
-                height: s,
-                channels: 3,
-                pixels: (0..s * s * 3).map(|_| rng.random()).collect(),
-            })
-            .collect(),
-        proprio: (0..cfg.proprio_dim)
-            .map(|_| rng.random_range(-1.0..1.0))
-            .collect(),
-        instruction: instruction.to_string(),
-    }
+    let mut obs = avavla_model::bench::random_observation(cfg, seed);
+    obs.instruction = instruction.to_string();
+    obs
 }
 
 pub fn max_abs_diff(a: &[Vec<f32>], b: &[Vec<f32>]) -> f32 {
