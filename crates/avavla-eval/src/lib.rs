@@ -1,0 +1,49 @@
+//! avavla-eval: the built-in benchmark's jobs around the simulator.
+//!
+//! [`demos`] writes scripted-expert demonstrations as a LeRobot v3.0 dataset;
+//! [`closed_loop`] runs a checkpoint through `Policy::step` in the simulator and scores it
+//! per task with 95 % intervals; [`strip`] renders omega heatmaps over the camera images;
+//! [`quickstart`] runs the whole ablation and [`report`] writes its files.
+
+pub mod closed_loop;
+pub mod demos;
+pub mod quickstart;
+pub mod report;
+pub mod strip;
+
+use std::path::Path;
+
+use anyhow::Context;
+use avavla_data::{DatasetStatistics, UnnormStatistics};
+
+/// File of the normalisation statistics kept next to a trained checkpoint.
+pub const STATISTICS_FILE: &str = "dataset_statistics.json";
+
+/// The statistics stored next to a checkpoint: `key`, or the file's only key.
+pub fn checkpoint_statistics_for(
+    dir: &Path,
+    key: Option<&str>,
+) -> anyhow::Result<UnnormStatistics> {
+    let path = dir.join(STATISTICS_FILE);
+    let stats = DatasetStatistics::load(&path)
+        .with_context(|| format!("checkpoint {} has no usable statistics", dir.display()))?;
+    let key = match key {
+        Some(k) => k.to_string(),
+        None => {
+            anyhow::ensure!(
+                stats.0.len() == 1,
+                "{}: holds {} keys ({}); choose one with --unnorm-key",
+                path.display(),
+                stats.0.len(),
+                stats.0.keys().cloned().collect::<Vec<_>>().join(", ")
+            );
+            stats.0.keys().next().cloned().unwrap_or_default()
+        }
+    };
+    Ok(stats.get(&key)?.clone())
+}
+
+/// [`checkpoint_statistics_for`] with the file's only key.
+pub fn checkpoint_statistics(dir: &Path) -> anyhow::Result<UnnormStatistics> {
+    checkpoint_statistics_for(dir, None)
+}

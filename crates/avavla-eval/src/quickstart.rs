@@ -1,0 +1,256 @@
+//! `avavla quickstart`: the paper's ablation table in miniature, on this CPU.
+//!
+//! Demonstrations of both suites -> four variants trained on the same windows with the
+//! same steps and tuning (OFT baseline, +state-init, +AVA, full AVA-VLA) -> closed-loop
+//! evaluation of each on `mdp` and `memory` -> a prune sweep (0 / 50 / 70 / 90 %) of the
+//! full model with step latency -> `report.md`, `report.json` and PNGs (training curves,
+//! success bars, omega strips of memory episodes). Every number in the report is one this
+//! run measured.
+
+use std::collections::BTreeMap;
+use std::path::{Path, PathBuf};
+use std::sync::Arc;
+use std::time::Instant;
+
+use anyhow::Context;
+use avavla_data::{Dataset, FeatureMap};
+use avavla_model::bench::{measure_step, random_observation};
+use avavla_model::VlaModel;
+use avavla_sim::{SimConfig, Suite};
+use avavla_train::{train_dataset, TrainConfig, TrainOptions};
+use candle_core::Device;
+use indicatif::{ProgressBar, ProgressStyle};
+use serde::Serialize;
+
+use crate::closed_loop::{evaluate, EvalOptions, SuiteResult, EVAL_SEED_BASE};
+use crate::demos::write_demos;
+use crate::report;
+
+/// The model preset every variant starts from.
+pub const PRESET: &str = "quickstart";
+pub const PRUNE_RATIOS: [f64; 4] = [0.0, 0.5, 0.7, 0.9];
+
+/// The four ablation variants: (name, use_ava, state_init).
+pub const VARIANTS: [(&str, bool, bool); 4] = [
+    ("oft", false, false),
+    ("state_init", false, true),
+    ("ava", true, false),
+    ("full", true, true),
+];
+
+/// Sizes of one quickstart run.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Plan {
+    pub demo_episodes: usize,
+    pub train_steps: usize,
+    pub batch_size: usize,
+    pub eval_episodes_per_task: usize,
+    pub prune_episodes_per_task: usize,
+}
+
+impl Plan {
+    pub fn new(quick: bool) -> Self {
+        if quick {
+            Plan {
+                demo_episodes: 14,
+                train_steps: 4,
+                batch_size: 2,
+                eval_episodes_per_task: 2,
+                prune_episodes_per_task: 1,
+            }
+        } else {
+            // Sized for the 15-minute budget on 2 cores (see the README's status note).
+            Plan {
+                demo_episodes: 140,
+                train_steps: 80,
+                batch_size: 8,
+                eval_episodes_per_task: 20,
+                prune_episodes_per_task: 10,
+            }
+        }
+    }
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PruneRow {
+    pub ratio: f64,
+    pub memory_rate: f64,
+    pub mdp_rate: f64,
+    pub step_ms: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainingRow {
+    pub final_loss: f64,
+    pub final_l1: f64,
+    pub steps: usize,
+    pub seconds: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub wall_seconds: f64,
+    pub plan: Plan,
+    pub preset: String,
+    pub training: BTreeMap<String, TrainingRow>,
+    pub variants: BTreeMap<String, BTreeMap<String, SuiteResult>>,
+    pub prune_sweep: Vec<PruneRow>,
+}
+
+fn train_config(plan: &Plan, use_ava: bool, state_init: bool) -> anyhow::Result<TrainConfig> {
+    let mut cfg = TrainConfig::for_preset(PRESET, plan.train_steps, plan.batch_size);
+    cfg.model.use_ava = Some(use_ava);
+    cfg.model.state_init = Some(state_init);
+    cfg.checkpoint_every = 0;
+    cfg.keep_last = 1;
+    cfg.log_every = (plan.train_steps / 50).max(1);
+    Ok(cfg)
+}
+
+/// Runs the whole quickstart into `out`; returns the report (also written to disk).
+pub fn run(out: &Path, quick: bool) -> anyhow::Result<Report> {
+    let started = Instant::now();
+    let plan = Plan::new(quick);
+    let model_cfg = avavla_model::VlaConfig::preset(PRESET)?;
+    std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
+    let data_dir = out.join("data");
+    if data_dir.exists() {
+        std::fs::remove_dir_all(&data_dir)
+            .with_context(|| format!("removing the previous {}", data_dir.display()))?;
+    }
+
+    let eval_units = |episodes: usize| -> u64 {
+        (Suite::ALL.iter().map(|s| s.tasks().len()).sum::<usize>() * episodes) as u64
+    };
+    let total = plan.demo_episodes as u64
+        + (VARIANTS.len() * plan.train_steps) as u64
+        + VARIANTS.len() as u64 * eval_units(plan.eval_episodes_per_task)
+        + (PRUNE_RATIOS.len() - 1) as u64 * eval_units(plan.prune_episodes_per_task);
+    let bar = ProgressBar::new(total).with_style(
+        ProgressStyle::with_template(
+            "quickstart {bar:30} {percent:>3}% [{elapsed_precise} < {eta_precise}] {msg}",
+        )
+        .expect("valid template"),
+    );
+
+    bar.set_message("demonstrations");
+    let sim = SimConfig {
+        image_size: model_cfg.image_size,
+        ..SimConfig::default()
+    };
+    write_demos(&Suite::ALL, plan.demo_episodes, &sim, &data_dir, false)?;
+    bar.inc(plan.demo_episodes as u64);
+    let dataset = Dataset::open(&data_dir, &FeatureMap::default())?;
+
+    let mut training = BTreeMap::new();
+    let mut models = BTreeMap::new();
+    for (name, use_ava, state_init) in VARIANTS {
+        bar.set_message(format!("training {name}"));
+        let cfg = train_config(&plan, use_ava, state_init)?;
+        let run_dir = out.join("train").join(name);
+        if run_dir.exists() {
+            std::fs::remove_dir_all(&run_dir)
+                .with_context(|| format!("removing the previous {}", run_dir.display()))?;
+        }
+        let opts = TrainOptions {
+            quiet: true,
+            ..Default::default()
+        };
+        let mut tick = |_: &avavla_train::Metrics| bar.inc(1);
+        let summary = train_dataset(&cfg, &dataset, &run_dir, &opts, Some(&mut tick))
+            .with_context(|| format!("training variant {name}"))?;
+        let final_dir = summary
+            .final_dir
+            .clone()
+            .context("training finished without a final checkpoint")?;
+        if let Some(curves) = &summary.curves {
+            std::fs::copy(curves, out.join(format!("training_curves_{name}.png")))
+                .with_context(|| format!("copying {}", curves.display()))?;
+        }
+        training.insert(
+            name.to_string(),
+            TrainingRow {
+                final_loss: summary.final_loss,
+                final_l1: summary.final_l1,
+                steps: summary.steps,
+                seconds: summary.wall_time.as_secs_f64(),
+            },
+        );
+        models.insert(name, final_dir);
+    }
+
+    let mut variants = BTreeMap::new();
+    let mut loaded = BTreeMap::new();
+    for (name, _, _) in VARIANTS {
+        bar.set_message(format!("evaluating {name}"));
+        let dir = &models[name];
+        let model = Arc::new(VlaModel::load(dir, &Device::Cpu)?);
+        let stats = crate::checkpoint_statistics(dir)?;
+        let strips = (name == "full").then(|| out.join("omega_strips"));
+        let mut per_suite = BTreeMap::new();
+        for suite in Suite::ALL {
+            let opts = EvalOptions {
+                episodes_per_task: plan.eval_episodes_per_task,
+                seed_base: EVAL_SEED_BASE,
+                prune_ratio: 0.0,
+                strip_dir: strips.clone().filter(|_| suite == Suite::Memory),
+            };
+            per_suite.insert(
+                suite.to_string(),
+                evaluate(&model, &stats, suite, &opts, &bar)?,
+            );
+        }
+        variants.insert(name.to_string(), per_suite);
+        loaded.insert(name, (model, stats));
+    }
+
+    let (full, stats) = &loaded["full"];
+    let obs = random_observation(full.config(), 0);
+    let mut prune_sweep = Vec::new();
+    for ratio in PRUNE_RATIOS {
+        bar.set_message(format!("prune sweep {:.0} %", ratio * 100.0));
+        let rates: Vec<f64> = if ratio == 0.0 {
+            // The unpruned full model was just evaluated; reuse those episodes.
+            let v = &variants["full"];
+            vec![v["memory"].rate, v["mdp"].rate]
+        } else {
+            let opts = EvalOptions {
+                episodes_per_task: plan.prune_episodes_per_task,
+                seed_base: EVAL_SEED_BASE,
+                prune_ratio: ratio,
+                strip_dir: None,
+            };
+            vec![
+                evaluate(full, stats, Suite::Memory, &opts, &bar)?.rate,
+                evaluate(full, stats, Suite::Mdp, &opts, &bar)?.rate,
+            ]
+        };
+        let timing = measure_step(full, &obs, ratio, 10)?;
+        prune_sweep.push(PruneRow {
+            ratio,
+            memory_rate: rates[0],
+            mdp_rate: rates[1],
+            step_ms: timing.step_ms_median,
+        });
+    }
+    bar.finish_and_clear();
+
+    let report = Report {
+        wall_seconds: started.elapsed().as_secs_f64(),
+        plan,
+        preset: PRESET.to_string(),
+        training,
+        variants,
+        prune_sweep,
+    };
+    report::write(out, &report)?;
+    Ok(report)
+}
+
+/// Paths the quickstart writes, for the CLI's closing message.
+pub fn outputs(out: &Path) -> Vec<PathBuf> {
+    ["report.md", "report.json", "success_rates.png"]
+        .iter()
+        .map(|f| out.join(f))
+        .collect()
+}

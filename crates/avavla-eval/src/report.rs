@@ -1,0 +1,147 @@
+//! The quickstart's output files: `report.json` (schema in the README), `report.md` (the
+//! ablation table, per-task rates with intervals and chance, the prune sweep) and
+//! `success_rates.png` (grouped bars per variant and suite).
+
+use std::fmt::Write as _;
+use std::path::Path;
+
+use anyhow::Context;
+use plotters::prelude::*;
+
+use crate::quickstart::{Report, VARIANTS};
+
+const SUITES: [&str; 2] = ["mdp", "memory"];
+
+pub fn write(out: &Path, report: &Report) -> anyhow::Result<()> {
+    let json = out.join("report.json");
+    std::fs::write(&json, serde_json::to_string_pretty(report)?)
+        .with_context(|| format!("writing {}", json.display()))?;
+    let md = out.join("report.md");
+    std::fs::write(&md, markdown(report)).with_context(|| format!("writing {}", md.display()))?;
+    success_bars(&out.join("success_rates.png"), report)
+}
+
+fn pct(x: f64) -> String {
+    format!("{:.1}", 100.0 * x)
+}
+
+pub fn markdown(r: &Report) -> String {
+    let mut s = String::new();
+    let _ = writeln!(s, "# avavla quickstart report\n");
+    let _ = writeln!(
+        s,
+        "Preset `{}`; {} demonstration episodes; every variant trained {} steps at batch {} \
+         on the same windows; {} evaluation episodes per task (prune sweep: {}). Wall time {:.0} s.\n",
+        r.preset,
+        r.plan.demo_episodes,
+        r.plan.train_steps,
+        r.plan.batch_size,
+        r.plan.eval_episodes_per_task,
+        r.plan.prune_episodes_per_task,
+        r.wall_seconds
+    );
+    let _ = writeln!(s, "## Success rate (%)\n");
+    let _ = writeln!(
+        s,
+        "| variant | use_ava | state_init | mdp | memory | final L1 | train s |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|");
+    for (name, ava, init) in VARIANTS {
+        let v = &r.variants[name];
+        let t = &r.training[name];
+        let _ = writeln!(
+            s,
+            "| {name} | {ava} | {init} | {} | {} | {:.4} | {:.0} |",
+            pct(v["mdp"].rate),
+            pct(v["memory"].rate),
+            t.final_l1,
+            t.seconds
+        );
+    }
+    for suite in SUITES {
+        let _ = writeln!(
+            s,
+            "\n## Per task: {suite} (rate %, 95 % interval, chance %)\n"
+        );
+        let tasks: Vec<&String> = r.variants["full"][suite].tasks.keys().collect();
+        let _ = writeln!(
+            s,
+            "| task | chance | {} |",
+            VARIANTS.map(|v| v.0).join(" | ")
+        );
+        let _ = writeln!(s, "|---|---|{}", "---|".repeat(VARIANTS.len()));
+        for task in tasks {
+            let chance = r.variants["full"][suite].tasks[task].chance;
+            let cells: Vec<String> = VARIANTS
+                .iter()
+                .map(|(v, _, _)| {
+                    let t = &r.variants[*v][suite].tasks[task];
+                    format!("{} [{}, {}]", pct(t.rate), pct(t.ci95[0]), pct(t.ci95[1]))
+                })
+                .collect();
+            let _ = writeln!(s, "| {task} | {} | {} |", pct(chance), cells.join(" | "));
+        }
+    }
+    let _ = writeln!(s, "\n## Token pruning of the full model\n");
+    let _ = writeln!(s, "| pruned | memory % | mdp % | step ms |");
+    let _ = writeln!(s, "|---|---|---|---|");
+    for p in &r.prune_sweep {
+        let _ = writeln!(
+            s,
+            "| {:.0} % | {} | {} | {:.2} |",
+            100.0 * p.ratio,
+            pct(p.memory_rate),
+            pct(p.mdp_rate),
+            p.step_ms
+        );
+    }
+    let _ = writeln!(
+        s,
+        "\nFiles: `success_rates.png`, `training_curves_<variant>.png`, \
+         `omega_strips/<task>_omega_strip.png` (full model, first episode of each memory task; \
+         blue = omega below 1, red = above)."
+    );
+    s
+}
+
+fn success_bars(path: &Path, r: &Report) -> anyhow::Result<()> {
+    let root = BitMapBackend::new(path, (900, 500)).into_drawing_area();
+    root.fill(&WHITE)?;
+    let n = VARIANTS.len();
+    let mut chart = ChartBuilder::on(&root)
+        .caption("closed-loop success rate", ("sans-serif", 26))
+        .margin(20)
+        .x_label_area_size(40)
+        .y_label_area_size(50)
+        .build_cartesian_2d(0f64..(n as f64), -8f64..100f64)?;
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .disable_x_axis()
+        .y_desc("success %")
+        .draw()?;
+    // Variant names under their bar pairs (plotters' own x labels land between groups).
+    chart.draw_series(VARIANTS.iter().enumerate().map(|(i, (v, _, _))| {
+        Text::new(v.to_string(), (i as f64 + 0.35, -2.0), ("sans-serif", 18))
+    }))?;
+    let colours = [RGBColor(70, 130, 180), RGBColor(220, 90, 60)];
+    for (k, suite) in SUITES.iter().enumerate() {
+        let colour = colours[k];
+        chart
+            .draw_series(VARIANTS.iter().enumerate().map(|(i, (v, _, _))| {
+                let rate = 100.0 * r.variants[*v][*suite].rate;
+                let x0 = i as f64 + 0.15 + 0.35 * k as f64;
+                Rectangle::new([(x0, 0.0), (x0 + 0.33, rate)], colour.filled())
+            }))?
+            .label(*suite)
+            .legend(move |(x, y)| Rectangle::new([(x, y - 6), (x + 12, y + 6)], colour.filled()));
+    }
+    chart
+        .configure_series_labels()
+        .border_style(BLACK)
+        .background_style(WHITE.mix(0.8))
+        .draw()?;
+    root.present()
+        .with_context(|| format!("writing {}", path.display()))?;
+    Ok(())
+}

@@ -1,0 +1,409 @@
+//! `TrainConfig`: every setting of a training run, read from TOML.
+//!
+//! This module owns the config structs, their defaults (the paper's recipe where it gives
+//! one: T = 4, detach after the 2nd step, lambda = 1, c = 0.6, lr 5e-4 with warm-up and
+//! cosine decay, max grad norm 1, tau 1.0 -> 0.1 over the first 80 % of steps, LoRA rank
+//! 32 / alpha 16), their validation, and the part of a config that a resumed run must
+//! share with the run it continues. Unknown keys are rejected at every level
+//! (`deny_unknown_fields`) and the error names the file and the key, so a typo is an error
+//! instead of a silently ignored setting. Relative paths inside a config file are taken
+//! relative to that file's folder.
+
+use std::path::{Path, PathBuf};
+
+use avavla_data::FeatureMap;
+use avavla_model::VlaConfig;
+use serde::{Deserialize, Serialize};
+
+use crate::error::{Result, TrainError};
+
+/// Where the model comes from, plus the two switches that turn AVA-VLA into the
+/// OpenVLA-OFT baseline (`use_ava = false`, `state_init = false`).
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelSource {
+    /// A built-in preset (`tiny`, `small`, ...), trained from a seeded random init.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub preset: Option<String>,
+    /// A model checkpoint directory to start from (config, weights and tokenizer).
+    /// Parameters it lacks that belong to the AVA module or the recurrent-state MLP B are
+    /// freshly initialised, so an OpenVLA-OFT checkpoint can start an AVA-VLA run.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_checkpoint: Option<PathBuf>,
+    /// Overrides the model config's `use_ava`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub use_ava: Option<bool>,
+    /// Overrides the model config's `state_init`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub state_init: Option<bool>,
+}
+
+impl ModelSource {
+    /// Applies the overrides to a model config.
+    pub fn apply_overrides(&self, cfg: &mut VlaConfig) {
+        if let Some(v) = self.use_ava {
+            cfg.use_ava = v;
+        }
+        if let Some(v) = self.state_init {
+            cfg.state_init = v;
+        }
+    }
+}
+
+/// Which dataset features feed the model and how windows are cut from the episodes.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct DataConfig {
+    /// Cameras (model order), proprio state and action feature keys.
+    pub features: FeatureMap,
+    /// Key of the statistics in `dataset_statistics.json`; default: the dataset folder's
+    /// name.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub unnorm_key: Option<String>,
+    /// Per action dimension, whether it is q01/q99-normalised; default: all but the last
+    /// (the gripper, already in [-1, 1]), as OpenVLA.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub action_mask: Option<Vec<bool>>,
+    /// Frames between consecutive window starts.
+    pub start_stride: usize,
+    /// Also train on windows that run past the episode end (their missing steps are
+    /// masked out of the loss).
+    pub allow_partial: bool,
+}
+
+impl Default for DataConfig {
+    fn default() -> Self {
+        DataConfig {
+            features: FeatureMap::default(),
+            unnorm_key: None,
+            action_mask: None,
+            start_stride: 1,
+            allow_partial: false,
+        }
+    }
+}
+
+/// A parameter group that LoRA can adapt.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum LoraGroup {
+    /// `language_model.*`: the LLM backbone.
+    Llm,
+    /// `vision_backbone.*`: both ViT branches.
+    Vision,
+}
+
+/// Low-rank adaptation: W' = W + (alpha / rank) * B A on the linear layers of `groups`,
+/// whose other parameters stay frozen. Everything outside those groups (AVA module,
+/// action head, projectors, B) is trained fully.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct LoraConfig {
+    pub enabled: bool,
+    pub rank: usize,
+    pub alpha: f64,
+    pub groups: Vec<LoraGroup>,
+}
+
+impl Default for LoraConfig {
+    fn default() -> Self {
+        LoraConfig {
+            enabled: false,
+            rank: 32,
+            alpha: 16.0,
+            groups: vec![LoraGroup::Llm, LoraGroup::Vision],
+        }
+    }
+}
+
+fn d_one() -> usize {
+    1
+}
+fn d_lr() -> f64 {
+    5e-4
+}
+fn d_weight_decay() -> f64 {
+    0.01
+}
+fn d_warmup_frac() -> f64 {
+    0.1
+}
+fn d_warmup_start() -> f64 {
+    0.1
+}
+fn d_lr_floor() -> f64 {
+    0.1
+}
+fn d_betas() -> [f64; 2] {
+    [0.9, 0.999]
+}
+fn d_eps() -> f64 {
+    1e-8
+}
+fn d_max_grad_norm() -> f64 {
+    1.0
+}
+fn d_window() -> usize {
+    4
+}
+fn d_detach_after() -> usize {
+    2
+}
+fn d_lambda() -> f64 {
+    1.0
+}
+fn d_omega_target() -> f64 {
+    0.6
+}
+fn d_tau_start() -> f64 {
+    1.0
+}
+fn d_tau_end() -> f64 {
+    0.1
+}
+fn d_tau_frac() -> f64 {
+    0.8
+}
+fn d_checkpoint_every() -> usize {
+    1000
+}
+fn d_keep_last() -> usize {
+    3
+}
+fn d_log_every() -> usize {
+    10
+}
+
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct TrainConfig {
+    pub model: ModelSource,
+    #[serde(default)]
+    pub data: DataConfig,
+    /// Optimiser steps.
+    pub steps: usize,
+    /// Windows per micro-batch; one optimiser step sees `batch_size * grad_accum` windows.
+    pub batch_size: usize,
+    /// Micro-batches whose gradients are averaged before each optimiser step.
+    #[serde(default = "d_one")]
+    pub grad_accum: usize,
+    /// Peak learning rate.
+    #[serde(default = "d_lr")]
+    pub lr: f64,
+    /// Decoupled (AdamW) weight decay; not applied to biases, norm weights and LayerScale
+    /// (every parameter of rank <= 1).
+    #[serde(default = "d_weight_decay")]
+    pub weight_decay: f64,
+    /// Fraction of the steps spent in the linear warm-up.
+    #[serde(default = "d_warmup_frac")]
+    pub warmup_frac: f64,
+    /// The warm-up starts at `warmup_start * lr`.
+    #[serde(default = "d_warmup_start")]
+    pub warmup_start: f64,
+    /// The cosine decay ends at `lr_floor * lr`.
+    #[serde(default = "d_lr_floor")]
+    pub lr_floor: f64,
+    #[serde(default = "d_betas")]
+    pub adam_betas: [f64; 2],
+    #[serde(default = "d_eps")]
+    pub adam_eps: f64,
+    /// Global gradient-norm clipping threshold; 0 turns clipping off.
+    #[serde(default = "d_max_grad_norm")]
+    pub max_grad_norm: f64,
+    /// T: policy steps per training window.
+    #[serde(default = "d_window")]
+    pub window: usize,
+    /// The recurrent state is detached every `detach_after` steps: the link from step
+    /// t - 1 to step t (0-based) carries no gradient when t % detach_after == 0. With
+    /// T = 4 and 2 (the paper): gradient segments [0, 1] and [2, 3]. 0: never detached.
+    #[serde(default = "d_detach_after")]
+    pub detach_after: usize,
+    /// lambda, the weight of L_omega.
+    #[serde(default = "d_lambda")]
+    pub lambda_omega: f64,
+    /// c, the target mean of omega.
+    #[serde(default = "d_omega_target")]
+    pub omega_target: f64,
+    /// Score-head softmax temperature at step 0 ...
+    #[serde(default = "d_tau_start")]
+    pub tau_start: f64,
+    /// ... annealed linearly to this value ...
+    #[serde(default = "d_tau_end")]
+    pub tau_end: f64,
+    /// ... over this fraction of the steps, then held.
+    #[serde(default = "d_tau_frac")]
+    pub tau_anneal_frac: f64,
+    #[serde(default)]
+    pub lora: LoraConfig,
+    /// A training checkpoint every this many steps (and always after the last); 0: only
+    /// after the last.
+    #[serde(default = "d_checkpoint_every")]
+    pub checkpoint_every: usize,
+    /// Training checkpoints kept (the newest); at least 1.
+    #[serde(default = "d_keep_last")]
+    pub keep_last: usize,
+    /// Seeds the parameter init, the LoRA init and the window order.
+    #[serde(default)]
+    pub seed: u64,
+    /// One metrics line (means over the interval) every this many steps.
+    #[serde(default = "d_log_every")]
+    pub log_every: usize,
+}
+
+/// Keys that only decide bookkeeping; a resumed run may change them.
+const BOOKKEEPING_KEYS: [&str; 3] = ["checkpoint_every", "keep_last", "log_every"];
+
+impl TrainConfig {
+    /// A config for `preset` with every other setting at its default.
+    pub fn for_preset(preset: &str, steps: usize, batch_size: usize) -> Self {
+        let text =
+            format!("steps = {steps}\nbatch_size = {batch_size}\n[model]\npreset = \"{preset}\"\n");
+        Self::from_toml(&text, "built-in").expect("the built-in config is valid")
+    }
+
+    /// Parses and validates a TOML document; `origin` (a file name) names it in errors.
+    pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
+        let cfg: TrainConfig = toml::from_str(text).map_err(|e| TrainError::Config {
+            origin: origin.to_string(),
+            message: e.to_string(),
+        })?;
+        cfg.validate().map_err(|message| TrainError::Config {
+            origin: origin.to_string(),
+            message,
+        })?;
+        Ok(cfg)
+    }
+
+    /// Reads a config file; a relative `model.init_checkpoint` is resolved against the
+    /// file's folder.
+    pub fn load(path: &Path) -> Result<Self> {
+        let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
+        let mut cfg = Self::from_toml(&text, &path.display().to_string())?;
+        if let Some(p) = &cfg.model.init_checkpoint {
+            if p.is_relative() {
+                let base = path.parent().unwrap_or(Path::new(""));
+                cfg.model.init_checkpoint = Some(base.join(p));
+            }
+        }
+        Ok(cfg)
+    }
+
+    pub fn to_toml(&self) -> String {
+        toml::to_string(self).expect("TrainConfig always serialises")
+    }
+
+    fn validate(&self) -> std::result::Result<(), String> {
+        let mut problems = Vec::new();
+        match (&self.model.preset, &self.model.init_checkpoint) {
+            (Some(_), Some(_)) => {
+                problems.push("model: give either preset or init_checkpoint, not both".to_string())
+            }
+            (None, None) => {
+                problems.push("model: one of preset or init_checkpoint is needed".to_string())
+            }
+            _ => {}
+        }
+        for (key, v) in [
+            ("steps", self.steps),
+            ("batch_size", self.batch_size),
+            ("grad_accum", self.grad_accum),
+            ("window", self.window),
+            ("keep_last", self.keep_last),
+            ("log_every", self.log_every),
+            ("data.start_stride", self.data.start_stride),
+        ] {
+            if v == 0 {
+                problems.push(format!("{key} must be at least 1"));
+            }
+        }
+        for (key, v) in [
+            ("warmup_frac", self.warmup_frac),
+            ("warmup_start", self.warmup_start),
+            ("lr_floor", self.lr_floor),
+            ("tau_anneal_frac", self.tau_anneal_frac),
+        ] {
+            if !(0.0..=1.0).contains(&v) {
+                problems.push(format!("{key} must be in [0, 1], found {v}"));
+            }
+        }
+        if !(self.lr > 0.0 && self.lr.is_finite()) {
+            problems.push(format!("lr must be positive, found {}", self.lr));
+        }
+        for (key, v) in [
+            ("weight_decay", self.weight_decay),
+            ("max_grad_norm", self.max_grad_norm),
+            ("lambda_omega", self.lambda_omega),
+            ("omega_target", self.omega_target),
+        ] {
+            if !(v >= 0.0 && v.is_finite()) {
+                problems.push(format!("{key} must be >= 0, found {v}"));
+            }
+        }
+        if self.adam_betas.iter().any(|b| !(0.0..1.0).contains(b)) {
+            problems.push(format!(
+                "adam_betas must be in [0, 1), found {:?}",
+                self.adam_betas
+            ));
+        }
+        if self.adam_eps.is_nan() || self.adam_eps <= 0.0 {
+            problems.push(format!("adam_eps must be > 0, found {}", self.adam_eps));
+        }
+        if !(self.tau_start > 0.0 && self.tau_end > 0.0) {
+            problems.push(format!(
+                "tau_start and tau_end must be > 0, found {} and {}",
+                self.tau_start, self.tau_end
+            ));
+        }
+        if self.lora.enabled {
+            if self.lora.rank == 0 {
+                problems.push("lora.rank must be at least 1".to_string());
+            }
+            if self.lora.alpha.is_nan() || self.lora.alpha <= 0.0 {
+                problems.push(format!("lora.alpha must be > 0, found {}", self.lora.alpha));
+            }
+            if self.lora.groups.is_empty() {
+                problems.push("lora.groups is empty: nothing would be adapted".to_string());
+            }
+        }
+        if problems.is_empty() {
+            Ok(())
+        } else {
+            Err(problems.join("; "))
+        }
+    }
+
+    /// The settings a resumed run must share with the run it continues (everything but
+    /// the bookkeeping keys), as a JSON object with sorted keys.
+    pub fn resume_identity(&self) -> serde_json::Value {
+        let mut v = serde_json::to_value(self).expect("TrainConfig always serialises");
+        if let Some(obj) = v.as_object_mut() {
+            for k in BOOKKEEPING_KEYS {
+                obj.remove(k);
+            }
+        }
+        v
+    }
+
+    /// A stable 64-bit FNV-1a hash of [`Self::resume_identity`], as 16 hex digits.
+    pub fn config_hash(&self) -> String {
+        let text = self.resume_identity().to_string();
+        let mut h: u64 = 0xcbf2_9ce4_8422_2325;
+        for b in text.bytes() {
+            h ^= b as u64;
+            h = h.wrapping_mul(0x0100_0000_01b3);
+        }
+        format!("{h:016x}")
+    }
+
+    /// Softmax temperature at (0-based) optimiser step `step`: linear from `tau_start` to
+    /// `tau_end` over the first `tau_anneal_frac` of the steps, then constant.
+    pub fn tau_at(&self, step: usize) -> f64 {
+        let span = self.tau_anneal_frac * self.steps as f64;
+        let p = if span > 0.0 {
+            (step as f64 / span).min(1.0)
+        } else {
+            1.0
+        };
+        self.tau_start + (self.tau_end - self.tau_start) * p
+    }
+}

@@ -1,0 +1,174 @@
+//! The training objective over one window and the truncated-BPTT unroll (paper section
+//! "Training and Inference Procedure").
+//!
+//! For a batch of windows {x^{t,n}}_{t=0}^{T-1}:
+//! `L_total = sum_t ( L^t + lambda * L_omega^t )` where
+//! - `L^t` is the masked mean absolute error between the predicted chunk A^t and the
+//!   normalised target A_GT^t (end-of-episode padding excluded),
+//! - `L_omega^t = mean_n | mu(omega^{t,n}) - c |`, mu the mean over the visual tokens
+//!   (only with AVA; steps past an episode end excluded).
+//!
+//! The paper sums over the N sequences of the batch; we take the batch mean instead, so
+//! the learning rate does not depend on the batch size (a constant factor otherwise).
+//! The unroll starts from r^{-1} = 0 and feeds r^t = B(h^t) to the next step. The state is
+//! detached on the link into step t when `t % detach_after == 0` (t > 0): with T = 4 and
+//! `detach_after = 2`, steps 0-1 and steps 2-3 are two gradient segments, and the loss of
+//! step 1 reaches step 0's computation through r^0 while nothing from steps 2-3 reaches
+//! steps 0-1. Because no gradient crosses a segment boundary, each segment's loss can be
+//! back-propagated (and its graph freed) as soon as the segment ends; [`run_window`] hands
+//! every finished segment to a callback for that, which halves the activation memory.
+
+use avavla_model::vla::{ForwardOptions, Vla};
+use candle_core::{DType, Tensor};
+
+use crate::batch::{StepBatch, WindowBatch};
+use crate::error::Result;
+
+/// The per-window settings of the loss and the unroll.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LossOptions {
+    /// Score-head softmax temperature tau of this step.
+    pub tau: f64,
+    /// See [`crate::config::TrainConfig::detach_after`].
+    pub detach_after: usize,
+    /// lambda.
+    pub lambda_omega: f64,
+    /// c.
+    pub omega_target: f64,
+}
+
+/// Whether the recurrent state entering (0-based) step `t` is detached.
+pub fn detached_before(t: usize, detach_after: usize) -> bool {
+    detach_after > 0 && t > 0 && t.is_multiple_of(detach_after)
+}
+
+/// The loss terms of one policy step, as scalar tensors in the autodiff graph.
+#[derive(Debug, Clone)]
+pub struct StepLoss {
+    /// L^t.
+    pub l1: Tensor,
+    /// L_omega^t (AVA only).
+    pub l_omega: Option<Tensor>,
+    /// Mean omega over tokens and valid items (AVA only; for logging).
+    pub omega_mean: Option<Tensor>,
+    /// L^t + lambda L_omega^t.
+    pub total: Tensor,
+}
+
+/// [`StepLoss`] as numbers.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepValues {
+    pub l1: f64,
+    pub l_omega: Option<f64>,
+    pub omega_mean: Option<f64>,
+    pub total: f64,
+}
+
+impl StepLoss {
+    pub fn values(&self) -> Result<StepValues> {
+        let num = |t: &Tensor| -> Result<f64> { Ok(t.to_dtype(DType::F64)?.to_scalar::<f64>()?) };
+        Ok(StepValues {
+            l1: num(&self.l1)?,
+            l_omega: self.l_omega.as_ref().map(num).transpose()?,
+            omega_mean: self.omega_mean.as_ref().map(num).transpose()?,
+            total: num(&self.total)?,
+        })
+    }
+}
+
+/// L^t: mean of |pred - target| over the real (unmasked) chunk entries of the batch.
+pub fn masked_l1(pred: &Tensor, step: &StepBatch) -> Result<Tensor> {
+    let dim = pred.dim(2)?;
+    let err = (pred - &step.target)?.abs()?;
+    let masked = err.broadcast_mul(&step.mask.unsqueeze(2)?)?;
+    let count = (step.mask_count * dim).max(1) as f64;
+    Ok((masked.sum_all()? / count)?)
+}
+
+/// (L_omega^t, mean omega): `mean_n |mu(omega^{t,n}) - c|` over the valid items.
+pub fn omega_penalty(omega: &Tensor, step: &StepBatch, c: f64) -> Result<(Tensor, Tensor)> {
+    let count = step.valid_count.max(1) as f64;
+    let mu = omega.mean(1)?;
+    let penalty = ((mu.affine(1.0, -c)?.abs()? * &step.valid)?.sum_all()? / count)?;
+    let mean = ((mu * &step.valid)?.sum_all()? / count)?;
+    Ok((penalty, mean))
+}
+
+/// One step's loss terms from the model's outputs.
+pub fn step_loss(
+    actions: &Tensor,
+    omega: Option<&Tensor>,
+    step: &StepBatch,
+    opts: &LossOptions,
+) -> Result<StepLoss> {
+    let l1 = masked_l1(actions, step)?;
+    let (l_omega, omega_mean, total) = match omega {
+        Some(omega) => {
+            let (p, m) = omega_penalty(omega, step, opts.omega_target)?;
+            let total = (&l1 + (&p * opts.lambda_omega)?)?;
+            (Some(p), Some(m), total)
+        }
+        None => (None, None, l1.clone()),
+    };
+    Ok(StepLoss {
+        l1,
+        l_omega,
+        omega_mean,
+        total,
+    })
+}
+
+/// Unrolls `vla` over the window batch from r^{-1} = 0, calling `on_segment` with the
+/// losses of each gradient segment as soon as it is complete (see the module docs).
+/// Returns the values of every step's loss.
+pub fn run_window(
+    vla: &Vla,
+    batch: &WindowBatch,
+    opts: &LossOptions,
+    mut on_segment: impl FnMut(&[StepLoss]) -> Result<()>,
+) -> Result<Vec<StepValues>> {
+    let cfg = vla.config();
+    let b = batch.batch_size();
+    let first = batch
+        .steps
+        .first()
+        .expect("a window batch has at least one step");
+    let dev = first.inputs.pixels.device();
+    // r^{-1} = 0.
+    let mut state = Tensor::zeros((b, cfg.action_tokens(), cfg.llm.hidden), DType::F32, dev)?;
+    let fwd_opts = ForwardOptions {
+        tau: opts.tau,
+        prune_ratio: 0.0,
+    };
+    let mut values = Vec::with_capacity(batch.steps.len());
+    let mut segment: Vec<StepLoss> = Vec::new();
+    for (t, step) in batch.steps.iter().enumerate() {
+        if detached_before(t, opts.detach_after) {
+            finish_segment(&mut segment, &mut values, &mut on_segment)?;
+            state = state.detach();
+        }
+        let out = vla.forward(&step.inputs, &state, &fwd_opts)?;
+        segment.push(step_loss(&out.actions, out.omega.as_ref(), step, opts)?);
+        // The OFT baseline has no state: r stays 0 (and is never read).
+        if let Some(next) = out.next_state {
+            state = next;
+        }
+    }
+    finish_segment(&mut segment, &mut values, &mut on_segment)?;
+    Ok(values)
+}
+
+fn finish_segment(
+    segment: &mut Vec<StepLoss>,
+    values: &mut Vec<StepValues>,
+    on_segment: &mut impl FnMut(&[StepLoss]) -> Result<()>,
+) -> Result<()> {
+    if segment.is_empty() {
+        return Ok(());
+    }
+    on_segment(segment.as_slice())?;
+    for s in segment.drain(..) {
+        values.push(s.values()?);
+    }
+    Ok(())
+}

@@ -1,0 +1,80 @@
+//! Shared fixtures: small LeRobot datasets recorded from the built-in simulator, and
+//! tiny training configs.
+
+#![allow(dead_code)]
+
+use std::path::{Path, PathBuf};
+
+use avavla_data::{CameraSpec, Dataset, FeatureMap, FrameRecord, LeRobotWriter};
+use avavla_sim::{record_expert_episode, SimConfig, Suite};
+use avavla_train::TrainConfig;
+
+/// Runs candle single-threaded in the tests. libtest already runs one test per core, and
+/// candle's CPU worker pool spin-waits for its workers: with both competing for 2 cores,
+/// every op pays for the contention (measured: tiny's backward pass 2.5x slower). Set
+/// before the first tensor op of the process (the pool reads it once); every test sets
+/// the same value, so the order does not matter.
+pub fn single_threaded() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        for var in ["CANDLE_NUM_THREADS", "RAYON_NUM_THREADS"] {
+            if std::env::var_os(var).is_none() {
+                std::env::set_var(var, "1");
+            }
+        }
+    });
+}
+
+/// Writes `episodes` expert episodes of the MDP suite (cycling through its tasks), each
+/// cut to its first `frames` frames, at `image_size` pixels, as a LeRobot dataset.
+pub fn sim_dataset(dir: &Path, episodes: usize, frames: usize, image_size: usize) -> PathBuf {
+    single_threaded();
+    let sim = SimConfig {
+        image_size,
+        ..SimConfig::default()
+    };
+    let cams = [
+        CameraSpec::new("observation.images.image", image_size, image_size),
+        CameraSpec::new("observation.images.wrist_image", image_size, image_size),
+    ];
+    let mut writer = LeRobotWriter::create(dir, 10.0, &cams, 8, 7).unwrap();
+    let tasks = Suite::Mdp.tasks();
+    let mut k = 0u64;
+    for _ in 0..episodes {
+        // Some tasks' expert episodes are short; take (task, seed) pairs in turn until
+        // one is long enough.
+        let ep = loop {
+            let ep = record_expert_episode(&tasks[k as usize % tasks.len()], k, &sim);
+            k += 1;
+            if ep.frames.len() >= frames {
+                break ep;
+            }
+            assert!(k < 1000, "no sim episode of {frames} frames");
+        };
+        let records: Vec<FrameRecord> = ep.frames[..frames]
+            .iter()
+            .map(|f| FrameRecord {
+                images: f.images.clone(),
+                state: f.proprio.to_vec(),
+                action: f.action.to_vec(),
+            })
+            .collect();
+        writer.add_episode(&ep.instruction, &records).unwrap();
+    }
+    writer.finish().unwrap();
+    dir.to_path_buf()
+}
+
+pub fn open(dir: &Path) -> Dataset {
+    Dataset::open(dir, &FeatureMap::default()).unwrap()
+}
+
+/// A `tiny` config: windows of T = 4 every 8 frames (two per 33-frame episode), a
+/// metrics line every step, a checkpoint only at the end.
+pub fn tiny_config(steps: usize, batch: usize) -> TrainConfig {
+    let text = format!(
+        "steps = {steps}\nbatch_size = {batch}\nlog_every = 1\ncheckpoint_every = 0\n\
+         [model]\npreset = \"tiny\"\n[data]\nstart_stride = 8\n"
+    );
+    TrainConfig::from_toml(&text, "test config").unwrap()
+}

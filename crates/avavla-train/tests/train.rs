@@ -1,0 +1,570 @@
+//! End-to-end tests of the trainer on `tiny` with datasets recorded from the simulator.
+
+mod common;
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use avavla_data::DatasetStatistics;
+use avavla_model::checkpoint::{init_model, save_checkpoint, varmap_tensors};
+use avavla_model::vla::{ForwardOptions, StepInputs};
+use avavla_model::{PromptTokenizer, VlaConfig, VlaModel};
+use avavla_train::batch::PreparedData;
+use avavla_train::checkpoint::{step_dir, FINAL_DIR, LATEST_FILE};
+use avavla_train::loss::{run_window, LossOptions, StepLoss};
+use avavla_train::params::{initial_parameters, ParamStore};
+use avavla_train::{merge, train, train_dataset, TrainConfig, TrainOptions};
+use candle_core::{DType, Device, Tensor, Var};
+use common::{open, sim_dataset, tiny_config};
+
+fn quiet() -> TrainOptions {
+    TrainOptions {
+        quiet: true,
+        ..TrainOptions::default()
+    }
+}
+
+/// Sum of squares of the gradient of `loss` w.r.t. `x`; 0 when there is no path.
+fn grad_sq(loss: &Tensor, x: &Var) -> f32 {
+    let grads = loss.backward().unwrap();
+    grads
+        .get(x.as_tensor())
+        .map(|g| {
+            g.sqr()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap()
+        })
+        .unwrap_or(0.0)
+}
+
+#[test]
+fn detach_stops_the_gradient_between_segments_and_the_state_carries_it_within() {
+    // T = 4, detach_after = 2 (0-based steps: segments [0, 1] and [2, 3]). Step t's pixels
+    // are a Var, so grad(L^s, pixels_t) != 0 exactly when step s's loss reaches step t's
+    // computation (for s > t only through the recurrent state).
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = open(&sim_dataset(&tmp.path().join("ds"), 1, 33, 32));
+    let dev = Device::Cpu;
+    let cfg = tiny_config(1, 2);
+    let (model_cfg, tok, params) = initial_parameters(&cfg, &ds.tasks, &dev).unwrap();
+    let stats = DatasetStatistics::from_dataset(&ds, "ds", None).unwrap();
+    let prepared = PreparedData::new(
+        &ds,
+        &model_cfg,
+        &tok,
+        stats.get("ds").unwrap().clone(),
+        &dev,
+    )
+    .unwrap();
+    let mut batcher = prepared.batcher(4, 8, false, 0).unwrap();
+    let refs = batcher.micro_batch(0, 2);
+    let mut batch = batcher.load(&refs).unwrap();
+    let pixel_vars: Vec<Var> = batch
+        .steps
+        .iter_mut()
+        .map(|s| {
+            let v = Var::from_tensor(&s.inputs.pixels.copy().unwrap()).unwrap();
+            s.inputs.pixels = v.as_tensor().clone();
+            v
+        })
+        .collect();
+
+    let unroll = |model_cfg: &VlaConfig, detach_after: usize| -> Vec<StepLoss> {
+        let store = ParamStore::new(
+            model_cfg.clone(),
+            tok.clone(),
+            params.clone(),
+            &cfg.lora,
+            None,
+            0,
+            &dev,
+        )
+        .unwrap();
+        let vla = store.build_vla().unwrap();
+        let opts = LossOptions {
+            tau: 1.0,
+            detach_after,
+            lambda_omega: 1.0,
+            omega_target: 0.6,
+        };
+        let mut losses = Vec::new();
+        run_window(&vla, &batch, &opts, |seg| {
+            losses.extend_from_slice(seg);
+            Ok(())
+        })
+        .unwrap();
+        losses
+    };
+
+    let l = unroll(&model_cfg, 2);
+    assert_eq!(l.len(), 4);
+    // Within a segment the later step's loss reaches the earlier step through r.
+    assert!(
+        grad_sq(&l[1].total, &pixel_vars[0]) > 0.0,
+        "L^1 must reach step 0 through r^0"
+    );
+    assert!(
+        grad_sq(&l[3].total, &pixel_vars[2]) > 0.0,
+        "L^3 must reach step 2 through r^2"
+    );
+    // Nothing crosses the detach between step 1 and step 2.
+    for s in [2, 3] {
+        for t in [0, 1] {
+            assert_eq!(
+                grad_sq(&l[s].total, &pixel_vars[t]),
+                0.0,
+                "L^{s} reached step {t} across the detach"
+            );
+        }
+    }
+    // The omega term alone also respects the detach and also reaches back within one.
+    assert!(grad_sq(l[1].l_omega.as_ref().unwrap(), &pixel_vars[0]) > 0.0);
+    assert_eq!(grad_sq(l[2].l_omega.as_ref().unwrap(), &pixel_vars[1]), 0.0);
+
+    // Control: without the detach the same links carry gradient.
+    let full = unroll(&model_cfg, 0);
+    assert!(grad_sq(&full[2].total, &pixel_vars[1]) > 0.0);
+    assert!(grad_sq(&full[3].total, &pixel_vars[0]) > 0.0);
+
+    // The OFT baseline is memoryless: no step reaches an earlier one.
+    let mut oft = model_cfg.clone();
+    oft.use_ava = false;
+    oft.state_init = false;
+    let (_, _, oft_params) = {
+        let mut c = cfg.clone();
+        c.model.use_ava = Some(false);
+        c.model.state_init = Some(false);
+        initial_parameters(&c, &ds.tasks, &dev).unwrap()
+    };
+    let store = ParamStore::new(
+        oft.clone(),
+        tok.clone(),
+        oft_params,
+        &cfg.lora,
+        None,
+        0,
+        &dev,
+    )
+    .unwrap();
+    let vla = store.build_vla().unwrap();
+    let mut losses = Vec::new();
+    let opts = LossOptions {
+        tau: 1.0,
+        detach_after: 0,
+        lambda_omega: 1.0,
+        omega_target: 0.6,
+    };
+    run_window(&vla, &batch, &opts, |seg| {
+        losses.extend_from_slice(seg);
+        Ok(())
+    })
+    .unwrap();
+    assert!(losses[1].l_omega.is_none());
+    assert_eq!(grad_sq(&losses[1].total, &pixel_vars[0]), 0.0);
+    assert!(grad_sq(&losses[1].total, &pixel_vars[1]) > 0.0);
+}
+
+#[test]
+fn tiny_overfits_a_few_episodes() {
+    // 3 episodes of 25 frames: one window of T = 4 each, all three in every batch.
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = open(&sim_dataset(&tmp.path().join("ds"), 3, 25, 32));
+    let mut cfg = tiny_config(250, 3);
+    cfg.lr = 1e-3;
+    cfg.log_every = 10;
+    let mut first = None;
+    let mut cb = |m: &avavla_train::Metrics| {
+        first.get_or_insert(m.loss);
+    };
+    let summary =
+        train_dataset(&cfg, &ds, &tmp.path().join("out"), &quiet(), Some(&mut cb)).unwrap();
+    let first = first.unwrap();
+    let records = avavla_train::trainer::read_metrics(&summary.metrics).unwrap();
+    let last = records.last().unwrap();
+    eprintln!(
+        "overfit: first loss {first:.4}, last logged {:.4} (L1 {:.4}), {:.1}s",
+        last.loss,
+        last.l1,
+        summary.wall_time.as_secs_f64()
+    );
+    assert!(
+        first / last.loss >= 10.0,
+        "loss fell only {:.1}x: {first} -> {}",
+        first / last.loss,
+        last.loss
+    );
+    assert_eq!(summary.steps, 250);
+    assert_eq!(records.len(), 25);
+    // The final model loads as an ordinary checkpoint.
+    let model = VlaModel::load(&tmp.path().join("out").join(FINAL_DIR), &Device::Cpu).unwrap();
+    assert_eq!(model.config().name, "tiny");
+    assert!(tmp
+        .path()
+        .join("out/final/dataset_statistics.json")
+        .is_file());
+    assert!(tmp.path().join("out/training_curves.png").is_file());
+}
+
+fn file_bytes(p: &Path) -> Vec<u8> {
+    std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
+}
+
+#[test]
+fn resumed_runs_end_bit_identical_to_uninterrupted_ones() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = open(&sim_dataset(&tmp.path().join("ds"), 2, 33, 32));
+    for (name, lora) in [("full", false), ("lora", true)] {
+        let mut cfg = tiny_config(6, 3);
+        cfg.grad_accum = 2;
+        cfg.checkpoint_every = 2;
+        cfg.keep_last = 2;
+        cfg.lora.enabled = lora;
+        cfg.lora.rank = 4;
+        cfg.lora.alpha = 8.0;
+        let straight = tmp.path().join(format!("{name}-straight"));
+        let resumed = tmp.path().join(format!("{name}-resumed"));
+        train_dataset(&cfg, &ds, &straight, &quiet(), None).unwrap();
+        let stop = TrainOptions {
+            stop_at: Some(3),
+            ..quiet()
+        };
+        let half = train_dataset(&cfg, &ds, &resumed, &stop, None).unwrap();
+        assert_eq!(half.steps, 3);
+        assert!(half.final_dir.is_none());
+        let again = TrainOptions {
+            resume: true,
+            ..quiet()
+        };
+        let rest = train_dataset(&cfg, &ds, &resumed, &again, None).unwrap();
+        assert_eq!((rest.steps, rest.steps_run), (6, 3));
+        for file in [
+            "model.safetensors",
+            "optimizer.safetensors",
+            "trainer_state.json",
+        ] {
+            let a = file_bytes(&step_dir(&straight, 6).join(file));
+            let b = file_bytes(&step_dir(&resumed, 6).join(file));
+            assert!(
+                a == b,
+                "{name}: {file} differs between the straight and the resumed run"
+            );
+        }
+        assert_eq!(
+            file_bytes(&straight.join("final/model.safetensors")),
+            file_bytes(&resumed.join("final/model.safetensors"))
+        );
+        // keep_last = 2 and `latest` names the newest.
+        let mut kept: Vec<String> = std::fs::read_dir(resumed.join("checkpoints"))
+            .unwrap()
+            .map(|e| e.unwrap().file_name().to_string_lossy().to_string())
+            .filter(|n| n.starts_with("step-"))
+            .collect();
+        kept.sort();
+        assert_eq!(kept, ["step-000004", "step-000006"]);
+        let latest =
+            std::fs::read_to_string(resumed.join("checkpoints").join(LATEST_FILE)).unwrap();
+        assert_eq!(latest.trim(), "step-000006");
+        // The metrics of the two runs line up step for step (the resumed run dropped
+        // nothing and duplicated nothing).
+        let m1 = avavla_train::trainer::read_metrics(&straight.join("metrics.jsonl")).unwrap();
+        let m2 = avavla_train::trainer::read_metrics(&resumed.join("metrics.jsonl")).unwrap();
+        let steps: Vec<usize> = m2.iter().map(|m| m.step).collect();
+        assert_eq!(steps, [1, 2, 3, 4, 5, 6]);
+        for (a, b) in m1.iter().zip(&m2) {
+            assert_eq!(
+                a.loss.to_bits(),
+                b.loss.to_bits(),
+                "{name}: loss at step {}",
+                a.step
+            );
+        }
+    }
+}
+
+/// Tensors of a safetensors file.
+fn tensors(p: &Path) -> HashMap<String, Tensor> {
+    candle_core::safetensors::load(p, &Device::Cpu).unwrap()
+}
+
+fn same(a: &Tensor, b: &Tensor) -> bool {
+    let a = a.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    let b = b.flatten_all().unwrap().to_vec1::<f32>().unwrap();
+    a.len() == b.len() && a.iter().zip(&b).all(|(x, y)| x.to_bits() == y.to_bits())
+}
+
+fn max_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .flatten_all()
+        .unwrap()
+        .max(0)
+        .unwrap()
+        .to_scalar::<f32>()
+        .unwrap()
+}
+
+#[test]
+fn lora_trains_only_adapters_and_full_groups_and_merge_reproduces_it() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = open(&sim_dataset(&tmp.path().join("ds"), 2, 33, 32));
+    let dev = Device::Cpu;
+    // A "pretrained" starting checkpoint.
+    let model_cfg = VlaConfig::preset("tiny").unwrap();
+    let tok = PromptTokenizer::word_level(avavla_sim::vocabulary()).unwrap();
+    let (_, varmap) = init_model(&model_cfg, &tok, 11, &dev).unwrap();
+    let init_dir = tmp.path().join("init");
+    save_checkpoint(&init_dir, &model_cfg, &varmap_tensors(&varmap), &tok).unwrap();
+
+    let text = format!(
+        "steps = 4\nbatch_size = 2\nlr = 1e-2\ncheckpoint_every = 0\nseed = 5\n\
+         [model]\ninit_checkpoint = \"{}\"\n[data]\nstart_stride = 8\n\
+         [lora]\nenabled = true\nrank = 4\nalpha = 8.0\n",
+        init_dir.display()
+    );
+    let cfg = TrainConfig::from_toml(&text, "lora test").unwrap();
+    let out = tmp.path().join("out");
+    let summary = train_dataset(&cfg, &ds, &out, &quiet(), None).unwrap();
+    assert!(summary.trained_parameters < summary.total_parameters);
+
+    let before = tensors(&init_dir.join("model.safetensors"));
+    let ckpt = step_dir(&out, 4);
+    let after = tensors(&ckpt.join("model.safetensors"));
+    let mut frozen = 0;
+    let mut trained = 0;
+    for (name, w0) in &before {
+        let w1 = &after[name];
+        if name.starts_with("language_model.") || name.starts_with("vision_backbone.") {
+            assert!(same(w0, w1), "{name} is frozen but changed");
+            frozen += 1;
+        } else {
+            assert!(!same(w0, w1), "{name} is trained fully but did not change");
+            trained += 1;
+        }
+    }
+    assert!(frozen > 0 && trained > 0);
+    // Adapters: one A/B pair per adapted weight, B moved off zero, A moved off its init.
+    let fresh = ParamStore::new(
+        model_cfg.clone(),
+        tok.clone(),
+        before.clone(),
+        &cfg.lora,
+        None,
+        cfg.seed,
+        &dev,
+    )
+    .unwrap();
+    let init_adapters: HashMap<&String, &Var> = fresh
+        .trainable()
+        .iter()
+        .filter(|(k, _)| k.contains(".lora_"))
+        .collect();
+    let adapters: Vec<&String> = after.keys().filter(|k| k.contains(".lora_")).collect();
+    assert_eq!(adapters.len(), init_adapters.len());
+    let targets = before
+        .keys()
+        .filter(|k| avavla_train::lora::is_target(k))
+        .count();
+    assert_eq!(adapters.len(), 2 * targets);
+    for name in adapters {
+        assert!(
+            !same(&after[name], init_adapters[name].as_tensor()),
+            "{name} did not train"
+        );
+    }
+    // A LoRA training checkpoint does not load as a plain model...
+    let err = VlaModel::load(&ckpt, &dev).unwrap_err().to_string();
+    eprintln!("{err}");
+    assert!(err.contains("lora_A"), "{err}");
+
+    // ... merge makes one whose outputs equal the LoRA model's (two recurrent steps).
+    let merged_dir = tmp.path().join("merged");
+    merge(&ckpt, &merged_dir).unwrap();
+    let merged = VlaModel::load(&merged_dir, &dev).unwrap();
+    let lora_model = ParamStore::from_checkpoint_dir(&ckpt, &dev)
+        .unwrap()
+        .build_vla()
+        .unwrap();
+    let inputs = StepInputs {
+        pixels: Tensor::rand(0f32, 1f32, (2, 2, 3, 32, 32), &dev).unwrap(),
+        proprio: Tensor::rand(-1f32, 1f32, (2, 8), &dev).unwrap(),
+        prompt_ids: Tensor::new(&[[5u32, 6, 7, 8], [0, 9, 10, 11]], &dev).unwrap(),
+        prompt_lens: vec![4, 3],
+    };
+    let opts = ForwardOptions {
+        tau: 0.1,
+        prune_ratio: 0.0,
+    };
+    let mut r_lora = Tensor::zeros((2, 56, 64), DType::F32, &dev).unwrap();
+    let mut r_merged = r_lora.clone();
+    for _ in 0..2 {
+        let a = lora_model.forward(&inputs, &r_lora, &opts).unwrap();
+        let b = merged.vla().forward(&inputs, &r_merged, &opts).unwrap();
+        let d_act = max_diff(&a.actions, &b.actions);
+        let d_omega = max_diff(a.omega.as_ref().unwrap(), b.omega.as_ref().unwrap());
+        assert!(
+            d_act < 1e-5 && d_omega < 1e-5,
+            "actions {d_act}, omega {d_omega}"
+        );
+        r_lora = a.next_state.unwrap();
+        r_merged = b.next_state.unwrap();
+        assert!(max_diff(&r_lora, &r_merged) < 1e-5);
+    }
+    // OUT/final is that same merged checkpoint.
+    assert_eq!(
+        file_bytes(&out.join("final/model.safetensors")),
+        file_bytes(&merged_dir.join("model.safetensors"))
+    );
+    assert!(merged_dir.join("dataset_statistics.json").is_file());
+}
+
+#[test]
+fn config_errors_name_the_file_and_the_key() {
+    let tmp = tempfile::tempdir().unwrap();
+    let path = tmp.path().join("bad.toml");
+    for (text, key) in [
+        (
+            "steps = 1\nbatch_size = 1\nlerning_rate = 1e-3\n[model]\npreset = \"tiny\"\n",
+            "lerning_rate",
+        ),
+        (
+            "steps = 1\nbatch_size = 1\n[model]\npreset = \"tiny\"\n[lora]\nrnk = 4\n",
+            "rnk",
+        ),
+        (
+            "steps = 1\nbatch_size = 1\n[model]\npreset = \"tiny\"\n[data.features]\ncamera = []\n",
+            "camera",
+        ),
+    ] {
+        std::fs::write(&path, text).unwrap();
+        let err = TrainConfig::load(&path).unwrap_err().to_string();
+        eprintln!("{err}");
+        assert!(err.contains("bad.toml") && err.contains(key), "{err}");
+    }
+    std::fs::write(
+        &path,
+        "steps = 0\nbatch_size = 1\n[model]\npreset = \"tiny\"\n",
+    )
+    .unwrap();
+    let err = TrainConfig::load(&path).unwrap_err().to_string();
+    eprintln!("{err}");
+    assert!(err.contains("bad.toml") && err.contains("steps"), "{err}");
+    // The example configs parse, and a config survives its own TOML round trip (the
+    // copy a run writes next to its outputs).
+    let configs = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    for entry in std::fs::read_dir(configs).unwrap() {
+        let p = entry.unwrap().path();
+        let cfg = TrainConfig::load(&p).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(
+            TrainConfig::from_toml(&cfg.to_toml(), "round trip").unwrap(),
+            cfg
+        );
+    }
+}
+
+#[test]
+fn dataset_errors_name_the_file_and_mismatches_name_both_sides() {
+    common::single_threaded();
+    let tmp = tempfile::tempdir().unwrap();
+    let cfg = tiny_config(1, 1);
+    let out = tmp.path().join("out");
+    let err = train(&cfg, &tmp.path().join("nowhere"), &out, false)
+        .unwrap_err()
+        .to_string();
+    eprintln!("{err}");
+    assert!(
+        err.contains("nowhere") && err.contains("info.json"),
+        "{err}"
+    );
+
+    let ds_dir = sim_dataset(&tmp.path().join("ds"), 1, 33, 32);
+    std::fs::remove_file(ds_dir.join("meta/tasks.parquet")).unwrap();
+    let err = train(&cfg, &ds_dir, &out, false).unwrap_err().to_string();
+    eprintln!("{err}");
+    assert!(err.contains("tasks.parquet"), "{err}");
+
+    // 64 px images for the 32 px tiny model.
+    let big = sim_dataset(&tmp.path().join("big"), 1, 33, 64);
+    let err = train(&cfg, &big, &out, false).unwrap_err().to_string();
+    eprintln!("{err}");
+    assert!(err.contains("64x64") && err.contains("32x32"), "{err}");
+
+    // Episodes too short for a window of T = 4.
+    let short = sim_dataset(&tmp.path().join("short"), 1, 20, 32);
+    let err = train(&cfg, &short, &out, false).unwrap_err().to_string();
+    eprintln!("{err}");
+    assert!(err.contains("25 frames"), "{err}");
+}
+
+#[test]
+fn broken_or_interrupted_checkpoints_never_load_wrong() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = open(&sim_dataset(&tmp.path().join("ds"), 1, 33, 32));
+    let out = tmp.path().join("out");
+    let mut cfg = tiny_config(4, 2);
+    cfg.checkpoint_every = 2;
+    let stop = TrainOptions {
+        stop_at: Some(2),
+        ..quiet()
+    };
+    train_dataset(&cfg, &ds, &out, &stop, None).unwrap();
+
+    // A fresh (non-resume) run refuses to overwrite the checkpoints.
+    let err = train_dataset(&cfg, &ds, &out, &quiet(), None)
+        .unwrap_err()
+        .to_string();
+    eprintln!("{err}");
+    assert!(err.contains("already holds checkpoints"), "{err}");
+
+    // A changed setting is named.
+    let mut other = cfg.clone();
+    other.lr = 1e-3;
+    let resume = TrainOptions {
+        resume: true,
+        ..quiet()
+    };
+    let err = train_dataset(&other, &ds, &out, &resume, None)
+        .unwrap_err()
+        .to_string();
+    eprintln!("{err}");
+    assert!(err.contains("changed: lr"), "{err}");
+
+    // A killed writer's hidden leftover (as write_dir_atomically names them) is ignored
+    // and removed; the run resumes from step 2.
+    let leftover = out.join("checkpoints/.step-000004.partial-4242");
+    std::fs::create_dir_all(&leftover).unwrap();
+    std::fs::write(leftover.join("model.safetensors"), b"truncated").unwrap();
+    let mut run_copy = tmp.path().join("copy");
+    copy_dir(&out, &run_copy);
+    let done = train_dataset(&cfg, &ds, &out, &resume, None).unwrap();
+    assert_eq!((done.steps, done.steps_run), (4, 2));
+    assert!(!leftover.exists());
+
+    // A corrupted weights file in the newest checkpoint is an error naming the file.
+    run_copy = run_copy.join("checkpoints/step-000002/model.safetensors");
+    let bytes = std::fs::read(&run_copy).unwrap();
+    std::fs::write(&run_copy, &bytes[..bytes.len() / 2]).unwrap();
+    let copy_out = tmp.path().join("copy");
+    let err = train_dataset(&cfg, &ds, &copy_out, &resume, None)
+        .unwrap_err()
+        .to_string();
+    eprintln!("{err}");
+    assert!(err.contains("model.safetensors"), "{err}");
+}
+
+fn copy_dir(from: &Path, to: &Path) {
+    std::fs::create_dir_all(to).unwrap();
+    for entry in std::fs::read_dir(from).unwrap() {
+        let entry = entry.unwrap();
+        let target = to.join(entry.file_name());
+        if entry.path().is_dir() {
+            copy_dir(&entry.path(), &target);
+        } else {
+            std::fs::copy(entry.path(), target).unwrap();
+        }
+    }
+}

@@ -1,0 +1,297 @@
+//! Implementations of the subcommands: argument structs and the glue that calls into the
+//! library crates and prints results.
+
+use std::collections::BTreeMap;
+use std::path::PathBuf;
+
+use anyhow::Context;
+use avavla_model::bench::{self, BenchOptions, BenchRow};
+use avavla_model::checkpoint::{init_model, parameter_shapes, save_checkpoint, varmap_tensors};
+use avavla_model::{PromptTokenizer, VlaConfig};
+use candle_core::Device;
+use clap::Args;
+
+/// The word-level tokenizer of the presets trained from scratch: the simulator's
+/// instruction vocabulary plus the prompt template.
+pub fn default_tokenizer() -> anyhow::Result<PromptTokenizer> {
+    Ok(PromptTokenizer::word_level(avavla_sim::vocabulary())?)
+}
+
+#[derive(Args)]
+pub struct InitArgs {
+    /// Preset name (tiny, small, qwen2.5-0.5b, openvla-oft-7b).
+    #[arg(long)]
+    preset: String,
+    /// Output checkpoint directory.
+    #[arg(long, required_unless_present = "dry_run")]
+    out: Option<PathBuf>,
+    /// Seed of the parameter initialisation.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Only report the parameter count, computed from the shapes; allocates no weights.
+    #[arg(long)]
+    dry_run: bool,
+}
+
+fn human(n: usize) -> String {
+    match n {
+        n if n >= 1_000_000_000 => format!("{:.3} B", n as f64 / 1e9),
+        n if n >= 1_000_000 => format!("{:.2} M", n as f64 / 1e6),
+        n => format!("{:.1} K", n as f64 / 1e3),
+    }
+}
+
+/// Parameter counts grouped by component.
+fn count_by_component(cfg: &VlaConfig) -> anyhow::Result<BTreeMap<String, usize>> {
+    let mut groups = BTreeMap::new();
+    for (name, shape) in parameter_shapes(cfg)? {
+        let group = match name.split('.').collect::<Vec<_>>().as_slice() {
+            ["vision_backbone", branch, ..] => format!("vision_backbone.{branch}"),
+            [first, ..] => first.to_string(),
+            [] => unreachable!("parameter names are never empty"),
+        };
+        *groups.entry(group).or_insert(0) += shape.iter().product::<usize>();
+    }
+    Ok(groups)
+}
+
+pub fn init(args: InitArgs) -> anyhow::Result<()> {
+    let cfg = VlaConfig::preset(&args.preset)?;
+    let groups = count_by_component(&cfg)?;
+    let total: usize = groups.values().sum();
+    let ava: usize = groups
+        .iter()
+        .filter(|(g, _)| g.as_str() == "ava" || g.as_str() == "recurrent_state_mlp")
+        .map(|(_, n)| n)
+        .sum();
+    println!("preset {}: {} parameters ({total})", cfg.name, human(total));
+    for (group, n) in &groups {
+        println!("  {group:<36} {:>12}", human(*n));
+    }
+    println!(
+        "  AVA additions (ava.* + recurrent_state_mlp.*): {} = {:.2} % of the model",
+        human(ava),
+        100.0 * ava as f64 / total as f64
+    );
+    if args.dry_run {
+        return Ok(());
+    }
+    let out = args.out.expect("clap requires --out without --dry-run");
+    let tokenizer = default_tokenizer()?;
+    let (_, varmap) = init_model(&cfg, &tokenizer, args.seed, &Device::Cpu)?;
+    save_checkpoint(&out, &cfg, &varmap_tensors(&varmap), &tokenizer)
+        .with_context(|| format!("writing {}", out.display()))?;
+    println!("wrote {}", out.display());
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct BenchArgs {
+    #[arg(long, default_value = "small")]
+    preset: String,
+    /// Print one JSON object instead of a table.
+    #[arg(long)]
+    json: bool,
+    /// Timed steps per row (after one warm-up step); the median is reported.
+    #[arg(long, default_value_t = 5)]
+    iters: usize,
+}
+
+pub fn bench(args: BenchArgs) -> anyhow::Result<()> {
+    let cfg = VlaConfig::preset(&args.preset)?;
+    let tokenizer = default_tokenizer()?;
+    let header = format!(
+        "{:>5} {:>6} {:>8} {:>12} {:>12} {:>10}",
+        "ava", "prune", "seq_len", "GFLOP/step", "step ms", "GFLOP/s"
+    );
+    let line = |r: &BenchRow| {
+        format!(
+            "{:>5} {:>6.2} {:>8} {:>12.2} {:>12.1} {:>10.1}",
+            r.ava, r.prune_ratio, r.seq_len, r.gflops_per_step, r.step_ms_median, r.achieved_gflops
+        )
+    };
+    if !args.json {
+        println!(
+            "preset {} ({} threads)",
+            cfg.name,
+            candle_core::utils::get_num_threads()
+        );
+        println!("{header}");
+    }
+    let report = bench::run(
+        &cfg,
+        &tokenizer,
+        BenchOptions { iters: args.iters },
+        |row| {
+            if !args.json {
+                println!("{}", line(row));
+            }
+        },
+    )?;
+    if args.json {
+        println!("{}", serde_json::to_string(&report)?);
+    } else {
+        println!(
+            "parameters {} ({}); f32 GEMM peak {:.1} GFLOP/s",
+            human(report.params),
+            report.params,
+            report.gemm_peak_gflops
+        );
+    }
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct DemosArgs {
+    /// Task suite(s): mdp, memory, or all.
+    #[arg(long, default_value = "all")]
+    suite: String,
+    /// Number of episodes (tasks taken round-robin).
+    #[arg(long, default_value_t = 100)]
+    episodes: usize,
+    /// Output dataset directory (must not exist).
+    #[arg(long)]
+    out: PathBuf,
+    /// Camera resolution in pixels.
+    #[arg(long, default_value_t = avavla_sim::SimConfig::default().image_size)]
+    image_size: usize,
+}
+
+/// `mdp`, `memory` or `all`.
+pub fn parse_suites(name: &str) -> anyhow::Result<Vec<avavla_sim::Suite>> {
+    if name == "all" {
+        return Ok(avavla_sim::Suite::ALL.to_vec());
+    }
+    Ok(vec![name
+        .parse()
+        .map_err(|e| anyhow::anyhow!("--suite {name:?}: {e}"))?])
+}
+
+pub fn demos(args: DemosArgs) -> anyhow::Result<()> {
+    let suites = parse_suites(&args.suite)?;
+    let sim = avavla_sim::SimConfig {
+        image_size: args.image_size,
+        ..Default::default()
+    };
+    let t = std::time::Instant::now();
+    let frames = avavla_eval::demos::write_demos(&suites, args.episodes, &sim, &args.out, true)?;
+    println!(
+        "wrote {} episodes, {frames} frames to {} in {:.1} s",
+        args.episodes,
+        args.out.display(),
+        t.elapsed().as_secs_f64()
+    );
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct EvalArgs {
+    /// Checkpoint directory (with dataset_statistics.json).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Task suite(s): mdp, memory, or all.
+    #[arg(long, default_value = "all")]
+    suite: String,
+    /// Episodes per task.
+    #[arg(long, default_value_t = 20)]
+    episodes: usize,
+    /// Fraction of visual tokens pruned by omega.
+    #[arg(long, default_value_t = 0.0)]
+    prune: f64,
+    /// Key of dataset_statistics.json to use (default: its only key).
+    #[arg(long)]
+    unnorm_key: Option<String>,
+    /// Write an omega heatmap strip of the first episode of every task here.
+    #[arg(long)]
+    strips: Option<PathBuf>,
+}
+
+pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
+    let model = avavla_model::VlaModel::load(&args.checkpoint, &Device::Cpu)?;
+    let stats =
+        avavla_eval::checkpoint_statistics_for(&args.checkpoint, args.unnorm_key.as_deref())?;
+    let suites = parse_suites(&args.suite)?;
+    let opts = avavla_eval::closed_loop::EvalOptions {
+        episodes_per_task: args.episodes,
+        seed_base: avavla_eval::closed_loop::EVAL_SEED_BASE,
+        prune_ratio: args.prune,
+        strip_dir: args.strips.clone(),
+    };
+    let total: usize = suites.iter().map(|s| s.tasks().len() * args.episodes).sum();
+    let bar = indicatif::ProgressBar::new(total as u64).with_style(
+        indicatif::ProgressStyle::with_template(
+            "eval {bar:30} {pos}/{len} episodes {per_sec} eta {eta}",
+        )?,
+    );
+    for suite in suites {
+        let r = avavla_eval::closed_loop::evaluate(&model, &stats, suite, &opts, &bar)?;
+        bar.suspend(|| {
+            println!("suite {suite}: {}/{} = {:.1} %", r.successes, r.episodes, 100.0 * r.rate);
+            for (name, t) in &r.tasks {
+                println!(
+                    "  {name:<14} {:>3}/{:<3} {:>5.1} %  95% CI [{:>5.1}, {:>5.1}]  chance {:>5.1} %",
+                    t.successes, t.episodes, 100.0 * t.rate, 100.0 * t.ci95[0], 100.0 * t.ci95[1], 100.0 * t.chance
+                );
+            }
+        });
+    }
+    bar.finish_and_clear();
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct QuickstartArgs {
+    /// Output directory for data, checkpoints and the report.
+    #[arg(long, default_value = "runs/quickstart")]
+    out: PathBuf,
+    /// The CI-sized run (a few minutes; numbers too small to mean anything).
+    #[arg(long)]
+    quick: bool,
+}
+
+pub fn quickstart(args: QuickstartArgs) -> anyhow::Result<()> {
+    let report = avavla_eval::quickstart::run(&args.out, args.quick)?;
+    println!("{}", avavla_eval::report::markdown(&report));
+    for path in avavla_eval::quickstart::outputs(&args.out) {
+        println!("wrote {}", path.display());
+    }
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct TrainArgs {
+    /// Training config (TOML; unknown keys are errors).
+    #[arg(long)]
+    config: PathBuf,
+    /// LeRobot v3.0 dataset directory.
+    #[arg(long)]
+    data: PathBuf,
+    /// Output directory (checkpoints, metrics.jsonl, training_curves.png, final/).
+    #[arg(long)]
+    out: PathBuf,
+    /// Continue from the newest checkpoint in --out.
+    #[arg(long)]
+    resume: bool,
+}
+
+pub fn train(args: TrainArgs) -> anyhow::Result<()> {
+    let cfg = avavla_train::TrainConfig::load(&args.config)?;
+    avavla_train::train(&cfg, &args.data, &args.out, args.resume)?;
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct MergeArgs {
+    /// A training checkpoint (possibly with LoRA adapters).
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Output model checkpoint directory.
+    #[arg(long)]
+    out: PathBuf,
+}
+
+pub fn merge(args: MergeArgs) -> anyhow::Result<()> {
+    avavla_train::merge(&args.checkpoint, &args.out)?;
+    println!("wrote {}", args.out.display());
+    Ok(())
+}

@@ -1,0 +1,64 @@
+//! The `avavla` command line: one subcommand per job, each a thin layer over the library
+//! crate that owns the work (model, simulator, data, training, evaluation, serving).
+
+mod commands;
+
+use clap::{Parser, Subcommand};
+
+#[derive(Parser)]
+#[command(
+    name = "avavla",
+    version,
+    about = "AVA-VLA: train, evaluate, benchmark and serve recurrent VLA policies"
+)]
+struct Cli {
+    #[command(subcommand)]
+    command: Command,
+}
+
+#[derive(Subcommand)]
+enum Command {
+    /// Write a randomly initialised checkpoint for a preset (or count its parameters).
+    Init(commands::InitArgs),
+    /// Measure parameters, FLOPs and step latency of a preset's policy step.
+    Bench(commands::BenchArgs),
+    /// Train AVA-VLA or the OFT baseline on a LeRobot dataset (truncated BPTT).
+    Train(commands::TrainArgs),
+    /// Merge a LoRA training checkpoint into a plain model checkpoint.
+    Merge(commands::MergeArgs),
+    /// The built-in simulator.
+    #[command(subcommand)]
+    Sim(SimCommand),
+    /// Closed-loop evaluation of a checkpoint in the built-in simulator.
+    Eval(commands::EvalArgs),
+    /// Demonstrations -> four trained variants -> evaluation -> prune sweep -> report.
+    Quickstart(commands::QuickstartArgs),
+    /// Serve a checkpoint: openpi-compatible websocket, OFT `POST /act`, /healthz, /metrics.
+    Serve(avavla_serve::ServeOptions),
+}
+
+#[derive(Subcommand)]
+enum SimCommand {
+    /// Write scripted-expert demonstrations as a LeRobot v3.0 dataset.
+    Demos(commands::DemosArgs),
+}
+
+fn main() -> anyhow::Result<()> {
+    tracing_subscriber::fmt()
+        .with_env_filter(
+            tracing_subscriber::EnvFilter::try_from_default_env()
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+        )
+        .with_writer(std::io::stderr)
+        .init();
+    match Cli::parse().command {
+        Command::Init(args) => commands::init(args),
+        Command::Bench(args) => commands::bench(args),
+        Command::Train(args) => commands::train(args),
+        Command::Merge(args) => commands::merge(args),
+        Command::Sim(SimCommand::Demos(args)) => commands::demos(args),
+        Command::Eval(args) => commands::eval(args),
+        Command::Quickstart(args) => commands::quickstart(args),
+        Command::Serve(opts) => tokio::runtime::Runtime::new()?.block_on(avavla_serve::serve(opts)),
+    }
+}
