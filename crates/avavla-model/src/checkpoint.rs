@@ -344,6 +344,15 @@ fn validate_weights(dir: &Path, cfg: &VlaConfig, file: &MmapedSafetensors) -> Re
             problems.push(format!("unexpected tensor {name}"));
         }
     }
+    if found
+        .keys()
+        .any(|n| n.contains(".lora_A.") || n.contains(".lora_B."))
+    {
+        problems.push(
+            "this is a LoRA training checkpoint (lora_A / lora_B adapters): run `avavla merge` to get a plain checkpoint"
+                .to_string(),
+        );
+    }
     if problems.is_empty() {
         Ok(())
     } else {

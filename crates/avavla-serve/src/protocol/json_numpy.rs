@@ -106,18 +106,9 @@ fn array(o: &serde_json::Map<String, serde_json::Value>) -> Result<NdArray, Prot
     };
     let (dtype, big) = DType::parse(dtype)?;
     let shape = match o.get("shape") {
-        Some(serde_json::Value::Array(dims)) => dims
-            .iter()
-            .map(|d| {
-                d.as_u64()
-                    .and_then(|x| usize::try_from(x).ok())
-                    .ok_or_else(|| {
-                        ProtocolError::new(format!(
-                            "array shape entries must be non-negative integers, found {d}"
-                        ))
-                    })
-            })
-            .collect::<Result<Vec<_>, _>>()?,
+        Some(serde_json::Value::Array(dims)) => {
+            super::parse_shape(dims, serde_json::Value::as_u64)?
+        }
         Some(_) => return Err(ProtocolError::new("array shape must be a list")),
         None => return Err(ProtocolError::new("array without a \"shape\"")),
     };

@@ -276,6 +276,24 @@ fn f16_to_f64(h: u16) -> f64 {
 }
 
 /// `(224, 224, 3)`, the way numpy prints a shape.
+/// Array dimensions from a decoded list (JSON or msgpack), each a non-negative integer.
+pub fn parse_shape<T: fmt::Display>(
+    dims: &[T],
+    as_u64: impl Fn(&T) -> Option<u64>,
+) -> Result<Vec<usize>, ProtocolError> {
+    dims.iter()
+        .map(|d| {
+            as_u64(d)
+                .and_then(|x| usize::try_from(x).ok())
+                .ok_or_else(|| {
+                    ProtocolError::new(format!(
+                        "array shape entries must be non-negative integers, found {d}"
+                    ))
+                })
+        })
+        .collect()
+}
+
 pub fn shape_str(shape: &[usize]) -> String {
     match shape {
         [] => "()".to_string(),

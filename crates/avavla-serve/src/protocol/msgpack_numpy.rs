@@ -115,18 +115,7 @@ fn dtype_of(entries: &[(Mp, Mp)]) -> Result<(DType, bool), ProtocolError> {
 fn ndarray(entries: Vec<(Mp, Mp)>) -> Result<NdArray, ProtocolError> {
     let (dtype, big) = dtype_of(&entries)?;
     let shape = match map_get(&entries, "shape") {
-        Some(Mp::Array(dims)) => dims
-            .iter()
-            .map(|d| {
-                d.as_u64()
-                    .and_then(|x| usize::try_from(x).ok())
-                    .ok_or_else(|| {
-                        ProtocolError::new(format!(
-                            "array shape entries must be non-negative integers, found {d}"
-                        ))
-                    })
-            })
-            .collect::<Result<Vec<_>, _>>()?,
+        Some(Mp::Array(dims)) => super::parse_shape(dims, Mp::as_u64)?,
         Some(other) => {
             return Err(ProtocolError::new(format!(
                 "array shape must be a list, found {other}"
