@@ -137,33 +137,37 @@ impl FeatureStats {
         Ok(())
     }
 
-    /// In place, row by row: `2 (x - q01) / (q99 - q01 + 1e-8) - 1`, clipped to [-1, 1],
-    /// where the mask is true.
-    pub fn normalize(&self, x: &mut [f32]) -> Result<()> {
-        self.check_rows(x, "normalize")?;
+    /// Applies `f(x, q01, q99)` in place, row by row, to the dimensions whose mask is true.
+    fn map_masked(
+        &self,
+        x: &mut [f32],
+        what: &str,
+        f: impl Fn(f64, f64, f64) -> f64,
+    ) -> Result<()> {
+        self.check_rows(x, what)?;
         let dim = self.dim();
         for (i, v) in x.iter_mut().enumerate() {
             let d = i % dim;
             if self.normalised(d) {
-                let (lo, hi) = (self.q01[d], self.q99[d]);
-                *v = (2.0 * (*v as f64 - lo) / (hi - lo + NORM_EPS) - 1.0).clamp(-1.0, 1.0) as f32;
+                *v = f(*v as f64, self.q01[d], self.q99[d]) as f32;
             }
         }
         Ok(())
     }
 
+    /// In place, row by row: `2 (x - q01) / (q99 - q01 + 1e-8) - 1`, clipped to [-1, 1],
+    /// where the mask is true.
+    pub fn normalize(&self, x: &mut [f32]) -> Result<()> {
+        self.map_masked(x, "normalize", |v, lo, hi| {
+            (2.0 * (v - lo) / (hi - lo + NORM_EPS) - 1.0).clamp(-1.0, 1.0)
+        })
+    }
+
     /// In place, the inverse: `(x + 1) / 2 (q99 - q01 + 1e-8) + q01` where the mask is true.
     pub fn unnormalize(&self, x: &mut [f32]) -> Result<()> {
-        self.check_rows(x, "unnormalize")?;
-        let dim = self.dim();
-        for (i, v) in x.iter_mut().enumerate() {
-            let d = i % dim;
-            if self.normalised(d) {
-                let (lo, hi) = (self.q01[d], self.q99[d]);
-                *v = ((*v as f64 + 1.0) / 2.0 * (hi - lo + NORM_EPS) + lo) as f32;
-            }
-        }
-        Ok(())
+        self.map_masked(x, "unnormalize", |v, lo, hi| {
+            (v + 1.0) / 2.0 * (hi - lo + NORM_EPS) + lo
+        })
     }
 
     fn validate(&mut self, path: &Path, field: &str) -> Result<()> {
