@@ -362,12 +362,15 @@ async fn session(state: Arc<AppState>, mut socket: WebSocket, permit: OwnedSemap
         };
         match result {
             Ok(reply) => {
-                if socket.send(Message::Binary(reply.into())).await.is_err() {
-                    break;
-                }
+                // Counted before the send: a client that reads /metrics right after its
+                // reply must already see this request (the HELP text promises the time
+                // "to having its reply", not to delivering it).
                 let secs = t0.elapsed().as_secs_f64();
                 state.metrics.request("ws", "ok", secs);
                 prev_total_ms = Some(secs * 1e3);
+                if socket.send(Message::Binary(reply.into())).await.is_err() {
+                    break;
+                }
             }
             Err(e) => {
                 state.metrics.error(e.kind());
