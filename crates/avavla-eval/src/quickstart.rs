@@ -9,7 +9,6 @@
 
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
-use std::sync::Arc;
 use std::time::Instant;
 
 use anyhow::Context;
@@ -95,22 +94,88 @@ pub struct Report {
     pub training: BTreeMap<String, TrainingRow>,
     pub variants: BTreeMap<String, BTreeMap<String, SuiteResult>>,
     pub prune_sweep: Vec<PruneRow>,
+    /// Threads of candle's kernels during the run (the prune sweep's `step_ms` is a
+    /// latency on this many threads).
+    pub kernel_threads: usize,
 }
 
+/// The training recipe every variant shares. Windows start at frame 0 of each episode
+/// and span `WINDOW` policy steps (past-the-end steps masked), so that every window holds
+/// a memory task's cue and the state is trained the way the policy runs, from r^{-1} = 0
+/// at the episode start; `WINDOW` covers the longest expert episode (44 frames).
 fn train_config(plan: &Plan, use_ava: bool, state_init: bool) -> anyhow::Result<TrainConfig> {
     let mut cfg = TrainConfig::for_preset(PRESET, plan.train_steps, plan.batch_size);
     cfg.model.use_ava = Some(use_ava);
     cfg.model.state_init = Some(state_init);
+    cfg.window = WINDOW;
+    cfg.lr = LR;
+    cfg.data.start_stride = usize::MAX;
+    cfg.data.allow_partial = true;
     cfg.checkpoint_every = 0;
     cfg.keep_last = 1;
     cfg.log_every = (plan.train_steps / 50).max(1);
     Ok(cfg)
 }
 
+/// Policy steps per training window (see [`train_config`]).
+pub const WINDOW: usize = 6;
+/// Peak learning rate of the shared recipe (3e-3 trained slower in a side-by-side run).
+pub const LR: f64 = 1e-3;
+
+/// How many variants train (and evaluate) side by side: one per core, at most four.
+fn workers() -> usize {
+    std::thread::available_parallelism()
+        .map_or(1, |n| n.get())
+        .min(VARIANTS.len())
+}
+
+/// Runs `job` over `items` on `workers` scoped threads pulling from a shared index;
+/// results come back in input order, and the first error is returned.
+fn parallel_map<T: Sync, R: Send>(
+    items: &[T],
+    workers: usize,
+    job: impl Fn(&T) -> anyhow::Result<R> + Sync,
+) -> anyhow::Result<Vec<R>> {
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let results: Vec<std::sync::Mutex<Option<anyhow::Result<R>>>> =
+        items.iter().map(|_| std::sync::Mutex::new(None)).collect();
+    std::thread::scope(|scope| {
+        for _ in 0..workers.max(1) {
+            scope.spawn(|| loop {
+                let i = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                let Some(item) = items.get(i) else { break };
+                let r = job(item);
+                let failed = r.is_err();
+                *results[i].lock().unwrap_or_else(|p| p.into_inner()) = Some(r);
+                if failed {
+                    // Stop handing out work; the running jobs finish.
+                    next.store(items.len(), std::sync::atomic::Ordering::Relaxed);
+                }
+            });
+        }
+    });
+    let mut out = Vec::with_capacity(items.len());
+    for r in results {
+        match r.into_inner().unwrap_or_else(|p| p.into_inner()) {
+            Some(r) => out.push(r?),
+            None => anyhow::bail!("a job was skipped after another failed"),
+        }
+    }
+    Ok(out)
+}
+
 /// Runs the whole quickstart into `out`; returns the report (also written to disk).
 pub fn run(out: &Path, quick: bool) -> anyhow::Result<Report> {
     let started = Instant::now();
     let plan = Plan::new(quick);
+    let workers = workers();
+    if workers > 1 && std::env::var_os("RAYON_NUM_THREADS").is_none() {
+        // Side by side, each variant runs its kernels on its own core: two variants on two
+        // cores trained 2.1x faster together than one after the other with two threads
+        // each (these models are too small for candle's threaded matmul to pay off).
+        // candle reads this variable at every matmul; set it before any thread starts.
+        std::env::set_var("RAYON_NUM_THREADS", "1");
+    }
     let model_cfg = avavla_model::VlaConfig::preset(PRESET)?;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let data_dir = out.join("data");
@@ -142,10 +207,8 @@ pub fn run(out: &Path, quick: bool) -> anyhow::Result<Report> {
     bar.inc(plan.demo_episodes as u64);
     let dataset = Dataset::open(&data_dir, &FeatureMap::default())?;
 
-    let mut training = BTreeMap::new();
-    let mut models = BTreeMap::new();
-    for (name, use_ava, state_init) in VARIANTS {
-        bar.set_message(format!("training {name}"));
+    bar.set_message(format!("training 4 variants, {workers} at a time"));
+    let trained = parallel_map(&VARIANTS, workers, |&(name, use_ava, state_init)| {
         let cfg = train_config(&plan, use_ava, state_init)?;
         let run_dir = out.join("train").join(name);
         if run_dir.exists() {
@@ -167,24 +230,19 @@ pub fn run(out: &Path, quick: bool) -> anyhow::Result<Report> {
             std::fs::copy(curves, out.join(format!("training_curves_{name}.png")))
                 .with_context(|| format!("copying {}", curves.display()))?;
         }
-        training.insert(
-            name.to_string(),
-            TrainingRow {
-                final_loss: summary.final_loss,
-                final_l1: summary.final_l1,
-                steps: summary.steps,
-                seconds: summary.wall_time.as_secs_f64(),
-            },
-        );
-        models.insert(name, final_dir);
-    }
+        let row = TrainingRow {
+            final_loss: summary.final_loss,
+            final_l1: summary.final_l1,
+            steps: summary.steps,
+            seconds: summary.wall_time.as_secs_f64(),
+        };
+        Ok((row, final_dir))
+    })?;
 
-    let mut variants = BTreeMap::new();
-    let mut loaded = BTreeMap::new();
-    for (name, _, _) in VARIANTS {
-        bar.set_message(format!("evaluating {name}"));
-        let dir = &models[name];
-        let model = Arc::new(VlaModel::load(dir, &Device::Cpu)?);
+    bar.set_message("evaluating");
+    let evaluated = parallel_map(&VARIANTS, workers, |&(name, _, _)| {
+        let dir = &trained[variant_index(name)].1;
+        let model = VlaModel::load(dir, &Device::Cpu)?;
         let stats = crate::checkpoint_statistics(dir)?;
         let strips = (name == "full").then(|| out.join("omega_strips"));
         let mut per_suite = BTreeMap::new();
@@ -197,44 +255,56 @@ pub fn run(out: &Path, quick: bool) -> anyhow::Result<Report> {
             };
             per_suite.insert(
                 suite.to_string(),
-                evaluate(&model, &stats, suite, &opts, &bar)?,
+                evaluate(&model, &stats, suite, &opts, &bar)
+                    .with_context(|| format!("evaluating variant {name} on {suite}"))?,
             );
         }
-        variants.insert(name.to_string(), per_suite);
-        loaded.insert(name, (model, stats));
-    }
+        Ok((per_suite, model, stats))
+    })?;
 
-    let (full, stats) = &loaded["full"];
+    let (full, stats) = {
+        let e = &evaluated[variant_index("full")];
+        (&e.1, &e.2)
+    };
+    bar.set_message("prune sweep");
+    let pruned = parallel_map(&PRUNE_RATIOS[1..], workers, |&ratio| {
+        let opts = EvalOptions {
+            episodes_per_task: plan.prune_episodes_per_task,
+            seed_base: EVAL_SEED_BASE,
+            prune_ratio: ratio,
+            strip_dir: None,
+        };
+        Ok([
+            evaluate(full, stats, Suite::Memory, &opts, &bar)?.rate,
+            evaluate(full, stats, Suite::Mdp, &opts, &bar)?.rate,
+        ])
+    })?;
+    // Latency is timed alone, after the parallel work, one ratio after the other.
     let obs = random_observation(full.config(), 0);
+    let full_rates = &evaluated[variant_index("full")].0;
     let mut prune_sweep = Vec::new();
-    for ratio in PRUNE_RATIOS {
-        bar.set_message(format!("prune sweep {:.0} %", ratio * 100.0));
-        let rates: Vec<f64> = if ratio == 0.0 {
-            // The unpruned full model was just evaluated; reuse those episodes.
-            let v = &variants["full"];
-            vec![v["memory"].rate, v["mdp"].rate]
-        } else {
-            let opts = EvalOptions {
-                episodes_per_task: plan.prune_episodes_per_task,
-                seed_base: EVAL_SEED_BASE,
-                prune_ratio: ratio,
-                strip_dir: None,
-            };
-            vec![
-                evaluate(full, stats, Suite::Memory, &opts, &bar)?.rate,
-                evaluate(full, stats, Suite::Mdp, &opts, &bar)?.rate,
-            ]
+    for (i, ratio) in PRUNE_RATIOS.into_iter().enumerate() {
+        let [memory_rate, mdp_rate] = match i {
+            // The unpruned full model was evaluated above; reuse those episodes.
+            0 => [full_rates["memory"].rate, full_rates["mdp"].rate],
+            _ => pruned[i - 1],
         };
         let timing = measure_step(full, &obs, ratio, 10)?;
         prune_sweep.push(PruneRow {
             ratio,
-            memory_rate: rates[0],
-            mdp_rate: rates[1],
+            memory_rate,
+            mdp_rate,
             step_ms: timing.step_ms_median,
         });
     }
     bar.finish_and_clear();
 
+    let mut training = BTreeMap::new();
+    let mut variants = BTreeMap::new();
+    for (((name, _, _), (row, _)), (rates, _, _)) in VARIANTS.iter().zip(trained).zip(evaluated) {
+        training.insert(name.to_string(), row);
+        variants.insert(name.to_string(), rates);
+    }
     let report = Report {
         wall_seconds: started.elapsed().as_secs_f64(),
         plan,
@@ -242,9 +312,17 @@ pub fn run(out: &Path, quick: bool) -> anyhow::Result<Report> {
         training,
         variants,
         prune_sweep,
+        kernel_threads: candle_core::utils::get_num_threads(),
     };
     report::write(out, &report)?;
     Ok(report)
+}
+
+fn variant_index(name: &str) -> usize {
+    VARIANTS
+        .iter()
+        .position(|v| v.0 == name)
+        .expect("a known variant")
 }
 
 /// Paths the quickstart writes, for the CLI's closing message.

@@ -176,7 +176,26 @@ pub fn init_model(
         dev.clone(),
     );
     let vla = Vla::new(vb, cfg, special_tokens(tokenizer))?;
+    init_position_embeddings(&varmap, dev)?;
     Ok((vla, varmap))
+}
+
+/// The ViTs' learned `pos_embed` (1, N, d) over an n x n patch grid starts as the 2-D
+/// sin-cos table (as MAE initialises it) instead of noise: a model trained from scratch
+/// then knows from step 0 where each patch lies, which the actions depend on. `Var::set`
+/// writes in place, so the modules built above see the new values.
+fn init_position_embeddings(varmap: &VarMap, dev: &Device) -> Result<()> {
+    let data = varmap.data().lock().unwrap_or_else(|p| p.into_inner());
+    for (name, var) in data.iter() {
+        let &[1, n, d] = var.dims() else { continue };
+        let grid = (n as f64).sqrt().round() as usize;
+        if !name.ends_with(".pos_embed") || grid * grid != n {
+            continue;
+        }
+        let table = crate::ava::sincos_2d(grid, 1, d, dev)?.unsqueeze(0)?;
+        var.set(&table)?;
+    }
+    Ok(())
 }
 
 /// An inference copy of parameters held in a `VarMap`: plain tensors (sharing storage)

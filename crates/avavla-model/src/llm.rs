@@ -98,7 +98,7 @@ impl Llm {
         let table = m.pp("embed_tokens").get_with_hints(
             (cfg.vocab_size, cfg.hidden),
             "weight",
-            ops::WEIGHT_INIT,
+            ops::EMBEDDING_INIT,
         )?;
         let layers = (0..cfg.layers)
             .map(|i| DecoderLayer::new(m.pp(format!("layers.{i}")), cfg))

@@ -30,11 +30,25 @@ pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     Ok(out)
 }
 
-/// Weight init for freshly created models: N(0, 0.02) as in GPT/Llama/ViT training recipes.
-pub const WEIGHT_INIT: Init = Init::Randn {
+/// Init of freshly created embedding tables and prefix tokens: N(0, 0.02), as HF/timm.
+pub const EMBEDDING_INIT: Init = Init::Randn {
     mean: 0.0,
     stdev: 0.02,
 };
+
+/// Init of a freshly created linear or convolution weight with `fan_in` inputs:
+/// U(-1/sqrt(fan_in), 1/sqrt(fan_in)), PyTorch's default for `nn.Linear` / `nn.Conv2d`
+/// (kaiming_uniform with a = sqrt 5). A fixed N(0, 0.02) shrinks the signal of narrow
+/// from-scratch models at every layer (std 0.02 * sqrt(128) = 0.23 per layer at width
+/// 128), which left the projector's output far below the RMSNorm epsilon and the
+/// quickstart's policies blind to the image for hundreds of steps.
+pub fn fan_in_init(fan_in: usize) -> Init {
+    let bound = 1.0 / (fan_in.max(1) as f64).sqrt();
+    Init::Uniform {
+        lo: -bound,
+        up: bound,
+    }
+}
 
 /// `y = x W^T + b`, the PyTorch `nn.Linear` layout (`weight`: out x in).
 #[derive(Debug, Clone)]
@@ -45,7 +59,7 @@ pub struct Linear {
 
 impl Linear {
     pub fn new(vb: VarBuilder, in_dim: usize, out_dim: usize, bias: bool) -> Result<Self> {
-        let weight = vb.get_with_hints((out_dim, in_dim), "weight", WEIGHT_INIT)?;
+        let weight = vb.get_with_hints((out_dim, in_dim), "weight", fan_in_init(in_dim))?;
         let bias = if bias {
             Some(vb.get_with_hints(out_dim, "bias", Init::Const(0.0))?)
         } else {

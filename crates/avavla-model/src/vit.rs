@@ -117,14 +117,18 @@ impl Vit {
         let d = cfg.hidden;
         let patches = (image_size / patch) * (image_size / patch);
         let pe = vb.pp("patch_embed.proj");
-        let patch_weight = pe.get_with_hints((d, 3, patch, patch), "weight", ops::WEIGHT_INIT)?;
+        let patch_weight = pe.get_with_hints(
+            (d, 3, patch, patch),
+            "weight",
+            ops::fan_in_init(3 * patch * patch),
+        )?;
         let patch_bias = pe.get_with_hints(d, "bias", Init::Const(0.0))?;
         let prefix = match cfg.kind {
             VitKind::Dinov2 => {
-                let cls = vb.get_with_hints((1, 1, d), "cls_token", ops::WEIGHT_INIT)?;
+                let cls = vb.get_with_hints((1, 1, d), "cls_token", ops::EMBEDDING_INIT)?;
                 if cfg.registers > 0 {
                     let reg =
-                        vb.get_with_hints((1, cfg.registers, d), "reg_token", ops::WEIGHT_INIT)?;
+                        vb.get_with_hints((1, cfg.registers, d), "reg_token", ops::EMBEDDING_INIT)?;
                     Some(Tensor::cat(&[&cls, &reg], 1)?)
                 } else {
                     Some(cls)
@@ -132,7 +136,7 @@ impl Vit {
             }
             VitKind::Siglip => None,
         };
-        let pos_embed = vb.get_with_hints((1, patches, d), "pos_embed", ops::WEIGHT_INIT)?;
+        let pos_embed = vb.get_with_hints((1, patches, d), "pos_embed", ops::EMBEDDING_INIT)?;
         // Only the blocks up to the second-to-last run: features are its output.
         let blocks = (0..cfg.layers - 1)
             .map(|i| Block::new(vb.pp(format!("blocks.{i}")), cfg))

@@ -63,7 +63,7 @@ async fn act_endpoint() {
     let stats = test_stats();
     let srv = TestServer::start(model.clone(), Some(stats.clone()), Default::default()).await;
     let seq = episode(21, 2, 32, "put the red block in the bowl");
-    let want = reference(&model, &stats, &seq, &[]);
+    let want = reference(&model, Some(&stats), &seq, &[]);
 
     // Stateless: the same request twice gives the fresh-episode answer twice.
     for _ in 0..2 {

@@ -42,7 +42,7 @@ async fn serves_a_checkpoint_directory() {
 
     let srv = TestServer::start(model, Some(stats.clone()), ServerConfig::default()).await;
     let seq = episode(41, 2, 32, "put the red block in the bowl");
-    let want = reference(&tiny_model(), &stats, &seq, &[]);
+    let want = reference(&tiny_model(), Some(&stats), &seq, &[]);
     let (mut ws, _) = connect(&srv.url()).await;
     for (t, o) in seq.iter().enumerate() {
         let got = step_ok(&mut ws, obs_frame(o, vec![])).await;

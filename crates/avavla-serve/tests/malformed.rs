@@ -185,7 +185,7 @@ async fn mutated_frames_get_text_errors_and_close_1011() {
     assert!(errors >= 250, "too few frames were rejected: {errors}");
 
     // Still serving, correctly.
-    let want = reference(&model, &stats, &seq, &[]);
+    let want = reference(&model, Some(&stats), &seq, &[]);
     let (mut ws, _) = connect(&url).await;
     let got = step_ok(&mut ws, valid.clone()).await;
     assert_close(&got, &want[0], 1e-4, "valid request after the storm");

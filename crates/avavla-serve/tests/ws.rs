@@ -99,7 +99,7 @@ async fn concurrent_episodes_match_single_episode_policies() {
         results.push(t.await.unwrap());
     }
     for (i, (seq, got)) in seqs.iter().zip(&results).enumerate() {
-        let want = reference(&model, &stats, seq, &[]);
+        let want = reference(&model, Some(&stats), seq, &[]);
         for t in 0..seq.len() {
             assert_close(&got[t], &want[t], 1e-4, &format!("client {i} step {t}"));
         }
@@ -123,7 +123,7 @@ async fn reset_and_episode_id_start_fresh_episodes() {
     let stats = test_stats();
     let srv = TestServer::start(model.clone(), Some(stats.clone()), ServerConfig::default()).await;
     let seq = episode(5, 3, 32, "put the red block in the bowl");
-    let want = reference(&model, &stats, &seq, &[]);
+    let want = reference(&model, Some(&stats), &seq, &[]);
 
     let (mut ws, _) = connect(&srv.url()).await;
     let mut got = Vec::new();
@@ -231,7 +231,8 @@ async fn sessions_beyond_the_limit_are_refused() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn health_metrics_and_metadata_endpoints() {
-    let srv = TestServer::start(tiny_model(), None, ServerConfig::default()).await;
+    let srv_model = tiny_model();
+    let srv = TestServer::start(srv_model.clone(), None, ServerConfig::default()).await;
     assert_eq!(
         http(srv.addr, "GET", "/healthz", None).await,
         (200, "OK".to_string())
@@ -240,7 +241,8 @@ async fn health_metrics_and_metadata_endpoints() {
     let seq = episode(4, 1, 32, "open the drawer");
     let v = step_ok(&mut ws, obs_frame(&seq[0], vec![])).await;
     // Without statistics the actions stay in the normalised space.
-    assert!(v.iter().all(|x| x.abs() <= 1.0 + 1e-5), "{v:?}");
+    let want = reference(&srv_model, None, &seq, &[]);
+    assert_close(&v, &want[0], 1e-4, "normalised actions");
     let (status, text) = http(srv.addr, "GET", "/metrics", None).await;
     assert_eq!(status, 200);
     assert_eq!(

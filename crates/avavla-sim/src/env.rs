@@ -27,7 +27,7 @@ impl Default for SimConfig {
     fn default() -> Self {
         SimConfig {
             image_size: 64,
-            max_step: 0.015,
+            max_step: 0.02,
             supersample: 2,
         }
     }

@@ -45,14 +45,16 @@ pub const CUE_FRAMES: usize = 8;
 
 /// Where the signal lamp of `color_match` stands (behind the candidates).
 const LAMP_POS: [f32; 2] = [0.0, 0.26];
-/// Centre region objects are sampled in: x range, y range.
-type Region = ((f32, f32), (f32, f32));
-const REGION: Region = ((-0.19, 0.19), (-0.04, 0.16));
-/// The shell game's cups stand side by side: a hovering cup in front of another would
-/// hide the block under it from the third-person camera.
-const ROW: Region = ((-0.19, 0.19), (0.02, 0.09));
-/// Free space kept between footprints.
-const MARGIN: f32 = 0.035;
+/// Objects stand on fixed slots, shuffled per episode and jittered by up to
+/// [`SLOT_JITTER`] on each axis. A layout is then "which object on which slot" plus a
+/// small offset the closed loop has to correct: what a 1-M-parameter policy trained from
+/// scratch for minutes on a CPU can learn to see, while the memory tasks stay exactly as
+/// hard (identical candidates on every slot, the answer only in the cue). The slot pitch
+/// (0.16 m) keeps two bowls (radius 0.07 m) apart at any jitter.
+const ROW_SLOTS: [[f32; 2]; 3] = [[-0.16, 0.06], [0.0, 0.06], [0.16, 0.06]];
+/// Two rows of two for the four objects of pick and place.
+const GRID_SLOTS: [[f32; 2]; 4] = [[-0.12, -0.02], [0.12, -0.02], [-0.12, 0.15], [0.12, 0.15]];
+const SLOT_JITTER: f32 = 0.01;
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Hash)]
 pub enum Suite {
@@ -225,48 +227,19 @@ pub(crate) struct Setup {
     pub answer: usize,
 }
 
-fn footprint(kind: ObjectKind) -> f32 {
-    match kind {
-        ObjectKind::Block => BLOCK_SIZE * std::f32::consts::FRAC_1_SQRT_2,
-        ObjectKind::Bowl => BOWL_R,
-        ObjectKind::Button => BUTTON_R,
-        ObjectKind::Cup => CUP_R_BOTTOM,
-        ObjectKind::Lamp => LAMP_W / 2.0,
-    }
-}
-
-/// Non-overlapping positions by rejection sampling; falls back to a fixed spread-out
-/// layout (never reached in practice) so that generation always terminates.
-fn sample_positions(rng: &mut ChaCha8Rng, kinds: &[ObjectKind], region: Region) -> Vec<[f32; 2]> {
-    let ((x0, x1), (y0, y1)) = region;
-    'restart: for _ in 0..200 {
-        let mut out: Vec<[f32; 2]> = Vec::with_capacity(kinds.len());
-        for &k in kinds {
-            let mut placed = false;
-            for _ in 0..200 {
-                let p = [rng.random_range(x0..x1), rng.random_range(y0..y1)];
-                let ok = out.iter().zip(kinds).all(|(q, &kq)| {
-                    let d = ((p[0] - q[0]).powi(2) + (p[1] - q[1]).powi(2)).sqrt();
-                    d >= footprint(k) + footprint(kq) + MARGIN
-                });
-                if ok {
-                    out.push(p);
-                    placed = true;
-                    break;
-                }
-            }
-            if !placed {
-                continue 'restart;
-            }
-        }
-        return out;
-    }
-    let n = kinds.len().max(1) as f32;
-    (0..kinds.len())
+/// `n` distinct slots of `slots` in random order, each jittered (see [`ROW_SLOTS`]).
+fn slot_positions(rng: &mut ChaCha8Rng, slots: &[[f32; 2]], n: usize) -> Vec<[f32; 2]> {
+    let mut order: Vec<usize> = (0..slots.len()).collect();
+    order.shuffle(rng);
+    order
+        .into_iter()
+        .take(n)
         .map(|i| {
-            let x = x0 + (x1 - x0) * (i as f32 + 0.5) / n;
-            let y = if i % 2 == 0 { y0 } else { y1 };
-            [x, y]
+            let [x, y] = slots[i];
+            [
+                x + rng.random_range(-SLOT_JITTER..=SLOT_JITTER),
+                y + rng.random_range(-SLOT_JITTER..=SLOT_JITTER),
+            ]
         })
         .collect()
 }
@@ -324,7 +297,7 @@ pub(crate) fn build(task: &TaskSpec, seed: u64, answer: Option<usize>, max_step:
     let (objects, goal, instruction) = match task.kind {
         TaskKind::PickPlace => {
             let kinds = [Bowl, Bowl, Block, Block];
-            let pos = sample_positions(&mut layout, &kinds, REGION);
+            let pos = slot_positions(&mut layout, &GRID_SLOTS, kinds.len());
             let objs = objects_at(&kinds, &pos, &[col(0), col(1), col(2), col(3)]);
             let (block, bowl) = (2 + answer / 2, answer % 2);
             let text = fill(task.kind.template(), &[word(block), word(bowl)]);
@@ -337,13 +310,13 @@ pub(crate) fn build(task: &TaskSpec, seed: u64, answer: Option<usize>, max_step:
                 (Cup, Goal::Lift { cup: answer })
             };
             let kinds = [k; 3];
-            let pos = sample_positions(&mut layout, &kinds, REGION);
+            let pos = slot_positions(&mut layout, &ROW_SLOTS, kinds.len());
             let objs = objects_at(&kinds, &pos, &[col(0), col(1), col(2)]);
             (objs, g, fill(task.kind.template(), &[word(answer)]))
         }
         TaskKind::LitButton => {
             let kinds = [Button; 3];
-            let pos = sample_positions(&mut layout, &kinds, REGION);
+            let pos = slot_positions(&mut layout, &ROW_SLOTS, kinds.len());
             let mut objs = objects_at(&kinds, &pos, &[NEUTRAL; 3]);
             objs.iter_mut().for_each(|o| o.glow = GLOW);
             let goal = Goal::Press { button: answer };
@@ -351,7 +324,7 @@ pub(crate) fn build(task: &TaskSpec, seed: u64, answer: Option<usize>, max_step:
         }
         TaskKind::ShellGame => {
             let kinds = [Cup; 3];
-            let pos = sample_positions(&mut layout, &kinds, ROW);
+            let pos = slot_positions(&mut layout, &ROW_SLOTS, kinds.len());
             let mut objs = objects_at(&kinds, &pos, &[NEUTRAL; 3]);
             let p = pos[answer];
             objs.push(Object::new(Block, p[0], p[1], RED));
@@ -360,7 +333,7 @@ pub(crate) fn build(task: &TaskSpec, seed: u64, answer: Option<usize>, max_step:
         }
         TaskKind::FlashBowl => {
             let kinds = [Bowl; 3];
-            let pos = sample_positions(&mut layout, &kinds, REGION);
+            let pos = slot_positions(&mut layout, &ROW_SLOTS, kinds.len());
             let mut objs = objects_at(&kinds, &pos, &[NEUTRAL; 3]);
             objs.iter_mut().for_each(|o| o.glow = GLOW);
             let mut block = Object::new(Block, START_POS[0], START_POS[1], RED);
@@ -376,7 +349,7 @@ pub(crate) fn build(task: &TaskSpec, seed: u64, answer: Option<usize>, max_step:
         }
         TaskKind::ColorMatch => {
             let kinds = [Button; 3];
-            let pos = sample_positions(&mut layout, &kinds, REGION);
+            let pos = slot_positions(&mut layout, &ROW_SLOTS, kinds.len());
             // Buttons are always red, green, blue (in random places); the answer is the
             // colour the lamp shows.
             let mut order = [0usize, 1, 2];

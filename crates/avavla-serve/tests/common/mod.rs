@@ -286,10 +286,11 @@ pub async fn step_ok(ws: &mut Ws, frame: Vec<u8>) -> Vec<f32> {
 }
 
 /// What a single-episode `Policy` returns for `seq` (resets where `resets[t]`), in robot
-/// units: the reference the server must reproduce.
+/// units (`None`: no statistics, proprio and actions in the normalised space): the
+/// reference the server must reproduce.
 pub fn reference(
     model: &Arc<VlaModel>,
-    stats: &UnnormStatistics,
+    stats: Option<&UnnormStatistics>,
     seq: &[RawObs],
     resets: &[bool],
 ) -> Vec<Vec<f32>> {
@@ -301,7 +302,9 @@ pub fn reference(
                 policy.reset();
             }
             let mut proprio: Vec<f32> = o.state.iter().map(|&v| v as f32).collect();
-            stats.proprio.normalize(&mut proprio).unwrap();
+            if let Some(stats) = stats {
+                stats.proprio.normalize(&mut proprio).unwrap();
+            }
             let obs = Observation {
                 images: o
                     .images
@@ -318,7 +321,9 @@ pub fn reference(
             };
             let out = policy.step(&obs).unwrap();
             let mut flat = out.actions.concat();
-            stats.action.unnormalize(&mut flat).unwrap();
+            if let Some(stats) = stats {
+                stats.action.unnormalize(&mut flat).unwrap();
+            }
             flat
         })
         .collect()
