@@ -58,11 +58,12 @@ impl Plan {
                 prune_episodes_per_task: 1,
             }
         } else {
-            // Sized for the 15-minute budget on 2 cores (see the README's status note).
+            // Sized for the 15-minute budget on 2 cores: two variants train side by side
+            // at about 2 (full) to 2.4 (OFT) steps per second each (README's status note).
             Plan {
-                demo_episodes: 140,
-                train_steps: 80,
-                batch_size: 8,
+                demo_episodes: 700,
+                train_steps: 800,
+                batch_size: 4,
                 eval_episodes_per_task: 20,
                 prune_episodes_per_task: 10,
             }

@@ -35,8 +35,15 @@ pub const PALETTE: [(&str, Rgb); 4] = [
     ("yellow", YELLOW),
 ];
 
-/// Fingertip pose at the start of every episode.
+/// Centre of the fingertip's start pose ...
 pub const START_POS: Vec3 = [0.0, -0.2, 0.12];
+/// ... and how far the start is drawn from it on each axis. A fixed start would let a
+/// policy read the direction to the target off its own position once the first chunk has
+/// moved it (behaviour cloning's "copycat" shortcut): trained on such demonstrations, the
+/// quickstart's policies fitted the later steps from the proprio alone and the first
+/// step not at all, and went straight ahead from the start. The start comes from the
+/// layout stream, so it says nothing about a memory task's answer.
+pub const START_SPREAD: Vec3 = [0.14, 0.03, 0.02];
 
 /// Frames (from 0) during which a memory task's cue is visible. Exactly one policy step
 /// of an 8-action chunk: the first chunk is planned while the cue is up, the second one
@@ -281,8 +288,10 @@ pub(crate) fn build(task: &TaskSpec, seed: u64, answer: Option<usize>, max_step:
     let word = |i: usize| PALETTE[colors[i]].0;
 
     use ObjectKind::*;
+    let start: Vec3 =
+        std::array::from_fn(|k| START_POS[k] + layout.random_range(-1.0..=1.0) * START_SPREAD[k]);
     let mut gripper = Gripper {
-        pos: START_POS,
+        pos: start,
         open: 1.0,
         held: None,
     };
@@ -336,8 +345,8 @@ pub(crate) fn build(task: &TaskSpec, seed: u64, answer: Option<usize>, max_step:
             let pos = slot_positions(&mut layout, &ROW_SLOTS, kinds.len());
             let mut objs = objects_at(&kinds, &pos, &[NEUTRAL; 3]);
             objs.iter_mut().for_each(|o| o.glow = GLOW);
-            let mut block = Object::new(Block, START_POS[0], START_POS[1], RED);
-            block.pos[2] = START_POS[2];
+            let mut block = Object::new(Block, start[0], start[1], RED);
+            block.pos[2] = start[2];
             objs.push(block);
             gripper.open = 0.0;
             gripper.held = Some(3);
