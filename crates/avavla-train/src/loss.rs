@@ -120,7 +120,11 @@ pub fn step_loss(
 
 /// Unrolls `vla` over the window batch from r^{-1} = 0, calling `on_segment` with the
 /// losses of each gradient segment as soon as it is complete (see the module docs).
-/// Returns the values of every step's loss.
+/// Returns the values of every step's loss, up to the first step at which every window
+/// of the batch has ended: that step and the later ones are pure padding (no observation,
+/// no target), so their loss and gradient are exactly zero and they are not run. With
+/// windows from frame 0 over episodes of different lengths this skips a sizeable share
+/// of the steps, and the logged means are over steps that have targets.
 pub fn run_window(
     vla: &Vla,
     batch: &WindowBatch,
@@ -143,6 +147,9 @@ pub fn run_window(
     let mut values = Vec::with_capacity(batch.steps.len());
     let mut segment: Vec<StepLoss> = Vec::new();
     for (t, step) in batch.steps.iter().enumerate() {
+        if step.valid_count == 0 {
+            break;
+        }
         if detached_before(t, opts.detach_after) {
             finish_segment(&mut segment, &mut values, &mut on_segment)?;
             state = state.detach();

@@ -11,7 +11,7 @@ use avavla_model::vla::{ForwardOptions, StepInputs};
 use avavla_model::{PromptTokenizer, VlaConfig, VlaModel};
 use avavla_train::batch::PreparedData;
 use avavla_train::checkpoint::{step_dir, FINAL_DIR, LATEST_FILE};
-use avavla_train::loss::{run_window, LossOptions, StepLoss};
+use avavla_train::loss::{run_window, step_loss, LossOptions, StepLoss};
 use avavla_train::params::{initial_parameters, ParamStore};
 use avavla_train::{merge, train, train_dataset, TrainConfig, TrainOptions};
 use candle_core::{DType, Device, Tensor, Var};
@@ -165,6 +165,63 @@ fn detach_stops_the_gradient_between_segments_and_the_state_carries_it_within() 
     assert!(losses[1].l_omega.is_none());
     assert_eq!(grad_sq(&losses[1].total, &pixel_vars[0]), 0.0);
     assert!(grad_sq(&losses[1].total, &pixel_vars[1]) > 0.0);
+}
+
+#[test]
+fn steps_past_every_window_end_are_skipped_because_their_loss_is_exactly_zero() {
+    // One episode of 17 frames, a window of T = 5 from frame 0: steps 0-2 (frames 0, 8, 16)
+    // are real, steps 3 and 4 are padding for the whole batch.
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = open(&sim_dataset(&tmp.path().join("ds"), 1, 17, 32));
+    let dev = Device::Cpu;
+    let cfg = tiny_config(1, 1);
+    let (model_cfg, tok, params) = initial_parameters(&cfg, &ds.tasks, &dev).unwrap();
+    let stats = DatasetStatistics::from_dataset(&ds, "ds", None).unwrap();
+    let prepared = PreparedData::new(
+        &ds,
+        &model_cfg,
+        &tok,
+        stats.get("ds").unwrap().clone(),
+        &dev,
+    )
+    .unwrap();
+    let mut batcher = prepared.batcher(5, usize::MAX, true, 0).unwrap();
+    let refs = batcher.micro_batch(0, 1);
+    let batch = batcher.load(&refs).unwrap();
+    let valid: Vec<usize> = batch.steps.iter().map(|s| s.valid_count).collect();
+    assert_eq!(valid, vec![1, 1, 1, 0, 0]);
+    let store = ParamStore::new(model_cfg.clone(), tok, params, &cfg.lora, None, 0, &dev).unwrap();
+    let vla = store.build_vla().unwrap();
+    let opts = LossOptions {
+        tau: 1.0,
+        detach_after: 2,
+        lambda_omega: 1.0,
+        omega_target: 0.6,
+    };
+    // The premise: a padding step's loss (L1 and L_omega) is exactly 0 whatever the state.
+    let state = Tensor::ones(
+        (1, model_cfg.action_tokens(), model_cfg.llm.hidden),
+        DType::F32,
+        &dev,
+    )
+    .unwrap();
+    let fwd = ForwardOptions {
+        tau: 1.0,
+        prune_ratio: 0.0,
+    };
+    for step in &batch.steps[3..] {
+        let out = vla.forward(&step.inputs, &state, &fwd).unwrap();
+        let loss = step_loss(&out.actions, out.omega.as_ref(), step, &opts).unwrap();
+        assert_eq!(loss.total.to_scalar::<f32>().unwrap(), 0.0);
+    }
+    let mut run = 0;
+    let values = run_window(&vla, &batch, &opts, |seg| {
+        run += seg.len();
+        Ok(())
+    })
+    .unwrap();
+    assert_eq!((values.len(), run), (3, 3));
+    assert!(values.iter().all(|v| v.l1 > 0.0), "{values:?}");
 }
 
 #[test]
