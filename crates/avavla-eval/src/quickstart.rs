@@ -208,7 +208,10 @@ pub fn run(out: &Path, quick: bool) -> anyhow::Result<Report> {
     bar.inc(plan.demo_episodes as u64);
     let dataset = Dataset::open(&data_dir, &FeatureMap::default())?;
 
-    bar.set_message(format!("training 4 variants, {workers} at a time"));
+    bar.set_message(format!(
+        "training {} variants, {workers} at a time",
+        VARIANTS.len()
+    ));
     let trained = parallel_map(&VARIANTS, workers, |&(name, use_ava, state_init)| {
         let cfg = train_config(&plan, use_ava, state_init)?;
         let run_dir = out.join("train").join(name);

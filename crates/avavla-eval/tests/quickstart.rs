@@ -71,4 +71,5 @@ fn quick_quickstart_writes_the_report_files_with_the_documented_schema() {
         assert!(rate_ok(&row["memory_rate"]) && rate_ok(&row["mdp_rate"]));
         assert!(row["step_ms"].as_f64().unwrap() > 0.0);
     }
+    assert!(report["kernel_threads"].as_u64().unwrap() >= 1);
 }
