@@ -40,25 +40,44 @@ fn grad_sq(loss: &Tensor, x: &Var) -> f32 {
         .unwrap_or(0.0)
 }
 
-#[test]
-fn detach_stops_the_gradient_between_segments_and_the_state_carries_it_within() {
-    // T = 4, detach_after = 2 (0-based steps: segments [0, 1] and [2, 3]). Step t's pixels
-    // are a Var, so grad(L^s, pixels_t) != 0 exactly when step s's loss reaches step t's
-    // computation (for s > t only through the recurrent state).
+/// A one-episode simulator dataset of `frames` frames and everything a test needs to
+/// unroll `tiny` over it by hand (the temp dir must outlive the test).
+#[allow(clippy::type_complexity)]
+fn one_episode(
+    frames: usize,
+    batch: usize,
+) -> (
+    tempfile::TempDir,
+    avavla_data::Dataset,
+    TrainConfig,
+    VlaConfig,
+    PromptTokenizer,
+    HashMap<String, Tensor>,
+    PreparedData,
+) {
     let tmp = tempfile::tempdir().unwrap();
-    let ds = open(&sim_dataset(&tmp.path().join("ds"), 1, 33, 32));
-    let dev = Device::Cpu;
-    let cfg = tiny_config(1, 2);
-    let (model_cfg, tok, params) = initial_parameters(&cfg, &ds.tasks, &dev).unwrap();
+    let ds = open(&sim_dataset(&tmp.path().join("ds"), 1, frames, 32));
+    let cfg = tiny_config(1, batch);
+    let (model_cfg, tok, params) = initial_parameters(&cfg, &ds.tasks, &Device::Cpu).unwrap();
     let stats = DatasetStatistics::from_dataset(&ds, "ds", None).unwrap();
     let prepared = PreparedData::new(
         &ds,
         &model_cfg,
         &tok,
         stats.get("ds").unwrap().clone(),
-        &dev,
+        &Device::Cpu,
     )
     .unwrap();
+    (tmp, ds, cfg, model_cfg, tok, params, prepared)
+}
+
+#[test]
+fn detach_stops_the_gradient_between_segments_and_the_state_carries_it_within() {
+    // T = 4, detach_after = 2 (0-based steps: segments [0, 1] and [2, 3]). Step t's pixels
+    // are a Var, so grad(L^s, pixels_t) != 0 exactly when step s's loss reaches step t's
+    // computation (for s > t only through the recurrent state).
+    let (_tmp, ds, cfg, model_cfg, tok, params, prepared) = one_episode(33, 2);
+    let dev = Device::Cpu;
     let mut batcher = prepared.batcher(4, 8, false, 0).unwrap();
     let refs = batcher.micro_batch(0, 2);
     let mut batch = batcher.load(&refs).unwrap();
@@ -171,20 +190,8 @@ fn detach_stops_the_gradient_between_segments_and_the_state_carries_it_within() 
 fn steps_past_every_window_end_are_skipped_because_their_loss_is_exactly_zero() {
     // One episode of 17 frames, a window of T = 5 from frame 0: steps 0-2 (frames 0, 8, 16)
     // are real, steps 3 and 4 are padding for the whole batch.
-    let tmp = tempfile::tempdir().unwrap();
-    let ds = open(&sim_dataset(&tmp.path().join("ds"), 1, 17, 32));
+    let (_tmp, _, cfg, model_cfg, tok, params, prepared) = one_episode(17, 1);
     let dev = Device::Cpu;
-    let cfg = tiny_config(1, 1);
-    let (model_cfg, tok, params) = initial_parameters(&cfg, &ds.tasks, &dev).unwrap();
-    let stats = DatasetStatistics::from_dataset(&ds, "ds", None).unwrap();
-    let prepared = PreparedData::new(
-        &ds,
-        &model_cfg,
-        &tok,
-        stats.get("ds").unwrap().clone(),
-        &dev,
-    )
-    .unwrap();
     let mut batcher = prepared.batcher(5, usize::MAX, true, 0).unwrap();
     let refs = batcher.micro_batch(0, 1);
     let batch = batcher.load(&refs).unwrap();
