@@ -1,8 +1,9 @@
 //! Task suites, scene generation, instructions and success checks.
 //!
 //! A [`TaskSpec`] is static data (name, suite, chance level, episode limit). [`build`]
-//! samples one episode's scene from a seed: the layout (object positions, colours) comes
-//! from ChaCha stream 0 of the seed and the hidden answer (which object is the target)
+//! samples one episode's scene from a seed: the layout (the gripper's start pose, which
+//! object stands on which slot and its jitter, colours) comes from ChaCha stream 0 of the
+//! seed and the hidden answer (which object is the target)
 //! from stream 1, so that the same layout can be replayed with every answer (that is how
 //! the tests prove the memory tasks hide the answer). [`apply_schedule`] drives the
 //! scripted cue (lights, cups lowering) as a pure function of the frame index, and
