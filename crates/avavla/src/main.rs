@@ -44,14 +44,22 @@ enum SimCommand {
 }
 
 fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    // The quickstart draws one progress bar over four trainings; their per-run info lines
+    // (start, checkpoint written) would break it up, so they are hidden unless RUST_LOG
+    // asks for them.
+    let default_filter = match cli.command {
+        Command::Quickstart(_) => "info,avavla_train=warn",
+        _ => "info",
+    };
     tracing_subscriber::fmt()
         .with_env_filter(
             tracing_subscriber::EnvFilter::try_from_default_env()
-                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info")),
+                .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new(default_filter)),
         )
         .with_writer(std::io::stderr)
         .init();
-    match Cli::parse().command {
+    match cli.command {
         Command::Init(args) => commands::init(args),
         Command::Bench(args) => commands::bench(args),
         Command::Train(args) => commands::train(args),
