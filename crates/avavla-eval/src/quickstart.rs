@@ -59,7 +59,8 @@ impl Plan {
             }
         } else {
             // Sized for the 15-minute budget on 2 cores: two variants train side by side
-            // at about 2 (full) to 2.4 (OFT) steps per second each (README's status note).
+            // at about 3.1 (full) to 3.5 (OFT) steps per second each; the whole run took
+            // 509 s on the 2-core development machine (README's status note).
             Plan {
                 demo_episodes: 700,
                 train_steps: 800,
