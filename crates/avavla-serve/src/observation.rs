@@ -162,16 +162,7 @@ impl Preprocessor {
             .iter()
             .map(|key| self.image(key, require(doc, key)?))
             .collect::<Result<Vec<_>, _>>()?;
-        let proprio = self.proprio(&self.mapping.state, require(doc, &self.mapping.state)?)?;
-        let instruction = text(&self.mapping.prompt, require(doc, &self.mapping.prompt)?)?;
-        Ok(Request {
-            observation: Observation {
-                images,
-                proprio,
-                instruction,
-            },
-            control: control(doc)?,
-        })
+        self.request(doc, images, &self.mapping.state, &self.mapping.prompt)
     }
 
     /// An OpenVLA-OFT `/act` body: `full_image` is the first camera, keys containing
@@ -196,8 +187,19 @@ impl Preprocessor {
         for key in wrist.into_iter().take(needed) {
             images.push(self.image(key, require(doc, key)?)?);
         }
-        let proprio = self.proprio("state", require(doc, "state")?)?;
-        let instruction = text("instruction", require(doc, "instruction")?)?;
+        self.request(doc, images, "state", "instruction")
+    }
+
+    /// The request made of `images` and the proprio and prompt read at those keys.
+    fn request(
+        &self,
+        doc: &Value,
+        images: Vec<CameraImage>,
+        state_key: &str,
+        prompt_key: &str,
+    ) -> Result<Request, RequestError> {
+        let proprio = self.proprio(state_key, require(doc, state_key)?)?;
+        let instruction = text(prompt_key, require(doc, prompt_key)?)?;
         Ok(Request {
             observation: Observation {
                 images,

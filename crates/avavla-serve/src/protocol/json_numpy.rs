@@ -79,12 +79,7 @@ pub fn decode(v: serde_json::Value, path: &str) -> Result<Value, ProtocolError> 
             }
             let mut out = Vec::with_capacity(o.len());
             for (k, v) in o {
-                let sub = if path.is_empty() {
-                    k.clone()
-                } else {
-                    format!("{path}/{k}")
-                };
-                let v = decode(v, &sub)?;
+                let v = decode(v, &super::child_path(path, &k))?;
                 out.push((k, v));
             }
             Value::Map(out)

@@ -294,6 +294,15 @@ pub fn parse_shape<T: fmt::Display>(
         .collect()
 }
 
+/// The error path of `key` inside the map at `path` ("" at the top level).
+pub(crate) fn child_path(path: &str, key: &str) -> String {
+    if path.is_empty() {
+        key.to_string()
+    } else {
+        format!("{path}/{key}")
+    }
+}
+
 pub fn shape_str(shape: &[usize]) -> String {
     match shape {
         [] => "()".to_string(),

@@ -90,12 +90,7 @@ fn convert(v: Mp, path: &str) -> Result<Value, ProtocolError> {
                 let Some(key) = key_str(&k).map(str::to_string) else {
                     return Err(at(format!("map keys must be strings, found {k}")));
                 };
-                let sub = if path.is_empty() {
-                    key.clone()
-                } else {
-                    format!("{path}/{key}")
-                };
-                let v = convert(v, &sub)?;
+                let v = convert(v, &super::child_path(path, &key))?;
                 out.push((key, v));
             }
             Value::Map(out)
