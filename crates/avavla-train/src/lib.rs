@@ -24,6 +24,7 @@ pub mod loss;
 pub mod optim;
 pub mod params;
 pub mod plot;
+pub mod probe;
 pub mod trainer;
 
 pub use config::{DataConfig, LoraConfig, LoraGroup, ModelSource, TrainConfig};

@@ -295,3 +295,104 @@ pub fn merge(args: MergeArgs) -> anyhow::Result<()> {
     println!("wrote {}", args.out.display());
     Ok(())
 }
+
+#[derive(Args)]
+pub struct ProbeArgs {
+    /// Model preset to probe.
+    #[arg(long, default_value = avavla_eval::quickstart::PRESET)]
+    preset: String,
+    /// Ablation variant of the preset (the quickstart's names: oft, state_init, ava, full).
+    #[arg(long, default_value = "oft")]
+    variant: String,
+    /// Adam steps per read-out, each on a fresh synthetic batch.
+    #[arg(long, default_value_t = 400)]
+    steps: usize,
+    #[arg(long, default_value_t = 16)]
+    batch: usize,
+    #[arg(long, default_value_t = 1e-3)]
+    lr: f64,
+    /// Seed of the model init and of the images.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+    /// Side of the coloured square in pixels.
+    #[arg(long, default_value_t = 6)]
+    square: usize,
+    /// Read-outs to train, comma-separated (policy, square_token, all_tokens).
+    #[arg(
+        long,
+        value_delimiter = ',',
+        default_value = "policy,square_token,all_tokens"
+    )]
+    readouts: Vec<String>,
+    /// Print one JSON object per read-out instead of a table.
+    #[arg(long)]
+    json: bool,
+}
+
+pub fn probe(args: ProbeArgs) -> anyhow::Result<()> {
+    use avavla_train::probe::{self, ProbeOptions, Readout};
+    let mut cfg = VlaConfig::preset(&args.preset)?;
+    let Some(&(_, use_ava, state_init)) = avavla_eval::quickstart::VARIANTS
+        .iter()
+        .find(|(name, _, _)| *name == args.variant)
+    else {
+        anyhow::bail!(
+            "unknown --variant {:?} (expected oft, state_init, ava or full)",
+            args.variant
+        );
+    };
+    cfg.use_ava = use_ava;
+    cfg.state_init = state_init;
+    let readouts = args
+        .readouts
+        .iter()
+        .map(|r| {
+            Readout::ALL
+                .into_iter()
+                .find(|k| k.name() == r.trim())
+                .with_context(|| {
+                    format!("unknown read-out {r:?} (expected policy, square_token or all_tokens)")
+                })
+        })
+        .collect::<anyhow::Result<Vec<_>>>()?;
+    let opts = ProbeOptions {
+        steps: args.steps,
+        batch: args.batch,
+        lr: args.lr,
+        seed: args.seed,
+        square: args.square,
+        quiet: args.json,
+    };
+    if !args.json {
+        println!(
+            "preset {} variant {}: {} visual tokens, {} steps x batch {}, lr {}",
+            cfg.name,
+            args.variant,
+            cfg.visual_tokens(),
+            opts.steps,
+            opts.batch,
+            opts.lr
+        );
+        println!(
+            "{:>12} {:>9} {:>9} {:>12} {:>15} {:>8}",
+            "readout", "first L1", "final L1", "constant L1", "final/constant", "s"
+        );
+    }
+    for readout in readouts {
+        let row = probe::run(&cfg, readout, &opts)?;
+        if args.json {
+            println!("{}", serde_json::to_string(&row)?);
+        } else {
+            println!(
+                "{:>12} {:>9.4} {:>9.4} {:>12.4} {:>15.2} {:>8.1}",
+                readout.name(),
+                row.first_l1,
+                row.final_l1,
+                row.constant_l1,
+                row.ratio(),
+                row.seconds
+            );
+        }
+    }
+    Ok(())
+}

@@ -22,6 +22,8 @@ enum Command {
     Init(commands::InitArgs),
     /// Measure parameters, FLOPs and step latency of a preset's policy step.
     Bench(commands::BenchArgs),
+    /// Can a preset learn, from scratch, where a square is in its image? Three read-outs.
+    Probe(commands::ProbeArgs),
     /// Train AVA-VLA or the OFT baseline on a LeRobot dataset (truncated BPTT).
     Train(commands::TrainArgs),
     /// Merge a LoRA training checkpoint into a plain model checkpoint.
@@ -62,6 +64,7 @@ fn main() -> anyhow::Result<()> {
     match cli.command {
         Command::Init(args) => commands::init(args),
         Command::Bench(args) => commands::bench(args),
+        Command::Probe(args) => commands::probe(args),
         Command::Train(args) => commands::train(args),
         Command::Merge(args) => commands::merge(args),
         Command::Sim(SimCommand::Demos(args)) => commands::demos(args),
