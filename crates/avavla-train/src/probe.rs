@@ -80,6 +80,8 @@ pub struct ProbeRow {
     pub first_l1: f64,
     /// ... and over the last tenth.
     pub final_l1: f64,
+    /// Mean L1 over each tenth of the steps, in order (the learning curve).
+    pub tenths: Vec<f64>,
     /// L1 of the best constant prediction (the per-axis median) over every target drawn.
     pub constant_l1: f64,
     pub seconds: f64,
@@ -279,6 +281,7 @@ pub fn run(cfg: &VlaConfig, readout: Readout, opts: &ProbeOptions) -> Result<Pro
         steps: opts.steps,
         first_l1: mean(&losses[..tenth]),
         final_l1: mean(&losses[losses.len() - tenth..]),
+        tenths: losses.chunks(tenth).take(10).map(mean).collect(),
         constant_l1: all_targets.iter_mut().map(|t| median_l1(t)).sum::<f64>() / 2.0,
         seconds: started.elapsed().as_secs_f64(),
     })
