@@ -200,11 +200,13 @@ pub fn run(cfg: &VlaConfig, readout: Readout, opts: &ProbeOptions) -> Result<Pro
         cfg.llm.hidden,
     )?;
     let head_inputs = match readout {
-        Readout::Policy => 1,
-        Readout::SquareToken => cfg.llm.hidden,
-        Readout::AllTokens => cfg.visual_tokens() * cfg.llm.hidden,
+        Readout::Policy => None,
+        Readout::SquareToken => Some(cfg.llm.hidden),
+        Readout::AllTokens => Some(cfg.visual_tokens() * cfg.llm.hidden),
     };
-    let head = candle_nn::linear(head_inputs, 2, vb.pp("probe_head"))?;
+    let head = head_inputs
+        .map(|n| candle_nn::linear(n, 2, vb.pp("probe_head")))
+        .transpose()?;
     let mut adam = AdamW::new(
         varmap.all_vars(),
         ParamsAdamW {
@@ -231,13 +233,13 @@ pub fn run(cfg: &VlaConfig, readout: Readout, opts: &ProbeOptions) -> Result<Pro
         let batch = draw_batch(&mut rng, cfg, opts.batch, opts.square, &dev)?;
         let b = opts.batch;
         let inputs = model.inputs(&batch.observations)?;
-        let prediction = match readout {
-            Readout::Policy => {
+        let prediction = match &head {
+            None => {
                 // (B, L_c, D) -> the (x, y) guess of every chunk step: (B, L_c, 2).
                 let actions = model.vla().forward(&inputs, &state, &forward_opts)?.actions;
                 actions.narrow(2, 0, 2)?
             }
-            Readout::SquareToken | Readout::AllTokens => {
+            Some(head) => {
                 let (cams, c, s) = (cfg.cameras.len(), 3, cfg.image_size);
                 let feats = vision.forward(&inputs.pixels.reshape((b * cams, c, s, s))?)?;
                 let tokens = projector.forward(&feats.reshape((
