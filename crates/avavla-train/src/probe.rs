@@ -14,8 +14,10 @@
 //!   holds the square's centre (the features carry the position; no search needed);
 //! - [`Readout::AllTokens`]: a linear map of all projector outputs concatenated.
 //!
-//! When the two linear read-outs learn and the policy does not, the gap is the LLM's
-//! attention having to find the one relevant token among all of them.
+//! When the two linear read-outs learn and the policy does not, the gap lies in the path
+//! from the visual tokens through the LLM and the action head: attention has to find the
+//! one relevant token among all of them, and the deep path has to learn to carry what it
+//! finds.
 
 use std::time::Instant;
 
