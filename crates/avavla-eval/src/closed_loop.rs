@@ -9,7 +9,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use avavla_data::UnnormStatistics;
 use avavla_model::{CameraImage, EpisodeState, Observation, StepOptions, VlaModel};
-use avavla_sim::{Env, SimConfig, Suite, TaskSpec};
+use avavla_sim::{Env, SimConfig, Suite, TaskSpec, CAMERA_NAMES};
 use indicatif::ProgressBar;
 use serde::Serialize;
 
@@ -118,6 +118,7 @@ fn run_task(
                 let (obs, raw) = to_policy_observation(&envs[i], stats)?;
                 if i == 0 && batch_index == 0 {
                     strip.push(StripFrame {
+                        t: envs[i].t(),
                         images: raw,
                         omega: None,
                     });
@@ -160,7 +161,8 @@ fn run_task(
                 &dir.join(format!("{}_omega_strip.png", task.name)),
                 &strip,
                 cfg.image_size,
-                (lo as f32, hi as f32),
+                &CAMERA_NAMES,
+                cfg.use_ava.then_some((lo as f32, hi as f32)),
             )?;
         }
     }
