@@ -1,14 +1,16 @@
-//! Closed-loop evaluation in the built-in simulator through `Policy`'s batched step:
-//! every episode keeps its own recurrent state, each predicted chunk of L_c actions is
-//! executed open loop (as OpenVLA-OFT does), and success is scored per task with a 95 %
-//! Wilson interval next to the task's chance level for a memoryless policy.
+//! Closed-loop evaluation in the built-in simulator of any [`ChunkPolicy`] (the model
+//! through `VlaModel::step_batch`, or the tests' oracles): every episode keeps its own
+//! state, each predicted chunk of L_c actions is un-normalised with the statistics and
+//! executed open loop (as OpenVLA-OFT does) until the episode ends, and success is scored
+//! per task with a 95 % Wilson interval next to the task's chance level for a memoryless
+//! policy.
 
 use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use anyhow::Context;
 use avavla_data::UnnormStatistics;
-use avavla_model::{CameraImage, EpisodeState, Observation, StepOptions, VlaModel};
+use avavla_model::{CameraImage, EpisodeState, Observation, OmegaGrid, StepOptions, VlaModel};
 use avavla_sim::{Env, SimConfig, Suite, TaskSpec, CAMERA_NAMES};
 use indicatif::ProgressBar;
 use serde::Serialize;
@@ -25,6 +27,7 @@ const MAX_BATCH: usize = 32;
 pub struct EvalOptions {
     pub episodes_per_task: usize,
     pub seed_base: u64,
+    /// Fraction of the model's visual tokens pruned ([`evaluate`]; other policies ignore it).
     pub prune_ratio: f64,
     /// Where to write one omega strip per task (first episode), if anywhere.
     pub strip_dir: Option<PathBuf>,
@@ -87,21 +90,100 @@ pub fn to_policy_observation(
     ))
 }
 
+/// One policy step of one episode: L_c actions in the normalised action space (the
+/// harness un-normalises them with the statistics' action entry) and, for policies that
+/// have it, omega per camera (drawn on the strips).
+#[derive(Debug, Clone, PartialEq)]
+pub struct Chunk {
+    pub actions: Vec<Vec<f32>>,
+    pub omega: Option<Vec<OmegaGrid>>,
+}
+
+/// What the closed loop evaluates: given the observations of a batch of running episodes
+/// and each one's state, one [`Chunk`] per episode. The real model ([`ModelPolicy`]) and
+/// the tests' oracles (replayed expert, constant and random actions) go through the same
+/// loop, so what the oracles prove about the loop holds for the model's scores.
+pub trait ChunkPolicy {
+    /// Per-episode state, `Default` at the episode start (the model's r^{-1} = 0).
+    type State: Default;
+    /// Width and height of the camera images the policy takes; the simulator renders at it.
+    fn image_size(&self) -> usize;
+    /// The interval omega lives in (the strips' colour scale); `None`: no omega.
+    fn omega_range(&self) -> Option<(f32, f32)> {
+        None
+    }
+    /// One chunk per observation; `states[i]` belongs to `observations[i]`'s episode.
+    fn act(
+        &self,
+        observations: &[Observation],
+        states: &mut [Self::State],
+    ) -> anyhow::Result<Vec<Chunk>>;
+}
+
+/// A checkpoint as a [`ChunkPolicy`]: `VlaModel::step_batch` with each episode's
+/// recurrent state.
+pub struct ModelPolicy<'a> {
+    model: &'a VlaModel,
+    options: StepOptions,
+}
+
+impl<'a> ModelPolicy<'a> {
+    /// Checks that the model takes the simulator's cameras in the simulator's order.
+    pub fn new(model: &'a VlaModel, options: StepOptions) -> anyhow::Result<Self> {
+        let cameras = &model.config().cameras;
+        anyhow::ensure!(
+            cameras.iter().map(String::as_str).eq(CAMERA_NAMES),
+            "the model's cameras ({}) are not the simulator's ({})",
+            cameras.join(", "),
+            CAMERA_NAMES.join(", ")
+        );
+        Ok(Self { model, options })
+    }
+}
+
+impl ChunkPolicy for ModelPolicy<'_> {
+    type State = EpisodeState;
+
+    fn image_size(&self) -> usize {
+        self.model.config().image_size
+    }
+
+    fn omega_range(&self) -> Option<(f32, f32)> {
+        let cfg = self.model.config();
+        cfg.use_ava.then(|| {
+            let (lo, hi) = cfg.ava.omega_range();
+            (lo as f32, hi as f32)
+        })
+    }
+
+    fn act(
+        &self,
+        observations: &[Observation],
+        states: &mut [EpisodeState],
+    ) -> anyhow::Result<Vec<Chunk>> {
+        Ok(self
+            .model
+            .step_batch(observations, states, &self.options)?
+            .into_iter()
+            .map(|out| Chunk {
+                actions: out.actions,
+                omega: out.omega,
+            })
+            .collect())
+    }
+}
+
 /// Runs `opts.episodes_per_task` episodes of `task`; returns successes.
-fn run_task(
-    model: &VlaModel,
+fn run_task<P: ChunkPolicy>(
+    policy: &P,
     stats: &UnnormStatistics,
     task: &TaskSpec,
     opts: &EvalOptions,
     bar: &ProgressBar,
 ) -> anyhow::Result<usize> {
-    let cfg = model.config();
     let sim = SimConfig {
-        image_size: cfg.image_size,
+        image_size: policy.image_size(),
         ..SimConfig::default()
-    };
-    let step_opts = StepOptions {
-        prune_ratio: opts.prune_ratio,
     };
     let mut successes = 0;
     let seeds: Vec<u64> = (0..opts.episodes_per_task as u64)
@@ -109,7 +191,7 @@ fn run_task(
         .collect();
     for (batch_index, batch) in seeds.chunks(MAX_BATCH).enumerate() {
         let mut envs: Vec<Env> = batch.iter().map(|&s| Env::new(task, s, &sim)).collect();
-        let mut states = vec![EpisodeState::default(); envs.len()];
+        let mut states: Vec<P::State> = envs.iter().map(|_| P::State::default()).collect();
         let mut strip = Vec::new();
         while envs.iter().any(|e| !e.is_done()) {
             let active: Vec<usize> = (0..envs.len()).filter(|&i| !envs[i].is_done()).collect();
@@ -125,25 +207,33 @@ fn run_task(
                 }
                 observations.push(obs);
             }
-            let mut active_states: Vec<EpisodeState> = active
+            let mut active_states: Vec<P::State> = active
                 .iter()
                 .map(|&i| std::mem::take(&mut states[i]))
                 .collect();
-            let outputs = model
-                .step_batch(&observations, &mut active_states, &step_opts)
+            let chunks = policy
+                .act(&observations, &mut active_states)
                 .with_context(|| format!("policy step on task {}", task.name))?;
-            for ((&i, state), out) in active.iter().zip(active_states).zip(outputs) {
+            anyhow::ensure!(
+                chunks.len() == active.len(),
+                "the policy returned {} chunks for {} episodes",
+                chunks.len(),
+                active.len()
+            );
+            for ((&i, state), chunk) in active.iter().zip(active_states).zip(chunks) {
+                // An empty chunk would never advance the episode.
+                anyhow::ensure!(!chunk.actions.is_empty(), "the policy returned no actions");
                 states[i] = state;
                 if i == 0 && batch_index == 0 {
                     if let Some(last) = strip.last_mut() {
-                        last.omega = out.omega.clone();
+                        last.omega = chunk.omega;
                     }
                 }
-                for action in &out.actions {
+                for action in chunk.actions {
                     if envs[i].is_done() {
                         break;
                     }
-                    let mut a = action.clone();
+                    let mut a = action;
                     stats.action.unnormalize(&mut a)?;
                     let a: [f32; 7] = a
                         .try_into()
@@ -156,22 +246,37 @@ fn run_task(
         bar.inc(envs.len() as u64);
         if let (Some(dir), false) = (&opts.strip_dir, strip.is_empty()) {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
-            let (lo, hi) = cfg.ava.omega_range();
             write_strip(
                 &dir.join(format!("{}_omega_strip.png", task.name)),
                 &strip,
-                cfg.image_size,
+                sim.image_size,
                 &CAMERA_NAMES,
-                cfg.use_ava.then_some((lo as f32, hi as f32)),
+                policy.omega_range(),
             )?;
         }
     }
     Ok(successes)
 }
 
-/// Evaluates `model` on every task of `suite`.
+/// Evaluates `model` on every task of `suite` (pruning `opts.prune_ratio` of its visual
+/// tokens): [`evaluate_policy`] with the model's [`ModelPolicy`].
 pub fn evaluate(
     model: &VlaModel,
+    stats: &UnnormStatistics,
+    suite: Suite,
+    opts: &EvalOptions,
+    bar: &ProgressBar,
+) -> anyhow::Result<SuiteResult> {
+    let step = StepOptions {
+        prune_ratio: opts.prune_ratio,
+    };
+    evaluate_policy(&ModelPolicy::new(model, step)?, stats, suite, opts, bar)
+}
+
+/// Evaluates `policy` on every task of `suite` (`opts.prune_ratio` is the model's
+/// business, see [`evaluate`]).
+pub fn evaluate_policy<P: ChunkPolicy>(
+    policy: &P,
     stats: &UnnormStatistics,
     suite: Suite,
     opts: &EvalOptions,
@@ -180,7 +285,7 @@ pub fn evaluate(
     let mut tasks = BTreeMap::new();
     let (mut episodes, mut successes) = (0, 0);
     for task in suite.tasks() {
-        let k = run_task(model, stats, &task, opts, bar)?;
+        let k = run_task(policy, stats, &task, opts, bar)?;
         let n = opts.episodes_per_task;
         episodes += n;
         successes += k;

@@ -1,8 +1,9 @@
 //! avavla-eval: the built-in benchmark's jobs around the simulator.
 //!
 //! [`demos`] writes scripted-expert demonstrations as a LeRobot v3.0 dataset;
-//! [`closed_loop`] runs a checkpoint through `Policy::step` in the simulator and scores it
-//! per task with 95 % intervals; [`strip`] renders omega heatmaps over the camera images;
+//! [`closed_loop`] runs a checkpoint (through `VlaModel::step_batch`), or any other
+//! [`closed_loop::ChunkPolicy`], in the simulator and scores it per task with 95 %
+//! intervals; [`strip`] renders labelled omega heatmaps over the camera images;
 //! [`quickstart`] runs the whole ablation and [`report`] writes its files.
 
 pub mod closed_loop;

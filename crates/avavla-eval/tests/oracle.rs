@@ -1,0 +1,353 @@
+//! The measuring instrument, proven on policies whose scores are known in advance, run
+//! through the same loop as the model (`evaluate_policy`: the same chunking, the same
+//! un-normalisation, the same episode end and scoring):
+//! - the scripted expert's own actions, normalised with the statistics the harness
+//!   un-normalises with and handed back in chunks of L_c from the current step, succeed
+//!   on every task of both suites;
+//! - on the memory tasks, the expert for another answer (same layout) never succeeds, and
+//!   the expert for answer 0 (a memoryless guess) succeeds exactly where the answer is 0;
+//! - a constant and a random policy stay at or below chance on the memory tasks and are
+//!   far from solving the mdp tasks.
+//!
+//! The oracles see only what goes through the harness: they recognise their episode by
+//! its first observation (images and normalised proprio) among expert episodes recorded
+//! beforehand for the evaluation seeds, and count their own steps from there.
+
+use std::cell::Cell;
+use std::sync::OnceLock;
+
+use avavla_data::{Dataset, DatasetStatistics, FeatureMap, UnnormStatistics};
+use avavla_eval::closed_loop::{
+    evaluate_policy, wilson95, Chunk, ChunkPolicy, EvalOptions, SuiteResult, EVAL_SEED_BASE,
+};
+use avavla_eval::demos::write_demos;
+use avavla_eval::quickstart::{Plan, PRESET};
+use avavla_model::{Observation, VlaConfig};
+use avavla_sim::{
+    record_expert_episode, record_expert_episode_with_answer, Env, Episode, SimConfig, Suite,
+    TaskSpec,
+};
+use avavla_train::TrainConfig;
+use indicatif::ProgressBar;
+
+/// Episodes per task: at 20 of 20, the 95 % Wilson interval of the expert's rate starts
+/// at 0.84; a single failed episode in 20 already fails the >= 95 % check.
+const EPISODES: usize = 20;
+const ACTION_DIM: usize = 7;
+
+/// The quickstart's model config: the image size and chunk length under test.
+fn preset() -> &'static VlaConfig {
+    static CFG: OnceLock<VlaConfig> = OnceLock::new();
+    CFG.get_or_init(|| VlaConfig::preset(PRESET).unwrap())
+}
+
+fn sim() -> SimConfig {
+    SimConfig {
+        image_size: preset().image_size,
+        ..SimConfig::default()
+    }
+}
+
+/// The statistics the quickstart's checkpoints carry: its demonstrations (same count, same
+/// seeds) written as a dataset, read back, and reduced by the trainer's statistics call
+/// with the trainer's default action mask. Built once for all tests.
+fn statistics() -> &'static UnnormStatistics {
+    static STATS: OnceLock<UnnormStatistics> = OnceLock::new();
+    STATS.get_or_init(|| {
+        let dir = tempfile::tempdir().unwrap();
+        let data = dir.path().join("data");
+        let episodes = Plan::new(false).demo_episodes;
+        write_demos(&Suite::ALL, episodes, &sim(), &data, false).unwrap();
+        let dataset = Dataset::open(&data, &FeatureMap::default()).unwrap();
+        let mask = TrainConfig::for_preset(PRESET, 1, 1).data.action_mask;
+        DatasetStatistics::from_dataset(&dataset, "sim", mask)
+            .unwrap()
+            .get("sim")
+            .unwrap()
+            .clone()
+    })
+}
+
+fn evaluate(policy: &impl ChunkPolicy, suite: Suite) -> SuiteResult {
+    let opts = EvalOptions {
+        episodes_per_task: EPISODES,
+        seed_base: EVAL_SEED_BASE,
+        prune_ratio: 0.0,
+        strip_dir: None,
+    };
+    let result = evaluate_policy(policy, statistics(), suite, &opts, &ProgressBar::hidden())
+        .unwrap_or_else(|e| panic!("{suite}: {e:#}"));
+    for (name, t) in &result.tasks {
+        eprintln!(
+            "{suite}/{name}: {}/{} = {:.1} % (chance {:.1} %)",
+            t.successes,
+            t.episodes,
+            100.0 * t.rate,
+            100.0 * t.chance
+        );
+    }
+    result
+}
+
+/// One episode to replay: what the policy sees at the episode's first step, and the
+/// normalised actions to take from there.
+struct Script {
+    first_images: Vec<Vec<u8>>,
+    first_proprio: Vec<f32>,
+    actions: Vec<Vec<f32>>,
+}
+
+impl Script {
+    /// Recognised by `seen`'s first frame, acting as `acting` did.
+    fn new(seen: &Episode, acting: &Episode) -> Script {
+        let stats = statistics();
+        let first = &seen.frames[0];
+        let mut first_proprio = first.proprio.to_vec();
+        stats.proprio.normalize(&mut first_proprio).unwrap();
+        let actions = acting
+            .frames
+            .iter()
+            .map(|f| {
+                let mut a = f.action.to_vec();
+                stats.action.normalize(&mut a).unwrap();
+                a
+            })
+            .collect();
+        Script {
+            first_images: first.images.clone(),
+            first_proprio,
+            actions,
+        }
+    }
+
+    fn starts(&self, obs: &Observation) -> bool {
+        obs.proprio == self.first_proprio
+            && obs
+                .images
+                .iter()
+                .map(|i| &i.pixels)
+                .eq(self.first_images.iter())
+    }
+}
+
+/// Replays recorded actions: at each policy step, the next L_c of them (the last one
+/// repeated past the end of the recording).
+struct Replay {
+    scripts: Vec<Script>,
+}
+
+impl Replay {
+    /// For every evaluation episode of `suite`: the expert of the same layout with the
+    /// answer `answer(task, episode)` (the episode's own answer: the expert itself).
+    fn new(suite: Suite, answer: impl Fn(&TaskSpec, &Episode) -> usize) -> Replay {
+        let sim = sim();
+        let mut scripts = Vec::new();
+        for task in suite.tasks() {
+            for i in 0..EPISODES as u64 {
+                let seed = EVAL_SEED_BASE + i;
+                let seen = record_expert_episode(&task, seed, &sim);
+                let a = answer(&task, &seen);
+                let acting = if a == seen.answer {
+                    seen.clone()
+                } else {
+                    record_expert_episode_with_answer(&task, seed, &sim, a)
+                };
+                scripts.push(Script::new(&seen, &acting));
+            }
+        }
+        Replay { scripts }
+    }
+}
+
+impl ChunkPolicy for Replay {
+    /// (script, index of the next action), set at the episode's first step.
+    type State = Option<(usize, usize)>;
+
+    fn image_size(&self) -> usize {
+        preset().image_size
+    }
+
+    fn act(
+        &self,
+        observations: &[Observation],
+        states: &mut [Self::State],
+    ) -> anyhow::Result<Vec<Chunk>> {
+        observations
+            .iter()
+            .zip(states)
+            .map(|(obs, state)| {
+                let (script, next) = match state {
+                    Some(s) => s,
+                    None => {
+                        let found = self.scripts.iter().position(|s| s.starts(obs));
+                        let found = found.ok_or_else(|| {
+                            anyhow::anyhow!(
+                                "no recorded evaluation episode starts with this observation \
+                                 ({:?})",
+                                obs.instruction
+                            )
+                        })?;
+                        state.insert((found, 0))
+                    }
+                };
+                let actions = &self.scripts[*script].actions;
+                let chunk = (*next..*next + preset().chunk_len)
+                    .map(|k| actions[k.min(actions.len() - 1)].clone())
+                    .collect();
+                *next += preset().chunk_len;
+                Ok(Chunk {
+                    actions: chunk,
+                    omega: None,
+                })
+            })
+            .collect()
+    }
+}
+
+/// The same normalised action at every step.
+struct Constant(Vec<f32>);
+
+impl ChunkPolicy for Constant {
+    type State = ();
+
+    fn image_size(&self) -> usize {
+        preset().image_size
+    }
+
+    fn act(&self, observations: &[Observation], _: &mut [()]) -> anyhow::Result<Vec<Chunk>> {
+        Ok(observations
+            .iter()
+            .map(|_| Chunk {
+                actions: vec![self.0.clone(); preset().chunk_len],
+                omega: None,
+            })
+            .collect())
+    }
+}
+
+/// Uniform normalised actions in [-1, 1] from a seeded SplitMix64 stream (the loop's
+/// order is fixed, so the run is deterministic).
+struct Random(Cell<u64>);
+
+impl Random {
+    fn uniform(&self) -> f32 {
+        let s = self.0.get().wrapping_add(0x9e37_79b9_7f4a_7c15);
+        self.0.set(s);
+        let mut z = s;
+        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+        z ^= z >> 31;
+        ((z >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
+    }
+}
+
+impl ChunkPolicy for Random {
+    type State = ();
+
+    fn image_size(&self) -> usize {
+        preset().image_size
+    }
+
+    fn act(&self, observations: &[Observation], _: &mut [()]) -> anyhow::Result<Vec<Chunk>> {
+        Ok(observations
+            .iter()
+            .map(|_| Chunk {
+                actions: (0..preset().chunk_len)
+                    .map(|_| (0..ACTION_DIM).map(|_| self.uniform()).collect())
+                    .collect(),
+                omega: None,
+            })
+            .collect())
+    }
+}
+
+#[test]
+fn replayed_expert_succeeds_on_every_task() {
+    // The statistics' q01 of dy (-0.73) clips the fastest -y steps of pick_place's carry
+    // to the bowl (about 1 % of these episodes' actions, by at most 0.27 of a step); the
+    // bowl still catches the block.
+    for suite in Suite::ALL {
+        for (name, t) in evaluate(&Replay::new(suite, |_, e| e.answer), suite).tasks {
+            assert!(
+                t.rate >= 0.95,
+                "{suite}/{name}: the replayed expert scored {}/{}",
+                t.successes,
+                t.episodes
+            );
+        }
+    }
+}
+
+#[test]
+fn expert_for_another_answer_never_succeeds_on_memory_tasks() {
+    let replay = Replay::new(Suite::Memory, |task, e| {
+        (e.answer + 1) % task.num_candidates
+    });
+    for (name, t) in evaluate(&replay, Suite::Memory).tasks {
+        assert_eq!(
+            t.successes, 0,
+            "memory/{name}: the expert for a wrong answer succeeded"
+        );
+    }
+}
+
+/// The expert for answer 0 whatever the episode's answer: a memoryless guess. It
+/// succeeds exactly on the episodes whose answer is 0, about chance of them.
+#[test]
+fn fixed_guess_scores_its_share_of_answers_on_memory_tasks() {
+    let sim = sim();
+    let result = evaluate(&Replay::new(Suite::Memory, |_, _| 0), Suite::Memory);
+    for task in Suite::Memory.tasks() {
+        let t = &result.tasks[task.name];
+        let zeros = (0..EPISODES as u64)
+            .filter(|i| Env::new(&task, EVAL_SEED_BASE + i, &sim).answer() == 0)
+            .count();
+        assert_eq!(t.successes, zeros, "memory/{}", task.name);
+        let [lo, hi] = t.ci95;
+        assert!(
+            lo <= t.chance && t.chance <= hi,
+            "memory/{}: {}/{} is not consistent with chance {:.3}",
+            task.name,
+            t.successes,
+            t.episodes,
+            t.chance
+        );
+    }
+}
+
+/// Memory tasks: no evidence of doing better than chance, i.e. the rate is at most chance
+/// plus the 95 % Wilson margin at this episode count (the interval's lower end is at or
+/// below chance). A memoryless policy cannot beat chance in expectation (`TaskSpec::chance`),
+/// and a harness that scored episodes wrongly (every ended episode, or every chosen
+/// candidate, counted as a success) would put these policies far above it.
+/// Mdp tasks: a blind policy is far from solving them; at most a quarter of the episodes.
+fn assert_blind(policy: &impl ChunkPolicy, what: &str) {
+    for (name, t) in evaluate(policy, Suite::Memory).tasks {
+        let lower = wilson95(t.successes, t.episodes)[0];
+        assert!(
+            lower <= t.chance,
+            "memory/{name}: {what} scored {}/{} (95 % interval from {lower:.3}) above chance {:.3}",
+            t.successes,
+            t.episodes,
+            t.chance
+        );
+    }
+    for (name, t) in evaluate(policy, Suite::Mdp).tasks {
+        assert!(
+            t.rate <= 0.25,
+            "mdp/{name}: {what} scored {}/{}",
+            t.successes,
+            t.episodes
+        );
+    }
+}
+
+#[test]
+fn constant_policy_is_at_or_below_chance() {
+    assert_blind(&Constant(vec![0.0; ACTION_DIM]), "the zero action");
+}
+
+#[test]
+fn random_policy_is_at_or_below_chance() {
+    assert_blind(&Random(Cell::new(7)), "uniform random actions");
+}
