@@ -1,40 +1,101 @@
-//! `quickstart --quick` end to end: every file is written and report.json follows the
-//! schema documented in the README.
+//! `quickstart --quick` end to end: every file is written and report.json holds every
+//! field of the schema documented in the README, with values that fit together (rates in
+//! [0, 1] that are successes / episodes, intervals that contain their rate, the plan's
+//! episode counts in the results, the trained steps in the training rows).
 
-use serde_json::Value;
+use serde_json::{Map, Value};
 
-fn rate_ok(v: &Value) -> bool {
-    v.as_f64().is_some_and(|r| (0.0..=1.0).contains(&r))
+const VARIANTS: [&str; 4] = ["oft", "state_init", "ava", "full"];
+const SUITES: [&str; 2] = ["mdp", "memory"];
+
+fn object<'a>(v: &'a Value, what: &str) -> &'a Map<String, Value> {
+    v.as_object()
+        .unwrap_or_else(|| panic!("{what}: expected an object, found {v}"))
 }
 
-fn check_suite(s: &Value, what: &str) {
-    let episodes = s["episodes"]
-        .as_u64()
-        .unwrap_or_else(|| panic!("{what}.episodes"));
-    let successes = s["successes"]
-        .as_u64()
-        .unwrap_or_else(|| panic!("{what}.successes"));
+fn uint(v: &Value, what: &str) -> u64 {
+    v.as_u64()
+        .unwrap_or_else(|| panic!("{what}: expected an unsigned integer, found {v}"))
+}
+
+fn float(v: &Value, what: &str) -> f64 {
+    v.as_f64()
+        .filter(|x| x.is_finite())
+        .unwrap_or_else(|| panic!("{what}: expected a finite number, found {v}"))
+}
+
+fn rate(v: &Value, what: &str) -> f64 {
+    let r = float(v, what);
+    assert!((0.0..=1.0).contains(&r), "{what} = {r} is not in [0, 1]");
+    r
+}
+
+/// `obj` has exactly the keys `keys`.
+fn assert_keys(obj: &Map<String, Value>, keys: &[&str], what: &str) {
+    let mut have: Vec<&str> = obj.keys().map(String::as_str).collect();
+    let mut want = keys.to_vec();
+    have.sort_unstable();
+    want.sort_unstable();
+    assert_eq!(have, want, "{what}: keys");
+}
+
+/// `episodes`, `successes` and `rate = successes / episodes`; returns (episodes, successes).
+fn check_counts(v: &Value, what: &str) -> (u64, u64) {
+    let episodes = uint(&v["episodes"], &format!("{what}.episodes"));
+    let successes = uint(&v["successes"], &format!("{what}.successes"));
     assert!(
-        successes <= episodes && episodes > 0,
+        episodes > 0 && successes <= episodes,
         "{what}: {successes}/{episodes}"
     );
-    assert!(rate_ok(&s["rate"]), "{what}.rate");
-    let tasks = s["tasks"]
-        .as_object()
-        .unwrap_or_else(|| panic!("{what}.tasks"));
-    assert!(!tasks.is_empty());
-    let mut sum = 0;
+    let r = rate(&v["rate"], &format!("{what}.rate"));
+    assert!(
+        (r - successes as f64 / episodes as f64).abs() < 1e-12,
+        "{what}: rate {r} is not {successes}/{episodes}"
+    );
+    (episodes, successes)
+}
+
+/// A suite's result: its counts are the sums over its tasks, each task ran
+/// `episodes_per_task` episodes and carries a chance level and a 95 % interval around
+/// its rate.
+fn check_suite(s: &Value, episodes_per_task: u64, what: &str) {
+    assert_keys(
+        object(s, what),
+        &["episodes", "successes", "rate", "tasks"],
+        what,
+    );
+    let (episodes, successes) = check_counts(s, what);
+    let tasks = object(&s["tasks"], &format!("{what}.tasks"));
+    assert!(!tasks.is_empty(), "{what}: no tasks");
+    let (mut n, mut k) = (0, 0);
     for (name, t) in tasks {
-        for key in ["episodes", "successes"] {
-            assert!(t[key].as_u64().is_some(), "{what}.tasks.{name}.{key}");
-        }
-        assert!(
-            rate_ok(&t["rate"]) && rate_ok(&t["chance"]),
-            "{what}.tasks.{name}"
+        let what = format!("{what}.tasks.{name}");
+        assert_keys(
+            object(t, &what),
+            &["episodes", "successes", "rate", "chance", "ci95"],
+            &what,
         );
-        sum += t["episodes"].as_u64().unwrap();
+        let (tn, tk) = check_counts(t, &what);
+        assert_eq!(tn, episodes_per_task, "{what}: episodes");
+        let chance = rate(&t["chance"], &format!("{what}.chance"));
+        assert!(chance > 0.0, "{what}: chance {chance}");
+        let ci = t["ci95"]
+            .as_array()
+            .unwrap_or_else(|| panic!("{what}.ci95: expected an array"));
+        assert_eq!(ci.len(), 2, "{what}.ci95: expected [low, high]");
+        let (lo, hi) = (
+            rate(&ci[0], &format!("{what}.ci95[0]")),
+            rate(&ci[1], &format!("{what}.ci95[1]")),
+        );
+        let r = t["rate"].as_f64().unwrap();
+        assert!(
+            lo <= r && r <= hi && lo < hi,
+            "{what}: rate {r} outside its interval [{lo}, {hi}]"
+        );
+        n += tn;
+        k += tk;
     }
-    assert_eq!(sum, episodes, "{what}: task episodes add up");
+    assert_eq!((n, k), (episodes, successes), "{what}: task counts add up");
 }
 
 #[test]
@@ -42,34 +103,122 @@ fn quick_quickstart_writes_the_report_files_with_the_documented_schema() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("qs");
     avavla_eval::quickstart::run(&out, true).unwrap();
-    for f in [
-        "report.md",
-        "report.json",
-        "success_rates.png",
-        "training_curves_full.png",
-    ] {
-        assert!(out.join(f).is_file(), "{f} missing");
+    for f in ["report.md", "report.json", "success_rates.png"]
+        .into_iter()
+        .map(String::from)
+        .chain(VARIANTS.map(|v| format!("training_curves_{v}.png")))
+    {
+        assert!(out.join(&f).is_file(), "{f} missing");
     }
-    assert!(out
-        .join("omega_strips/lit_button_omega_strip.png")
-        .is_file());
+    for task in avavla_sim::Suite::Memory.tasks() {
+        let strip = format!("omega_strips/{}_omega_strip.png", task.name);
+        assert!(out.join(&strip).is_file(), "{strip} missing");
+    }
     let report: Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
-    assert!(report["wall_seconds"].as_f64().unwrap() > 0.0);
-    for variant in ["oft", "state_init", "ava", "full"] {
-        for suite in ["mdp", "memory"] {
+    assert_keys(
+        object(&report, "report"),
+        &[
+            "wall_seconds",
+            "plan",
+            "preset",
+            "training",
+            "variants",
+            "prune_sweep",
+            "kernel_threads",
+        ],
+        "report",
+    );
+    assert!(float(&report["wall_seconds"], "wall_seconds") > 0.0);
+
+    let plan = &report["plan"];
+    let plan_keys = [
+        "demo_episodes",
+        "train_steps",
+        "batch_size",
+        "eval_episodes_per_task",
+        "prune_episodes_per_task",
+    ];
+    assert_keys(object(plan, "plan"), &plan_keys, "plan");
+    for key in plan_keys {
+        assert!(uint(&plan[key], &format!("plan.{key}")) > 0, "plan.{key}");
+    }
+    assert_eq!(
+        plan,
+        &serde_json::to_value(avavla_eval::quickstart::Plan::new(true)).unwrap(),
+        "plan: the --quick plan"
+    );
+
+    assert_eq!(
+        report["preset"].as_str(),
+        Some(avavla_eval::quickstart::PRESET),
+        "preset"
+    );
+
+    let training = object(&report["training"], "training");
+    assert_keys(training, &VARIANTS, "training");
+    for (variant, row) in training {
+        let what = format!("training.{variant}");
+        assert_keys(
+            object(row, &what),
+            &["final_loss", "final_l1", "steps", "seconds"],
+            &what,
+        );
+        assert!(float(&row["final_loss"], &format!("{what}.final_loss")) >= 0.0);
+        assert!(float(&row["final_l1"], &format!("{what}.final_l1")) >= 0.0);
+        assert_eq!(
+            uint(&row["steps"], &format!("{what}.steps")),
+            uint(&plan["train_steps"], "plan.train_steps"),
+            "{what}.steps"
+        );
+        assert!(float(&row["seconds"], &format!("{what}.seconds")) > 0.0);
+    }
+
+    let variants = object(&report["variants"], "variants");
+    assert_keys(variants, &VARIANTS, "variants");
+    let per_task = uint(&plan["eval_episodes_per_task"], "plan");
+    for variant in VARIANTS {
+        assert_keys(
+            object(&variants[variant], variant),
+            &SUITES,
+            &format!("variants.{variant}"),
+        );
+        for suite in SUITES {
             check_suite(
-                &report["variants"][variant][suite],
-                &format!("{variant}.{suite}"),
+                &variants[variant][suite],
+                per_task,
+                &format!("variants.{variant}.{suite}"),
             );
         }
     }
-    let sweep = report["prune_sweep"].as_array().unwrap();
-    let ratios: Vec<f64> = sweep.iter().map(|r| r["ratio"].as_f64().unwrap()).collect();
+
+    let sweep = report["prune_sweep"]
+        .as_array()
+        .expect("prune_sweep: expected an array");
+    let ratios: Vec<f64> = sweep
+        .iter()
+        .map(|r| float(&r["ratio"], "prune_sweep.ratio"))
+        .collect();
     assert_eq!(ratios, [0.0, 0.5, 0.7, 0.9]);
-    for row in sweep {
-        assert!(rate_ok(&row["memory_rate"]) && rate_ok(&row["mdp_rate"]));
-        assert!(row["step_ms"].as_f64().unwrap() > 0.0);
+    for (i, row) in sweep.iter().enumerate() {
+        let what = format!("prune_sweep[{i}]");
+        assert_keys(
+            object(row, &what),
+            &["ratio", "memory_rate", "mdp_rate", "step_ms"],
+            &what,
+        );
+        rate(&row["memory_rate"], &format!("{what}.memory_rate"));
+        rate(&row["mdp_rate"], &format!("{what}.mdp_rate"));
+        assert!(float(&row["step_ms"], &format!("{what}.step_ms")) > 0.0);
     }
-    assert!(report["kernel_threads"].as_u64().unwrap() >= 1);
+    // The unpruned row is the full model's own evaluation.
+    for suite in SUITES {
+        assert_eq!(
+            sweep[0][format!("{suite}_rate")].as_f64(),
+            variants["full"][suite]["rate"].as_f64(),
+            "prune_sweep[0].{suite}_rate"
+        );
+    }
+
+    assert!(uint(&report["kernel_threads"], "kernel_threads") >= 1);
 }
