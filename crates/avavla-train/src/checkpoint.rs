@@ -11,7 +11,8 @@
 //! OUT/checkpoints/step-000123/
 //!     config.toml, model.safetensors, tokenizer.json   the model (see below for LoRA)
 //!     dataset_statistics.json             q01/q99 statistics used to normalise
-//!     optimizer.safetensors               AdamW moments: exp_avg.NAME, exp_avg_sq.NAME
+//!     optimizer.safetensors               AdamW moments: exp_avg.NAME, exp_avg_sq.NAME;
+//!                                         Muon buffers: momentum_buffer.NAME
 //!     trainer_state.json                  step, config hash, sampler position, dataset
 //!     adapter_config.json                 LoRA runs only (r, lora_alpha, groups)
 //! OUT/final/                              plain model checkpoint + dataset_statistics.json
@@ -36,7 +37,7 @@ use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainError};
-use crate::optim::AdamW;
+use crate::optim::Optimizer;
 use crate::params::{load_safetensors, ParamStore};
 
 pub const CHECKPOINTS_DIR: &str = "checkpoints";
@@ -102,7 +103,7 @@ impl TrainerState {
 /// Everything one training checkpoint holds.
 pub struct Snapshot<'a> {
     pub store: &'a ParamStore,
-    pub optimizer: &'a AdamW,
+    pub optimizer: &'a Optimizer,
     pub state: &'a TrainerState,
     pub stats: &'a DatasetStatistics,
 }
@@ -302,7 +303,7 @@ mod tests {
     use avavla_data::{FeatureStats, UnnormStatistics};
     use std::collections::BTreeMap;
 
-    fn snapshot_parts(cfg: &TrainConfig) -> (ParamStore, AdamW, DatasetStatistics) {
+    fn snapshot_parts(cfg: &TrainConfig) -> (ParamStore, Optimizer, DatasetStatistics) {
         let dev = Device::Cpu;
         let (model_cfg, tok, params) =
             initial_parameters(cfg, &["pick up the red block".to_string()], &dev).unwrap();
@@ -317,7 +318,7 @@ mod tests {
                 num_trajectories: 1,
             },
         )]));
-        (store, AdamW::new(cfg), stats)
+        (store, Optimizer::new(cfg), stats)
     }
 
     fn state(cfg: &TrainConfig, step: usize) -> TrainerState {

@@ -16,6 +16,7 @@ use avavla_model::VlaConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainError};
+use crate::optim::OptimizerKind;
 
 /// Where the model comes from, plus the two switches that turn AVA-VLA into the
 /// OpenVLA-OFT baseline (`use_ava = false`, `state_init = false`).
@@ -134,6 +135,12 @@ fn d_warmup_start() -> f64 {
 fn d_lr_floor() -> f64 {
     0.1
 }
+fn d_muon_lr() -> f64 {
+    2e-3
+}
+fn d_muon_momentum() -> f64 {
+    0.95
+}
 fn d_betas() -> [f64; 2] {
     [0.9, 0.999]
 }
@@ -203,6 +210,18 @@ pub struct TrainConfig {
     /// The cosine decay ends at `lr_floor * lr`.
     #[serde(default = "d_lr_floor")]
     pub lr_floor: f64,
+    /// `adamw` or `muon` (Muon for the hidden weight matrices, AdamW for the rest; see
+    /// `optim`). Default: `muon` when the model starts from a preset (from scratch, where
+    /// AdamW alone leaves the policy ignoring its images), `adamw` when it starts from a
+    /// checkpoint (the OpenVLA-OFT fine-tuning recipe).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub optimizer: Option<OptimizerKind>,
+    /// Muon's peak learning rate (it follows the same warm-up and decay as `lr`).
+    #[serde(default = "d_muon_lr")]
+    pub muon_lr: f64,
+    /// Muon's (Nesterov) momentum.
+    #[serde(default = "d_muon_momentum")]
+    pub muon_momentum: f64,
     #[serde(default = "d_betas")]
     pub adam_betas: [f64; 2],
     #[serde(default = "d_eps")]
@@ -288,6 +307,16 @@ impl TrainConfig {
         Ok(cfg)
     }
 
+    /// The optimiser this run uses (`optimizer`, or its default for the model source).
+    pub fn optimizer_kind(&self) -> OptimizerKind {
+        self.optimizer
+            .unwrap_or(if self.model.init_checkpoint.is_some() {
+                OptimizerKind::Adamw
+            } else {
+                OptimizerKind::Muon
+            })
+    }
+
     pub fn to_toml(&self) -> String {
         toml::to_string(self).expect("TrainConfig always serialises")
     }
@@ -328,6 +357,15 @@ impl TrainConfig {
         }
         if !(self.lr > 0.0 && self.lr.is_finite()) {
             problems.push(format!("lr must be positive, found {}", self.lr));
+        }
+        if !(self.muon_lr > 0.0 && self.muon_lr.is_finite()) {
+            problems.push(format!("muon_lr must be positive, found {}", self.muon_lr));
+        }
+        if !(0.0..1.0).contains(&self.muon_momentum) {
+            problems.push(format!(
+                "muon_momentum must be in [0, 1), found {}",
+                self.muon_momentum
+            ));
         }
         for (key, v) in [
             ("weight_decay", self.weight_decay),

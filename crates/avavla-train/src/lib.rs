@@ -1,12 +1,12 @@
 //! avavla-train: training AVA-VLA (and its OpenVLA-OFT baseline) on LeRobot datasets.
 //!
 //! Truncated BPTT over windows of T policy steps with the paper's loss (masked L1 on the
-//! action chunks plus lambda |mean(omega) - c|), AdamW with warm-up and cosine decay,
+//! action chunks plus lambda |mean(omega) - c|), AdamW or Muon with warm-up and cosine decay,
 //! gradient clipping and accumulation, optional LoRA, atomic checkpoints that resume bit
 //! for bit, JSONL metrics and a PNG of the curves.
 //!
 //! Modules: [`config`] (the TOML config), [`batch`] (dataset -> window tensors),
-//! [`loss`] (objective and unroll), [`optim`] (AdamW, schedule, clipping), [`params`]
+//! [`loss`] (objective and unroll), [`optim`] (AdamW, Muon, schedule, clipping), [`params`]
 //! (trained / frozen parameters, the model builder), [`lora`] (adapters and `merge`),
 //! [`checkpoint`] (training checkpoints and resume), [`trainer`] (the loop), [`plot`]
 //! (the curves), [`error`].

@@ -6,8 +6,9 @@
 //! from the simulator, the data and the schedule: each batch is fresh synthetic images
 //! (one coloured square on grey in the first camera, the others grey) and the target is
 //! the square's centre (x, y) in [-1, 1], so the best prediction that ignores the image
-//! has an L1 of about 0.4. The same seeded model is trained (plain Adam, constant lr) with
-//! three read-outs of the same vision features:
+//! has an L1 of about 0.4. The same seeded model is trained (the trainer's optimiser,
+//! `adamw` or `muon`, at a constant lr, no weight decay, no clipping) with three
+//! read-outs of the same vision features:
 //! - [`Readout::Policy`]: the model's own path (vision -> projector -> LLM -> action
 //!   head), the first two action dims of every chunk step predict (x, y);
 //! - [`Readout::SquareToken`]: a linear map of the projector output at the patch that
@@ -17,8 +18,10 @@
 //! When the two linear read-outs learn and the policy does not, the gap lies in the path
 //! from the visual tokens through the LLM and the action head: attention has to find the
 //! one relevant token among all of them, and the deep path has to learn to carry what it
-//! finds.
+//! finds. Measured here: with AdamW alone the policy read-out stays at the constant guess
+//! (final/constant ~1.0 after 10,000 steps); with Muon it learns (see the README).
 
+use std::collections::BTreeMap;
 use std::time::Instant;
 
 use avavla_model::checkpoint::init_model;
@@ -26,14 +29,16 @@ use avavla_model::projector::VisionProjector;
 use avavla_model::vit::VisionBackbone;
 use avavla_model::vla::ForwardOptions;
 use avavla_model::{CameraImage, Observation, PromptTokenizer, VlaConfig, VlaModel};
-use candle_core::{DType, Device, Module, Tensor};
-use candle_nn::{AdamW, Optimizer, ParamsAdamW, VarBuilder};
+use candle_core::{DType, Device, Module, Tensor, Var};
+use candle_nn::VarBuilder;
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
+use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
+use crate::optim::{Optimizer, OptimizerKind};
 
 const COLOURS: [(&str, [u8; 3]); 3] = [
     ("red", [219, 26, 20]),
@@ -66,7 +71,11 @@ impl Readout {
 pub struct ProbeOptions {
     pub steps: usize,
     pub batch: usize,
+    /// AdamW's learning rate (of every parameter under `adamw`) ...
     pub lr: f64,
+    /// ... and Muon's (of the hidden weight matrices under `muon`).
+    pub muon_lr: f64,
+    pub optimizer: OptimizerKind,
     /// Seed of the model init and of the images.
     pub seed: u64,
     /// Side of the square in pixels.
@@ -178,10 +187,26 @@ fn check_options(cfg: &VlaConfig, opts: &ProbeOptions) -> Result<()> {
             cfg.image_size, cfg.name, opts.square
         ));
     }
-    if !(opts.lr > 0.0 && opts.lr.is_finite()) {
-        return bad(format!("--lr must be positive, found {}", opts.lr));
+    for (flag, lr) in [("--lr", opts.lr), ("--muon-lr", opts.muon_lr)] {
+        if !(lr > 0.0 && lr.is_finite()) {
+            return bad(format!("{flag} must be positive, found {lr}"));
+        }
     }
     Ok(())
+}
+
+const PROBE_HEAD: &str = "probe_head";
+/// The linear read-outs' output layer, which stays with AdamW like the policy's.
+const PROBE_HEAD_WEIGHT: &str = "probe_head.weight";
+
+/// The trainer's optimiser with the probe's settings: constant lr, no weight decay.
+fn probe_optimizer(cfg: &VlaConfig, opts: &ProbeOptions) -> Optimizer {
+    let mut tc = TrainConfig::for_preset(&cfg.name, opts.steps, opts.batch);
+    tc.lr = opts.lr;
+    tc.muon_lr = opts.muon_lr;
+    tc.weight_decay = 0.0;
+    tc.optimizer = Some(opts.optimizer);
+    Optimizer::new(&tc)
 }
 
 /// Trains a fresh copy of `cfg` with `readout` and reports its L1 before and after.
@@ -207,16 +232,17 @@ pub fn run(cfg: &VlaConfig, readout: Readout, opts: &ProbeOptions) -> Result<Pro
         Readout::AllTokens => Some(cfg.visual_tokens() * cfg.llm.hidden),
     };
     let head = head_inputs
-        .map(|n| candle_nn::linear(n, 2, vb.pp("probe_head")))
+        .map(|n| candle_nn::linear(n, 2, vb.pp(PROBE_HEAD)))
         .transpose()?;
-    let mut adam = AdamW::new(
-        varmap.all_vars(),
-        ParamsAdamW {
-            lr: opts.lr,
-            weight_decay: 0.0,
-            ..Default::default()
-        },
-    )?;
+    let mut optimizer = probe_optimizer(cfg, opts);
+    optimizer.keep_with_adamw(PROBE_HEAD_WEIGHT);
+    let params: BTreeMap<String, Var> = varmap
+        .data()
+        .lock()
+        .expect("not poisoned")
+        .clone()
+        .into_iter()
+        .collect();
     let state = Tensor::zeros(
         (opts.batch, cfg.action_tokens(), cfg.llm.hidden),
         DType::F32,
@@ -264,7 +290,12 @@ pub fn run(cfg: &VlaConfig, readout: Readout, opts: &ProbeOptions) -> Result<Pro
             .broadcast_sub(&batch.targets.unsqueeze(1)?)?
             .abs()?
             .mean_all()?;
-        adam.backward_step(&loss)?;
+        let grads = loss.backward()?;
+        let grads: BTreeMap<String, Tensor> = params
+            .iter()
+            .filter_map(|(name, var)| Some((name.clone(), grads.get(var)?.clone())))
+            .collect();
+        optimizer.step(&params, &grads, opts.lr)?;
         losses.push(loss.to_scalar::<f32>()? as f64);
         for (axis, column) in all_targets.iter_mut().enumerate() {
             column.extend(
@@ -326,6 +357,8 @@ mod tests {
             steps,
             batch: 8,
             lr: 1e-3,
+            muon_lr: 2e-3,
+            optimizer: OptimizerKind::Muon,
             seed: 0,
             square: 6,
             quiet: true,

@@ -8,7 +8,8 @@
 //!    micro-batch `i` (a pure function of seed and `i`), the truncated-BPTT unroll, and
 //!    one backward pass per gradient segment of `L_total / grad_accum`, summed into one
 //!    gradient per trained parameter.
-//! 3. Global-norm clipping, then AdamW.
+//! 3. Global-norm clipping, then the optimiser step (AdamW, or Muon for the hidden weight
+//!    matrices and AdamW for the rest).
 //!
 //! Everything that decides a step is a function of (config, step, parameters, moments),
 //! so resuming from a checkpoint reproduces the uninterrupted run bit for bit on the same
@@ -31,7 +32,7 @@ use crate::checkpoint::{self, DatasetFingerprint, Snapshot, TrainerState, STATE_
 use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
 use crate::loss::{run_window, LossOptions, StepValues};
-use crate::optim::{clip_grad_norm, AdamW, LrSchedule};
+use crate::optim::{clip_grad_norm, LrSchedule, Optimizer};
 use crate::params::{initial_parameters, ParamStore};
 use crate::plot;
 
@@ -369,7 +370,7 @@ pub fn train_dataset(
 struct Begin {
     store: ParamStore,
     stats: DatasetStatistics,
-    optimizer: AdamW,
+    optimizer: Optimizer,
     /// Optimiser steps already done.
     start: usize,
     /// The checkpoint's trainer state, when resuming.
@@ -384,7 +385,7 @@ fn begin(
     unnorm_key: &str,
     device: &Device,
 ) -> Result<Begin> {
-    let mut optimizer = AdamW::new(cfg);
+    let mut optimizer = Optimizer::new(cfg);
     if let Some(dir) = resume_from {
         let restored = checkpoint::restore(dir, device)?;
         check_resumable(cfg, &restored.state, dir)?;
@@ -424,7 +425,7 @@ fn begin(
 fn optimiser_step(
     cfg: &TrainConfig,
     store: &ParamStore,
-    optimizer: &mut AdamW,
+    optimizer: &mut Optimizer,
     batcher: &mut Batcher,
     step: usize,
     lr: f64,

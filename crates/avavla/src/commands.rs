@@ -304,13 +304,20 @@ pub struct ProbeArgs {
     /// Ablation variant of the preset (the quickstart's names: oft, state_init, ava, full).
     #[arg(long, default_value = "oft")]
     variant: String,
-    /// Adam steps per read-out, each on a fresh synthetic batch.
-    #[arg(long, default_value_t = 400)]
+    /// Optimiser steps per read-out, each on a fresh synthetic batch.
+    #[arg(long, default_value_t = 1000)]
     steps: usize,
     #[arg(long, default_value_t = 16)]
     batch: usize,
+    /// `muon` (Muon for the hidden weight matrices, AdamW for the rest) or `adamw`.
+    #[arg(long, default_value = "muon")]
+    optimizer: String,
+    /// AdamW's learning rate.
     #[arg(long, default_value_t = 1e-3)]
     lr: f64,
+    /// Muon's learning rate.
+    #[arg(long, default_value_t = 2e-3)]
+    muon_lr: f64,
     /// Seed of the model init and of the images.
     #[arg(long, default_value_t = 0)]
     seed: u64,
@@ -330,6 +337,7 @@ pub struct ProbeArgs {
 }
 
 pub fn probe(args: ProbeArgs) -> anyhow::Result<()> {
+    use avavla_train::optim::OptimizerKind;
     use avavla_train::probe::{self, ProbeOptions, Readout};
     let mut cfg = VlaConfig::preset(&args.preset)?;
     let Some(&(_, use_ava, state_init)) = avavla_eval::quickstart::VARIANTS
@@ -355,23 +363,32 @@ pub fn probe(args: ProbeArgs) -> anyhow::Result<()> {
                 })
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
+    let optimizer = match args.optimizer.as_str() {
+        "muon" => OptimizerKind::Muon,
+        "adamw" => OptimizerKind::Adamw,
+        other => anyhow::bail!("unknown --optimizer {other:?} (expected muon or adamw)"),
+    };
     let opts = ProbeOptions {
         steps: args.steps,
         batch: args.batch,
         lr: args.lr,
+        muon_lr: args.muon_lr,
+        optimizer,
         seed: args.seed,
         square: args.square,
         quiet: args.json,
     };
     if !args.json {
         println!(
-            "preset {} variant {}: {} visual tokens, {} steps x batch {}, lr {}",
+            "preset {} variant {}: {} visual tokens, {} steps x batch {}, {} (lr {}, muon lr {})",
             cfg.name,
             args.variant,
             cfg.visual_tokens(),
             opts.steps,
             opts.batch,
-            opts.lr
+            optimizer.name(),
+            opts.lr,
+            opts.muon_lr
         );
         println!(
             "{:>12} {:>9} {:>9} {:>12} {:>15} {:>8}",
