@@ -396,11 +396,20 @@ mod tests {
         assert!(row.ratio() < 0.6, "{row:?}");
     }
 
+    /// The recipe's gate in miniature: the policy's own path (vision -> LLM -> action
+    /// head) learns where the square is. Measured on the tiny preset (OFT variant) at 700
+    /// steps x batch 16: final/constant 0.116 / 0.103 / 0.094 on seeds 0 / 1 / 2 (the loss
+    /// leaves the constant guess between steps 250 and 450); with AdamW alone (seed 0)
+    /// 1.017, so the bound fails if the recipe breaks.
     #[test]
-    fn the_policy_readout_trains_and_reports_finite_losses() {
-        let cfg = VlaConfig::preset("tiny").unwrap();
-        let row = run(&cfg, Readout::Policy, &opts(10)).unwrap();
-        assert!(row.final_l1.is_finite() && row.constant_l1 > 0.2, "{row:?}");
+    fn the_policy_readout_learns_where_the_square_is() {
+        let mut cfg = VlaConfig::preset("tiny").unwrap();
+        (cfg.use_ava, cfg.state_init) = (false, false);
+        let mut o = opts(700);
+        o.batch = 16;
+        let row = run(&cfg, Readout::Policy, &o).unwrap();
+        assert!(row.first_l1 > 0.35, "{row:?}");
+        assert!(row.ratio() < 0.5, "{row:?}");
     }
 
     #[test]
