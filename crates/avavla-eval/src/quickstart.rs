@@ -58,9 +58,9 @@ impl Plan {
                 prune_episodes_per_task: 1,
             }
         } else {
-            // Sized for the 15-minute budget on 2 cores: two variants train side by side
-            // at about 3.1 (full) to 3.5 (OFT) steps per second each; the whole run took
-            // 509 s on the 2-core development machine (README's status note).
+            // Sized for the budget on 2 cores: two variants train side by side at about
+            // 2.8 (full) to 3.3 (OFT) steps per second each under Muon; the whole run took
+            // 551 s on the 2-core development machine (README's status note).
             Plan {
                 demo_episodes: 700,
                 train_steps: 800,

@@ -204,10 +204,10 @@ impl ChunkPolicy for Replay {
     }
 }
 
-/// The same normalised action at every step.
-struct Constant(Vec<f32>);
+/// A policy that ignores what it sees: every action of every chunk is `next()`.
+struct Blind<F: Fn() -> Vec<f32>>(F);
 
-impl ChunkPolicy for Constant {
+impl<F: Fn() -> Vec<f32>> ChunkPolicy for Blind<F> {
     type State = ();
 
     fn image_size(&self) -> usize {
@@ -218,47 +218,23 @@ impl ChunkPolicy for Constant {
         Ok(observations
             .iter()
             .map(|_| Chunk {
-                actions: vec![self.0.clone(); preset().chunk_len],
+                actions: (0..preset().chunk_len).map(|_| (self.0)()).collect(),
                 omega: None,
             })
             .collect())
     }
 }
 
-/// Uniform normalised actions in [-1, 1] from a seeded SplitMix64 stream (the loop's
-/// order is fixed, so the run is deterministic).
-struct Random(Cell<u64>);
-
-impl Random {
-    fn uniform(&self) -> f32 {
-        let s = self.0.get().wrapping_add(0x9e37_79b9_7f4a_7c15);
-        self.0.set(s);
-        let mut z = s;
-        z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
-        z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
-        z ^= z >> 31;
-        ((z >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
-    }
-}
-
-impl ChunkPolicy for Random {
-    type State = ();
-
-    fn image_size(&self) -> usize {
-        preset().image_size
-    }
-
-    fn act(&self, observations: &[Observation], _: &mut [()]) -> anyhow::Result<Vec<Chunk>> {
-        Ok(observations
-            .iter()
-            .map(|_| Chunk {
-                actions: (0..preset().chunk_len)
-                    .map(|_| (0..ACTION_DIM).map(|_| self.uniform()).collect())
-                    .collect(),
-                omega: None,
-            })
-            .collect())
-    }
+/// Uniform values in [-1, 1] from a seeded SplitMix64 stream (the loop's order is fixed,
+/// so the run is deterministic).
+fn uniform(state: &Cell<u64>) -> f32 {
+    let s = state.get().wrapping_add(0x9e37_79b9_7f4a_7c15);
+    state.set(s);
+    let mut z = s;
+    z = (z ^ (z >> 30)).wrapping_mul(0xbf58_476d_1ce4_e5b9);
+    z = (z ^ (z >> 27)).wrapping_mul(0x94d0_49bb_1331_11eb);
+    z ^= z >> 31;
+    ((z >> 40) as f32 / (1u64 << 24) as f32) * 2.0 - 1.0
 }
 
 #[test]
@@ -344,10 +320,14 @@ fn assert_blind(policy: &impl ChunkPolicy, what: &str) {
 
 #[test]
 fn constant_policy_is_at_or_below_chance() {
-    assert_blind(&Constant(vec![0.0; ACTION_DIM]), "the zero action");
+    assert_blind(&Blind(|| vec![0.0; ACTION_DIM]), "the zero action");
 }
 
 #[test]
 fn random_policy_is_at_or_below_chance() {
-    assert_blind(&Random(Cell::new(7)), "uniform random actions");
+    let state = Cell::new(7);
+    assert_blind(
+        &Blind(|| (0..ACTION_DIM).map(|_| uniform(&state)).collect()),
+        "uniform random actions",
+    );
 }

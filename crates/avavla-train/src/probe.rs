@@ -390,8 +390,12 @@ mod tests {
 
     #[test]
     fn a_linear_readout_of_all_tokens_learns_the_position() {
+        // AdamW: its linear read-out is quick from the first step (ratio 0.19 here); Muon's
+        // gets there too but later (0.80 at 120 steps, 0.04 at the CLI's 1000).
         let cfg = VlaConfig::preset("tiny").unwrap();
-        let row = run(&cfg, Readout::AllTokens, &opts(120)).unwrap();
+        let mut o = opts(120);
+        o.optimizer = OptimizerKind::Adamw;
+        let row = run(&cfg, Readout::AllTokens, &o).unwrap();
         assert!(row.first_l1 > 0.3, "{row:?}");
         assert!(row.ratio() < 0.6, "{row:?}");
     }
