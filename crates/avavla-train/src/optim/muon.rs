@@ -38,7 +38,8 @@ pub struct Muon {
 }
 
 /// `NS5(g)`: an approximately semi-orthogonal matrix with the singular vectors of the 2-D
-/// `g` (its singular values land in about [0.7, 1.2], which is all Muon needs).
+/// `g` (its singular values land near 1, not on it, which is all Muon needs; the test
+/// checks their mean square).
 pub fn orthogonalise(g: &Tensor) -> Result<Tensor> {
     let (rows, cols) = g.dims2()?;
     let norm = g.sqr()?.sum_all()?.sqrt()?.to_scalar::<f32>()? as f64;
