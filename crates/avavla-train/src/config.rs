@@ -136,7 +136,7 @@ fn d_lr_floor() -> f64 {
     0.1
 }
 fn d_muon_lr() -> f64 {
-    2e-3
+    crate::optim::DEFAULT_MUON_LR
 }
 fn d_muon_momentum() -> f64 {
     0.95

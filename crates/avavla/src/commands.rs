@@ -316,7 +316,7 @@ pub struct ProbeArgs {
     #[arg(long, default_value_t = 1e-3)]
     lr: f64,
     /// Muon's learning rate.
-    #[arg(long, default_value_t = 2e-3)]
+    #[arg(long, default_value_t = avavla_train::optim::DEFAULT_MUON_LR)]
     muon_lr: f64,
     /// Seed of the model init and of the images.
     #[arg(long, default_value_t = 0)]
@@ -363,11 +363,15 @@ pub fn probe(args: ProbeArgs) -> anyhow::Result<()> {
                 })
         })
         .collect::<anyhow::Result<Vec<_>>>()?;
-    let optimizer = match args.optimizer.as_str() {
-        "muon" => OptimizerKind::Muon,
-        "adamw" => OptimizerKind::Adamw,
-        other => anyhow::bail!("unknown --optimizer {other:?} (expected muon or adamw)"),
-    };
+    let optimizer = OptimizerKind::ALL
+        .into_iter()
+        .find(|k| k.name() == args.optimizer)
+        .with_context(|| {
+            format!(
+                "unknown --optimizer {:?} (expected muon or adamw)",
+                args.optimizer
+            )
+        })?;
     let opts = ProbeOptions {
         steps: args.steps,
         batch: args.batch,

@@ -13,7 +13,7 @@ use candle_core::{Tensor, Var};
 use serde::{Deserialize, Serialize};
 
 pub use adamw::AdamW;
-pub use muon::{orthogonalise, Muon};
+pub use muon::Muon;
 
 use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
@@ -29,7 +29,13 @@ pub enum OptimizerKind {
     Muon,
 }
 
+/// Muon's default peak learning rate: the best of those measured with the probe (2e-3 vs
+/// 5e-3 and 2e-2, PyTorch replica, README).
+pub const DEFAULT_MUON_LR: f64 = 2e-3;
+
 impl OptimizerKind {
+    pub const ALL: [OptimizerKind; 2] = [OptimizerKind::Adamw, OptimizerKind::Muon];
+
     pub fn name(&self) -> &'static str {
         match self {
             OptimizerKind::Adamw => "adamw",
@@ -57,7 +63,7 @@ pub fn muon_owns(name: &str, rank: usize, adamw_only: &[String]) -> bool {
 /// AdamW plus, in a `muon` run, Muon for the parameters [`muon_owns`].
 #[derive(Debug, Clone)]
 pub struct Optimizer {
-    pub adamw: AdamW,
+    adamw: AdamW,
     muon: Option<Muon>,
     /// Muon's learning rate over AdamW's (both follow the one schedule).
     muon_lr_ratio: f64,

@@ -42,8 +42,9 @@ pub struct Muon {
 /// checks their mean square).
 pub fn orthogonalise(g: &Tensor) -> Result<Tensor> {
     let (rows, cols) = g.dims2()?;
-    let norm = g.sqr()?.sum_all()?.sqrt()?.to_scalar::<f32>()? as f64;
-    let mut x = (g / (norm + 1e-7))?;
+    // The norm stays a tensor: no device-to-host copy per matrix on the training step.
+    let norm = (g.sqr()?.sum_all()?.sqrt()? + 1e-7)?;
+    let mut x = g.broadcast_div(&norm)?;
     let tall = rows > cols;
     if tall {
         x = x.t()?.contiguous()?;
