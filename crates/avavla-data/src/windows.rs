@@ -12,7 +12,9 @@
 //! episodes shorter than `(T - 1) L_c + 1` frames give no window. With
 //! [`WindowConfig::allow_partial`] every `s` in `[0, len - 1]` is a start and steps past
 //! the end come back with `valid = false`, an all-false mask, and the last frame's
-//! observation (so shapes stay fixed). Shuffling is a pure function of
+//! observation (so shapes stay fixed). [`WindowConfig::max_start`] caps `s` (a policy that
+//! must see an episode's first frames, e.g. a memory task's cue, trains on windows that
+//! start within them). Shuffling is a pure function of
 //! `(seed, epoch)`: ChaCha8 seeded with `seed`, stream `epoch`.
 
 use rand::seq::SliceRandom;
@@ -35,6 +37,8 @@ pub struct WindowConfig {
     pub start_stride: usize,
     /// Also start windows whose last steps run past the episode end (masked).
     pub allow_partial: bool,
+    /// Latest frame a window may start at; `None`: no limit.
+    pub max_start: Option<usize>,
     /// Seed of the per-epoch shuffle.
     pub seed: u64,
 }
@@ -46,6 +50,7 @@ impl Default for WindowConfig {
             chunk: 8,
             start_stride: 1,
             allow_partial: false,
+            max_start: None,
             seed: 0,
         }
     }
@@ -108,6 +113,10 @@ impl<'a> WindowSampler<'a> {
                 ep.frames.checked_sub(1)
             } else {
                 ep.frames.checked_sub(span + 1)
+            };
+            let last_start = match config.max_start {
+                Some(cap) => last_start.map(|l| l.min(cap)),
+                None => last_start,
             };
             if let Some(last) = last_start {
                 windows.extend(

@@ -31,12 +31,27 @@ pub struct EvalOptions {
     pub prune_ratio: f64,
     /// Where to write one omega strip per task (first episode), if anywhere.
     pub strip_dir: Option<PathBuf>,
+    /// Fully observable tasks without their distractors ([`SimConfig::target_only`]): a
+    /// diagnostic of whether a policy can find the target at all.
+    pub target_only: bool,
 }
 
 #[derive(Debug, Clone, Serialize)]
 pub struct TaskResult {
     pub episodes: usize,
     pub successes: usize,
+    /// Failures that chose a wrong candidate (pressed, lifted or filled the wrong one);
+    /// the other failures ran out of time.
+    pub wrong: usize,
+    /// Disagreement with the expert at the episodes' first state (drawn as the
+    /// demonstrations' are): the mean |a - a*| over the translation components (dx, dy,
+    /// dz) of the first chunk, in the normalised action space, where a* is the chunk the
+    /// scripted expert would execute from that state (its privileged view; for memory
+    /// tasks it knows the answer).
+    pub expert_l1_first: f64,
+    /// The same over the later chunks, at states the policy's own actions led to: much
+    /// above `expert_l1_first`, the policy's errors compound off the demonstrations.
+    pub expert_l1_later: f64,
     pub rate: f64,
     pub chance: f64,
     /// 95 % Wilson score interval of the success rate.
@@ -173,19 +188,59 @@ impl ChunkPolicy for ModelPolicy<'_> {
     }
 }
 
-/// Runs `opts.episodes_per_task` episodes of `task`; returns successes.
+/// What [`run_task`] counts.
+#[derive(Default)]
+struct TaskTally {
+    successes: usize,
+    wrong: usize,
+    /// Sums of |a - a*| over translation components, and their numbers: first chunks,
+    /// later chunks.
+    expert_l1: [(f64, usize); 2],
+}
+
+/// Adds the chunk's disagreement with the expert's chunk from `env`'s state (the expert
+/// rolled out on a copy of the episode) to `tally`; `actions` are normalised.
+fn tally_expert_l1(
+    env: &Env,
+    actions: &[Vec<f32>],
+    stats: &UnnormStatistics,
+    tally: &mut (f64, usize),
+) -> anyhow::Result<()> {
+    let mut shadow = env.clone();
+    for a in actions {
+        if shadow.is_done() {
+            break;
+        }
+        let expert = shadow.expert_action();
+        shadow.step(&expert);
+        let mut target = expert.to_vec();
+        stats.action.normalize(&mut target)?;
+        for (p, e) in a.iter().zip(&target).take(3) {
+            tally.0 += (p - e).abs() as f64;
+            tally.1 += 1;
+        }
+    }
+    Ok(())
+}
+
+fn mean((sum, n): (f64, usize)) -> f64 {
+    sum / n.max(1) as f64
+}
+
+/// Runs `opts.episodes_per_task` episodes of `task`.
 fn run_task<P: ChunkPolicy>(
     policy: &P,
     stats: &UnnormStatistics,
     task: &TaskSpec,
     opts: &EvalOptions,
     bar: &ProgressBar,
-) -> anyhow::Result<usize> {
+) -> anyhow::Result<TaskTally> {
     let sim = SimConfig {
+        target_only: opts.target_only,
         image_size: policy.image_size(),
         ..SimConfig::default()
     };
-    let mut successes = 0;
+    let mut tally = TaskTally::default();
     let seeds: Vec<u64> = (0..opts.episodes_per_task as u64)
         .map(|i| opts.seed_base + i)
         .collect();
@@ -229,6 +284,8 @@ fn run_task<P: ChunkPolicy>(
                         last.omega = chunk.omega;
                     }
                 }
+                let later = &mut tally.expert_l1[usize::from(envs[i].t() > 0)];
+                tally_expert_l1(&envs[i], &chunk.actions, stats, later)?;
                 for action in chunk.actions {
                     if envs[i].is_done() {
                         break;
@@ -242,7 +299,8 @@ fn run_task<P: ChunkPolicy>(
                 }
             }
         }
-        successes += envs.iter().filter(|e| e.is_success()).count();
+        tally.successes += envs.iter().filter(|e| e.is_success()).count();
+        tally.wrong += envs.iter().filter(|e| e.is_failed()).count();
         bar.inc(envs.len() as u64);
         if let (Some(dir), false) = (&opts.strip_dir, strip.is_empty()) {
             std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
@@ -255,7 +313,7 @@ fn run_task<P: ChunkPolicy>(
             )?;
         }
     }
-    Ok(successes)
+    Ok(tally)
 }
 
 /// Evaluates `model` on every task of `suite` (pruning `opts.prune_ratio` of its visual
@@ -285,7 +343,8 @@ pub fn evaluate_policy<P: ChunkPolicy>(
     let mut tasks = BTreeMap::new();
     let (mut episodes, mut successes) = (0, 0);
     for task in suite.tasks() {
-        let k = run_task(policy, stats, &task, opts, bar)?;
+        let tally = run_task(policy, stats, &task, opts, bar)?;
+        let k = tally.successes;
         let n = opts.episodes_per_task;
         episodes += n;
         successes += k;
@@ -294,6 +353,9 @@ pub fn evaluate_policy<P: ChunkPolicy>(
             TaskResult {
                 episodes: n,
                 successes: k,
+                wrong: tally.wrong,
+                expert_l1_first: mean(tally.expert_l1[0]),
+                expert_l1_later: mean(tally.expert_l1[1]),
                 rate: k as f64 / n.max(1) as f64,
                 chance: task.chance,
                 ci95: wilson95(k, n),

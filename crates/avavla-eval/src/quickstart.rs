@@ -257,6 +257,7 @@ pub fn run(out: &Path, quick: bool) -> anyhow::Result<Report> {
                 seed_base: EVAL_SEED_BASE,
                 prune_ratio: 0.0,
                 strip_dir: strips.clone().filter(|_| suite == Suite::Memory),
+                target_only: false,
             };
             per_suite.insert(
                 suite.to_string(),
@@ -278,6 +279,7 @@ pub fn run(out: &Path, quick: bool) -> anyhow::Result<Report> {
             seed_base: EVAL_SEED_BASE,
             prune_ratio: ratio,
             strip_dir: None,
+            target_only: false,
         };
         Ok([
             evaluate(full, stats, Suite::Memory, &opts, &bar)?.rate,

@@ -61,7 +61,7 @@ pub fn markdown(r: &Report) -> String {
     for suite in SUITES {
         let _ = writeln!(
             s,
-            "\n## Per task: {suite} (rate %, 95 % interval, chance %)\n"
+            "\n## Per task: {suite} (rate %, 95 % interval, wrong choices; chance %)\n"
         );
         let tasks: Vec<&String> = r.variants["full"][suite].tasks.keys().collect();
         let _ = writeln!(
@@ -76,7 +76,13 @@ pub fn markdown(r: &Report) -> String {
                 .iter()
                 .map(|(v, _, _)| {
                     let t = &r.variants[*v][suite].tasks[task];
-                    format!("{} [{}, {}]", pct(t.rate), pct(t.ci95[0]), pct(t.ci95[1]))
+                    format!(
+                        "{} [{}, {}] w{}",
+                        pct(t.rate),
+                        pct(t.ci95[0]),
+                        pct(t.ci95[1]),
+                        t.wrong
+                    )
                 })
                 .collect();
             let _ = writeln!(s, "| {task} | {} | {} |", pct(chance), cells.join(" | "));

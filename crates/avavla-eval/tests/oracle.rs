@@ -74,6 +74,7 @@ fn evaluate(policy: &impl ChunkPolicy, suite: Suite) -> SuiteResult {
         seed_base: EVAL_SEED_BASE,
         prune_ratio: 0.0,
         strip_dir: None,
+        target_only: false,
     };
     let result = evaluate_policy(policy, statistics(), suite, &opts, &ProgressBar::hidden())
         .unwrap_or_else(|e| panic!("{suite}: {e:#}"));
@@ -264,6 +265,11 @@ fn expert_for_another_answer_never_succeeds_on_memory_tasks() {
             t.successes, 0,
             "memory/{name}: the expert for a wrong answer succeeded"
         );
+        // It reaches its candidate, so every failure is a wrong choice, none a timeout.
+        assert_eq!(
+            t.wrong, t.episodes,
+            "memory/{name}: the expert for a wrong answer was not scored as a wrong choice"
+        );
     }
 }
 
@@ -279,6 +285,12 @@ fn fixed_guess_scores_its_share_of_answers_on_memory_tasks() {
             .filter(|i| Env::new(&task, EVAL_SEED_BASE + i, &sim).answer() == 0)
             .count();
         assert_eq!(t.successes, zeros, "memory/{}", task.name);
+        assert_eq!(
+            t.wrong,
+            t.episodes - zeros,
+            "memory/{}: wrong choices",
+            task.name
+        );
         let [lo, hi] = t.ci95;
         assert!(
             lo <= t.chance && t.chance <= hi,

@@ -72,10 +72,32 @@ fn check_suite(s: &Value, episodes_per_task: u64, what: &str) {
         let what = format!("{what}.tasks.{name}");
         assert_keys(
             object(t, &what),
-            &["episodes", "successes", "rate", "chance", "ci95"],
+            &[
+                "episodes",
+                "successes",
+                "wrong",
+                "expert_l1_first",
+                "expert_l1_later",
+                "rate",
+                "chance",
+                "ci95",
+            ],
             &what,
         );
         let (tn, tk) = check_counts(t, &what);
+        let wrong = t["wrong"]
+            .as_u64()
+            .unwrap_or_else(|| panic!("{what}.wrong: expected a count"));
+        assert!(
+            tk + wrong <= tn,
+            "{what}: {tk} successes + {wrong} wrong > {tn} episodes"
+        );
+        for key in ["expert_l1_first", "expert_l1_later"] {
+            let l1 = t[key]
+                .as_f64()
+                .unwrap_or_else(|| panic!("{what}.{key}: expected a number"));
+            assert!(l1.is_finite() && l1 >= 0.0, "{what}.{key}: {l1}");
+        }
         assert_eq!(tn, episodes_per_task, "{what}: episodes");
         let chance = rate(&t["chance"], &format!("{what}.chance"));
         assert!(chance > 0.0, "{what}: chance {chance}");

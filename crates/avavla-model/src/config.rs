@@ -148,6 +148,11 @@ pub struct VlaConfig {
     pub use_ava: bool,
     /// Action placeholders initialised from the recurrent state r^{t-1} instead of zeros.
     pub state_init: bool,
+    /// FiLM (OpenVLA-OFT+): inside every ViT block, after attention, the activations are
+    /// modulated by the mean prompt embedding, `x * (1 + scale(e)) + shift(e)`, so the
+    /// visual features already depend on the instruction before the LLM sees them.
+    #[serde(default)]
+    pub film: bool,
 }
 
 pub const PRESETS: &[(&str, &str)] = &[

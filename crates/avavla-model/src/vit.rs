@@ -7,6 +7,10 @@
 //! `scale_factor` as in the OFT checkpoints. The last block, the final norm and SigLIP's
 //! pooling head exist in those checkpoints but never run; they are not built here and the
 //! checkpoint loader skips them by name (see [`unused_checkpoint_prefixes`]).
+//!
+//! With [`VlaConfig::film`] every block also holds OFT+'s FiLM projections `scale` and
+//! `shift` (LLM width -> ViT width) of the mean prompt embedding. (OFT+'s wrapper nests
+//! the timm block under `blocks.N.block.`; here the block keeps its plain timm names.)
 
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
@@ -38,12 +42,15 @@ struct Block {
     fc1: Linear,
     fc2: Linear,
     ls2: Option<Tensor>,
+    /// FiLM's `scale` and `shift` projections, when on.
+    film: Option<(Linear, Linear)>,
     heads: usize,
     kind: VitKind,
 }
 
 impl Block {
-    fn new(vb: VarBuilder, cfg: &VitConfig) -> Result<Self> {
+    /// `film`: the LLM width when FiLM is on.
+    fn new(vb: VarBuilder, cfg: &VitConfig, film: Option<usize>) -> Result<Self> {
         let d = cfg.hidden;
         let layer_scale = |name: &str| -> Result<Option<Tensor>> {
             match cfg.kind {
@@ -64,12 +71,21 @@ impl Block {
             fc1: Linear::new(vb.pp("mlp.fc1"), d, cfg.mlp_hidden, true)?,
             fc2: Linear::new(vb.pp("mlp.fc2"), cfg.mlp_hidden, d, true)?,
             ls2: layer_scale("ls2")?,
+            film: film
+                .map(|e| -> Result<_> {
+                    Ok((
+                        Linear::new(vb.pp("scale"), e, d, true)?,
+                        Linear::new(vb.pp("shift"), e, d, true)?,
+                    ))
+                })
+                .transpose()?,
             heads: cfg.heads,
             kind: cfg.kind,
         })
     }
 
-    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+    /// `language`: (N, LLM width) mean prompt embedding, used when FiLM is on.
+    fn forward(&self, x: &Tensor, language: Option<&Tensor>) -> Result<Tensor> {
         let (b, l, d) = x.dims3()?;
         let qkv = self.qkv.forward(&self.norm1.forward(x)?)?;
         let qkv = qkv
@@ -77,7 +93,12 @@ impl Block {
             .permute((2, 0, 3, 1, 4))?;
         let attn = ops::attention(&qkv.get(0)?, &qkv.get(1)?, &qkv.get(2)?, None)?;
         let attn = self.proj.forward(&ops::merge_heads(&attn)?)?;
-        let x = (x + scale(attn, &self.ls1)?)?;
+        let mut x = (x + scale(attn, &self.ls1)?)?;
+        if let (Some((scale, shift)), Some(e)) = (&self.film, language) {
+            let gamma = (scale.forward(e)? + 1.0)?.unsqueeze(1)?;
+            let beta = shift.forward(e)?.unsqueeze(1)?;
+            x = x.broadcast_mul(&gamma)?.broadcast_add(&beta)?;
+        }
         let h = self.fc1.forward(&self.norm2.forward(&x)?)?;
         let h = match self.kind {
             VitKind::Dinov2 => h.gelu_erf()?,
@@ -113,7 +134,14 @@ pub struct Vit {
 }
 
 impl Vit {
-    pub fn new(vb: VarBuilder, cfg: &VitConfig, image_size: usize, patch: usize) -> Result<Self> {
+    /// `film`: the LLM width when FiLM is on (see [`VlaConfig::film`]).
+    pub fn new(
+        vb: VarBuilder,
+        cfg: &VitConfig,
+        image_size: usize,
+        patch: usize,
+        film: Option<usize>,
+    ) -> Result<Self> {
         let d = cfg.hidden;
         let patches = (image_size / patch) * (image_size / patch);
         let pe = vb.pp("patch_embed.proj");
@@ -139,7 +167,7 @@ impl Vit {
         let pos_embed = vb.get_with_hints((1, patches, d), "pos_embed", ops::EMBEDDING_INIT)?;
         // Only the blocks up to the second-to-last run: features are its output.
         let blocks = (0..cfg.layers - 1)
-            .map(|i| Block::new(vb.pp(format!("blocks.{i}")), cfg))
+            .map(|i| Block::new(vb.pp(format!("blocks.{i}")), cfg, film))
             .collect::<Result<Vec<_>>>()?;
         let (mean, std) = pixel_mean_std(cfg.kind);
         let dev = vb.device();
@@ -156,8 +184,9 @@ impl Vit {
         })
     }
 
-    /// `pixels`: (N, 3, H, W) in [0, 1]. Returns patch features (N, patches, hidden).
-    pub fn forward(&self, pixels: &Tensor) -> Result<Tensor> {
+    /// `pixels`: (N, 3, H, W) in [0, 1]; `language`: (N, LLM width), FiLM's input.
+    /// Returns patch features (N, patches, hidden).
+    pub fn forward(&self, pixels: &Tensor, language: Option<&Tensor>) -> Result<Tensor> {
         let (n, c, h, w) = pixels.dims4()?;
         let p = self.patch;
         let (gh, gw) = (h / p, w / p);
@@ -179,7 +208,7 @@ impl Vit {
             None => x,
         };
         for block in &self.blocks {
-            x = block.forward(&x)?;
+            x = block.forward(&x, language)?;
         }
         x.narrow(1, self.cfg.prefix_tokens(), gh * gw)
     }
@@ -197,20 +226,31 @@ impl VisionBackbone {
             .vision
             .iter()
             .zip(BRANCH_PREFIXES)
-            .map(|(v, prefix)| Vit::new(vb.pp(prefix), v, cfg.image_size, cfg.patch_size))
+            .map(|(v, prefix)| {
+                let film = cfg.film.then_some(cfg.llm.hidden);
+                Vit::new(vb.pp(prefix), v, cfg.image_size, cfg.patch_size, film)
+            })
             .collect::<Result<Vec<_>>>()?;
         Ok(Self { branches })
     }
 
-    /// `pixels`: (N, 3, H, W) in [0, 1] -> (N, patches, sum of branch widths).
-    pub fn forward(&self, pixels: &Tensor) -> Result<Tensor> {
+    /// `pixels`: (N, 3, H, W) in [0, 1] -> (N, patches, sum of branch widths);
+    /// `language`: (N, LLM width), the mean prompt embedding FiLM reads (ignored without).
+    pub fn forward(&self, pixels: &Tensor, language: Option<&Tensor>) -> Result<Tensor> {
         let feats = self
             .branches
             .iter()
-            .map(|b| b.forward(pixels))
+            .map(|b| b.forward(pixels, language))
             .collect::<Result<Vec<_>>>()?;
         Tensor::cat(&feats, 2)
     }
+}
+
+/// Whether `name` is one of FiLM's projections (`...blocks.N.scale|shift.*`, see
+/// [`VlaConfig::film`]).
+pub fn is_film_parameter(name: &str) -> bool {
+    BRANCH_PREFIXES.iter().any(|p| name.starts_with(p))
+        && (name.contains(".scale.") || name.contains(".shift."))
 }
 
 /// Tensor-name prefixes present in OpenVLA-OFT checkpoints that this model never runs.

@@ -137,16 +137,27 @@ impl Vla {
         let (b, cams, c, h, w) = inputs.pixels.dims5()?;
         let (l_i, l_a, d) = (cfg.visual_tokens(), cfg.action_tokens(), cfg.llm.hidden);
 
-        // z_I^t: (B, L_I, d), cameras in order, patches row-major inside each camera.
-        let feats = self
-            .vision
-            .forward(&inputs.pixels.reshape((b * cams, c, h, w))?)?;
-        let feats = feats.reshape((b, l_i, cfg.vision_dim()))?;
-        let visual = self.projector.forward(&feats)?;
-
         let prompt = self.llm.embed(&inputs.prompt_ids)?;
         let ls = inputs.prompt_ids.dim(1)?;
         let prompt_mask = prompt_mask(&inputs.prompt_lens, ls, dev)?;
+
+        // FiLM's input: the mean embedding of the real prompt tokens, once per image.
+        let language = if cfg.film {
+            let sum = prompt.broadcast_mul(&prompt_mask.unsqueeze(2)?)?.sum(1)?;
+            let mean = sum.broadcast_div(&prompt_mask.sum_keepdim(1)?.clamp(1.0, f64::MAX)?)?;
+            Some(
+                mean.unsqueeze(1)?
+                    .repeat((1, cams, 1))?
+                    .reshape((b * cams, d))?,
+            )
+        } else {
+            None
+        };
+        // z_I^t: (B, L_I, d), cameras in order, patches row-major inside each camera.
+        let pixels = inputs.pixels.reshape((b * cams, c, h, w))?;
+        let feats = self.vision.forward(&pixels, language.as_ref())?;
+        let feats = feats.reshape((b, l_i, cfg.vision_dim()))?;
+        let visual = self.projector.forward(&feats)?;
 
         let omega = match &self.ava {
             Some(ava) => Some(

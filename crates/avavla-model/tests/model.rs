@@ -512,11 +512,84 @@ fn bad_observations_get_named_errors() {
     assert!(policy.step(&good).is_err());
 }
 
+/// FiLM (OFT+): zero projections leave the vision backbone exactly as without FiLM (the
+/// same weights read by a backbone built without it: `x * (1 + 0) + 0`), random ones make
+/// its features depend on the language embedding, deterministically.
+#[test]
+fn film_modulates_the_visual_features_by_the_language_embedding() {
+    use avavla_model::vit::VisionBackbone;
+    use candle_nn::{VarBuilder, VarMap};
+    let dev = Device::Cpu;
+    let mut cfg = tiny_config(false, false);
+    cfg.film = true;
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, candle_core::DType::F32, &dev);
+    let with_film = VisionBackbone::new(vb.clone(), &cfg).unwrap();
+    let plain = VisionBackbone::new(
+        vb,
+        &VlaConfig {
+            film: false,
+            ..cfg.clone()
+        },
+    )
+    .unwrap();
+    let n = 2;
+    let pixels = Tensor::rand(0f32, 1.0, (n, 3, cfg.image_size, cfg.image_size), &dev).unwrap();
+    let lang = |seed: f32| {
+        (Tensor::ones((n, cfg.llm.hidden), candle_core::DType::F32, &dev).unwrap() * seed as f64)
+            .unwrap()
+    };
+    let max_diff = |a: &Tensor, b: &Tensor| -> f32 {
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar()
+            .unwrap()
+    };
+    let film_vars: Vec<Var> = {
+        let data = varmap.data().lock().unwrap();
+        data.iter()
+            .filter(|(name, _)| avavla_model::vit::is_film_parameter(name))
+            .map(|(_, v)| v.clone())
+            .collect()
+    };
+    assert_eq!(
+        film_vars.len(),
+        4 * (cfg.vision.iter().map(|v| v.layers - 1).sum::<usize>())
+    );
+    for v in &film_vars {
+        v.set(&v.as_tensor().zeros_like().unwrap()).unwrap();
+    }
+    let base = plain.forward(&pixels, None).unwrap();
+    let zero = with_film.forward(&pixels, Some(&lang(0.7))).unwrap();
+    assert!(
+        max_diff(&base, &zero) == 0.0,
+        "zero FiLM changed the features"
+    );
+    for v in &film_vars {
+        let t = v.as_tensor();
+        v.set(&Tensor::randn(0f32, 0.3, t.shape(), &dev).unwrap())
+            .unwrap();
+    }
+    let a = with_film.forward(&pixels, Some(&lang(0.7))).unwrap();
+    let b = with_film.forward(&pixels, Some(&lang(-0.4))).unwrap();
+    assert!(
+        max_diff(&a, &b) > 1e-3,
+        "the language embedding did not reach the features"
+    );
+    assert!(max_diff(&a, &with_film.forward(&pixels, Some(&lang(0.7))).unwrap()) == 0.0);
+}
+
 #[test]
 fn every_trainable_parameter_gets_a_gradient() {
     // Two recurrent steps so that B and the AVA state path are exercised: at t = 0 the
     // state is r^-1 = 0, at t = 1 it is B(h^0).
-    let cfg = tiny_config(true, true);
+    // FiLM on too, so that its projections are checked.
+    let mut cfg = tiny_config(true, true);
+    cfg.film = true;
     let tok = tokenizer();
     let (vla, varmap) = init_model(&cfg, &tok, 4, &Device::Cpu).unwrap();
     let model = VlaModel::new(cfg.clone(), vla, tok, Device::Cpu);

@@ -21,6 +21,10 @@ pub struct SimConfig {
     /// Supersampling factor per axis (1 = none): smooths edges so that sub-pixel motion
     /// shows as gradual colour change instead of jumps.
     pub supersample: usize,
+    /// Fully observable tasks only: the scene holds just the objects the goal names (the
+    /// target block and bowl, button or cup), no distractors. See [`crate::tasks`].
+    #[serde(default)]
+    pub target_only: bool,
 }
 
 impl Default for SimConfig {
@@ -29,6 +33,7 @@ impl Default for SimConfig {
             image_size: 64,
             max_step: 0.02,
             supersample: 2,
+            target_only: false,
         }
     }
 }
@@ -96,7 +101,7 @@ impl Env {
         } else {
             SimConfig::default().max_step
         };
-        let s = tasks::build(task, seed, answer, max_step);
+        let s = tasks::build(task, seed, answer, max_step, cfg.target_only);
         Env {
             task: *task,
             cfg: cfg.clone(),

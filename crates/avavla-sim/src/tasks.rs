@@ -273,9 +273,35 @@ fn fill(template: &str, words: &[&str]) -> String {
     s
 }
 
+/// The goal's objects only, with the goal re-indexed into them.
+fn only_goal_objects(objects: Vec<Object>, goal: Goal) -> (Vec<Object>, Goal) {
+    let keep = match goal {
+        Goal::Place { block, bowl } => vec![block, bowl],
+        Goal::Press { button } => vec![button],
+        Goal::Lift { cup } => vec![cup],
+    };
+    let objects = keep.iter().map(|&i| objects[i].clone()).collect();
+    let goal = match goal {
+        Goal::Place { .. } => Goal::Place { block: 0, bowl: 1 },
+        Goal::Press { .. } => Goal::Press { button: 0 },
+        Goal::Lift { .. } => Goal::Lift { cup: 0 },
+    };
+    (objects, goal)
+}
+
 /// Sample the scene of `task` for `seed`; `answer` overrides the hidden answer (taken
-/// modulo the number of candidates).
-pub(crate) fn build(task: &TaskSpec, seed: u64, answer: Option<usize>, max_step: f32) -> Setup {
+/// modulo the number of candidates). `target_only` drops a fully observable task's
+/// distractors (the same layout otherwise): a scene with one candidate has a first-order
+/// signal (where the object is) that a scene whose candidates always fill every slot
+/// lacks, since there only the pairing of the instruction's colour with a slot says where
+/// to go.
+pub(crate) fn build(
+    task: &TaskSpec,
+    seed: u64,
+    answer: Option<usize>,
+    max_step: f32,
+    target_only: bool,
+) -> Setup {
     let mut layout = ChaCha8Rng::seed_from_u64(seed);
     layout.set_stream(0);
     let mut hidden = ChaCha8Rng::seed_from_u64(seed);
@@ -376,6 +402,11 @@ pub(crate) fn build(task: &TaskSpec, seed: u64, answer: Option<usize>, max_step:
                 task.kind.template().to_string(),
             )
         }
+    };
+    let (objects, goal) = if target_only && task.suite == Suite::Mdp {
+        only_goal_objects(objects, goal)
+    } else {
+        (objects, goal)
     };
     let mut world = World {
         gripper,

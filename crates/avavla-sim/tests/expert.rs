@@ -66,3 +66,48 @@ fn every_answer_is_solvable() {
         }
     }
 }
+
+/// `target_only` scenes: a fully observable task keeps only its goal's objects (one
+/// button or cup, or the target block and bowl), the same start pose and instruction, and
+/// the expert still solves it; memory tasks are unchanged.
+#[test]
+fn target_only_scenes_keep_the_goal_objects_and_stay_solvable() {
+    use avavla_sim::Suite;
+    let full = SimConfig::default();
+    let solo = SimConfig {
+        target_only: true,
+        ..SimConfig::default()
+    };
+    for task in TASKS.iter() {
+        for seed in 0..10 {
+            let (a, mut b) = (Env::new(task, seed, &full), Env::new(task, seed, &solo));
+            assert_eq!(a.instruction(), b.instruction());
+            assert_eq!(a.world().gripper.pos, b.world().gripper.pos);
+            let kept = b.world().objects.len();
+            match task.suite {
+                Suite::Mdp => {
+                    let expected = if task.num_candidates == 4 { 2 } else { 1 };
+                    assert_eq!(kept, expected, "{} seed {seed}", task.name);
+                    // The kept objects are the full scene's goal objects, in place.
+                    for o in &b.world().objects {
+                        assert!(a
+                            .world()
+                            .objects
+                            .iter()
+                            .any(|f| f.pos == o.pos && f.color == o.color));
+                    }
+                }
+                Suite::Memory => assert_eq!(kept, a.world().objects.len()),
+            }
+            while !b.is_done() {
+                let act = b.expert_action();
+                b.step(&act);
+            }
+            assert!(
+                b.is_success(),
+                "{} seed {seed}: expert failed alone",
+                task.name
+            );
+        }
+    }
+}

@@ -21,6 +21,7 @@ use avavla_model::vla::StepInputs;
 use avavla_model::{PromptTokenizer, VlaConfig};
 use candle_core::{Device, Tensor};
 
+use crate::config::DataConfig;
 use crate::error::{Result, TrainError};
 
 /// One policy step of a batch of windows, as model inputs and loss targets.
@@ -115,21 +116,16 @@ impl PreparedData {
         })
     }
 
-    /// A batcher cutting windows of `steps` policy steps.
-    pub fn batcher(
-        &self,
-        steps: usize,
-        start_stride: usize,
-        allow_partial: bool,
-        seed: u64,
-    ) -> Result<Batcher<'_>> {
+    /// A batcher cutting windows of `steps` policy steps where `data` lets them start.
+    pub fn batcher(&self, steps: usize, data: &DataConfig, seed: u64) -> Result<Batcher<'_>> {
         let sampler = WindowSampler::new(
             &self.meta,
             WindowConfig {
                 steps,
                 chunk: self.chunk,
-                start_stride,
-                allow_partial,
+                start_stride: data.start_stride,
+                allow_partial: data.allow_partial,
+                max_start: data.max_start,
                 seed,
             },
         )?;

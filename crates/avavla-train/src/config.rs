@@ -37,6 +37,9 @@ pub struct ModelSource {
     /// Overrides the model config's `state_init`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub state_init: Option<bool>,
+    /// Overrides the model config's `film` (OFT+'s language-conditioned ViT).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub film: Option<bool>,
 }
 
 impl ModelSource {
@@ -47,6 +50,9 @@ impl ModelSource {
         }
         if let Some(v) = self.state_init {
             cfg.state_init = v;
+        }
+        if let Some(v) = self.film {
+            cfg.film = v;
         }
     }
 }
@@ -70,6 +76,9 @@ pub struct DataConfig {
     /// Also train on windows that run past the episode end (their missing steps are
     /// masked out of the loss).
     pub allow_partial: bool,
+    /// Latest frame a window may start at (default: no limit).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub max_start: Option<usize>,
 }
 
 impl Default for DataConfig {
@@ -80,6 +89,7 @@ impl Default for DataConfig {
             action_mask: None,
             start_stride: 1,
             allow_partial: false,
+            max_start: None,
         }
     }
 }

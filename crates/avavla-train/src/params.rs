@@ -20,7 +20,7 @@ use avavla_model::checkpoint::{
     init_model, parameter_shapes, read_config_and_tokenizer, special_tokens, varmap_tensors,
     SeededInit, WEIGHTS_FILE,
 };
-use avavla_model::vit::unused_checkpoint_prefixes;
+use avavla_model::vit::{is_film_parameter, unused_checkpoint_prefixes};
 use avavla_model::vla::Vla;
 use avavla_model::{PromptTokenizer, VlaConfig};
 use candle_core::{DType, Device, Shape, Tensor, Var};
@@ -375,7 +375,8 @@ pub fn initial_parameters(
     cfg.model.apply_overrides(&mut model_cfg);
     let weights = dir.join(WEIGHTS_FILE);
     let mut loaded = load_safetensors(&weights, device)?;
-    // Parameters the checkpoint lacks come from a seeded init, but only the AVA parts.
+    // Parameters the checkpoint lacks come from a seeded init, but only the parts added
+    // on top of it: AVA's, and FiLM's when `film` is switched on for the run (OFT+).
     let (_, varmap) = init_model(&model_cfg, &tokenizer, cfg.seed, device)?;
     let fresh = varmap_tensors(&varmap);
     let ignorable = unused_checkpoint_prefixes(&model_cfg);
@@ -386,7 +387,9 @@ pub fn initial_parameters(
             Some(t) => {
                 params.insert(name, t.to_dtype(DType::F32)?);
             }
-            None if AVA_PREFIXES.iter().any(|p| name.starts_with(p)) => {
+            None if AVA_PREFIXES.iter().any(|p| name.starts_with(p))
+                || is_film_parameter(&name) =>
+            {
                 tracing::info!("{name}: not in the init checkpoint, freshly initialised");
                 params.insert(name.clone(), fresh[&name].clone());
             }

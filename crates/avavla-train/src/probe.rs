@@ -269,7 +269,7 @@ pub fn run(cfg: &VlaConfig, readout: Readout, opts: &ProbeOptions) -> Result<Pro
             }
             Some(head) => {
                 let (cams, c, s) = (cfg.cameras.len(), 3, cfg.image_size);
-                let feats = vision.forward(&inputs.pixels.reshape((b * cams, c, s, s))?)?;
+                let feats = vision.forward(&inputs.pixels.reshape((b * cams, c, s, s))?, None)?;
                 let tokens = projector.forward(&feats.reshape((
                     b,
                     cfg.visual_tokens(),

@@ -206,12 +206,7 @@ pub fn train_dataset(
         stats.get(&unnorm_key)?.clone(),
         &device,
     )?;
-    let mut batcher = prepared.batcher(
-        cfg.window,
-        cfg.data.start_stride,
-        cfg.data.allow_partial,
-        cfg.seed,
-    )?;
+    let mut batcher = prepared.batcher(cfg.window, &cfg.data, cfg.seed)?;
     let fingerprint = DatasetFingerprint {
         episodes: dataset.episodes.len(),
         frames: dataset.num_frames(),

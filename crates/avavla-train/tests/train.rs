@@ -13,7 +13,7 @@ use avavla_train::batch::PreparedData;
 use avavla_train::checkpoint::{step_dir, FINAL_DIR, LATEST_FILE};
 use avavla_train::loss::{run_window, step_loss, LossOptions, StepLoss};
 use avavla_train::params::{initial_parameters, ParamStore};
-use avavla_train::{merge, train, train_dataset, TrainConfig, TrainOptions};
+use avavla_train::{merge, train, train_dataset, DataConfig, TrainConfig, TrainOptions};
 use candle_core::{DType, Device, Tensor, Var};
 use common::{open, sim_dataset, tiny_config};
 
@@ -25,6 +25,15 @@ fn quiet() -> TrainOptions {
 }
 
 /// Sum of squares of the gradient of `loss` w.r.t. `x`; 0 when there is no path.
+/// Windows every `start_stride` frames, past the episode end too when `allow_partial`.
+fn stride(start_stride: usize, allow_partial: bool) -> DataConfig {
+    DataConfig {
+        start_stride,
+        allow_partial,
+        ..Default::default()
+    }
+}
+
 fn grad_sq(loss: &Tensor, x: &Var) -> f32 {
     let grads = loss.backward().unwrap();
     grads
@@ -78,7 +87,7 @@ fn detach_stops_the_gradient_between_segments_and_the_state_carries_it_within() 
     // computation (for s > t only through the recurrent state).
     let (_tmp, ds, cfg, model_cfg, tok, params, prepared) = one_episode(33, 2);
     let dev = Device::Cpu;
-    let mut batcher = prepared.batcher(4, 8, false, 0).unwrap();
+    let mut batcher = prepared.batcher(4, &stride(8, false), 0).unwrap();
     let refs = batcher.micro_batch(0, 2);
     let mut batch = batcher.load(&refs).unwrap();
     let pixel_vars: Vec<Var> = batch
@@ -192,7 +201,7 @@ fn steps_past_every_window_end_are_skipped_because_their_loss_is_exactly_zero() 
     // are real, steps 3 and 4 are padding for the whole batch.
     let (_tmp, _, cfg, model_cfg, tok, params, prepared) = one_episode(17, 1);
     let dev = Device::Cpu;
-    let mut batcher = prepared.batcher(5, usize::MAX, true, 0).unwrap();
+    let mut batcher = prepared.batcher(5, &stride(usize::MAX, true), 0).unwrap();
     let refs = batcher.micro_batch(0, 1);
     let batch = batcher.load(&refs).unwrap();
     let valid: Vec<usize> = batch.steps.iter().map(|s| s.valid_count).collect();
@@ -629,6 +638,38 @@ fn copy_dir(from: &Path, to: &Path) {
             copy_dir(&entry.path(), &target);
         } else {
             std::fs::copy(entry.path(), target).unwrap();
+        }
+    }
+}
+
+/// OFT+'s recipe: FiLM switched on for a run that starts from a checkpoint without it.
+/// Its projections are freshly initialised, every other tensor is the checkpoint's.
+#[test]
+fn film_switched_on_over_an_init_checkpoint_starts_its_projections_fresh() {
+    let tmp = tempfile::tempdir().unwrap();
+    let dev = Device::Cpu;
+    let model_cfg = VlaConfig::preset("tiny").unwrap();
+    let tok = PromptTokenizer::word_level(avavla_sim::vocabulary()).unwrap();
+    let (_, varmap) = init_model(&model_cfg, &tok, 11, &dev).unwrap();
+    let init_dir = tmp.path().join("init");
+    let saved = varmap_tensors(&varmap);
+    save_checkpoint(&init_dir, &model_cfg, &saved, &tok).unwrap();
+    let text = format!(
+        "steps = 1\nbatch_size = 1\n[model]\ninit_checkpoint = \"{}\"\nfilm = true\n",
+        init_dir.display()
+    );
+    let cfg = TrainConfig::from_toml(&text, "film test").unwrap();
+    let (run_cfg, _, params) = initial_parameters(&cfg, &[], &dev).unwrap();
+    assert!(run_cfg.film);
+    let film: Vec<&String> = params
+        .keys()
+        .filter(|k| avavla_model::vit::is_film_parameter(k))
+        .collect();
+    assert!(!film.is_empty(), "no FiLM parameters in the run");
+    for (name, t) in &params {
+        match saved.get(name) {
+            Some(s) => assert_eq!(max_diff(s, t), 0.0, "{name} differs from the checkpoint"),
+            None => assert!(film.contains(&name), "{name} is neither loaded nor FiLM's"),
         }
     }
 }

@@ -204,6 +204,10 @@ pub struct EvalArgs {
     /// Write an omega heatmap strip of the first episode of every task here.
     #[arg(long)]
     strips: Option<PathBuf>,
+    /// Fully observable tasks without their distractors (only the goal's objects): can
+    /// the policy find its target at all?
+    #[arg(long)]
+    target_only: bool,
 }
 
 pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
@@ -216,6 +220,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         seed_base: avavla_eval::closed_loop::EVAL_SEED_BASE,
         prune_ratio: args.prune,
         strip_dir: args.strips.clone(),
+        target_only: args.target_only,
     };
     let total: usize = suites.iter().map(|s| s.tasks().len() * args.episodes).sum();
     let bar = indicatif::ProgressBar::new(total as u64).with_style(
@@ -229,8 +234,10 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
             println!("suite {suite}: {}/{} = {:.1} %", r.successes, r.episodes, 100.0 * r.rate);
             for (name, t) in &r.tasks {
                 println!(
-                    "  {name:<14} {:>3}/{:<3} {:>5.1} %  95% CI [{:>5.1}, {:>5.1}]  chance {:>5.1} %",
-                    t.successes, t.episodes, 100.0 * t.rate, 100.0 * t.ci95[0], 100.0 * t.ci95[1], 100.0 * t.chance
+                    "  {name:<14} {:>3}/{:<3} {:>5.1} %  95% CI [{:>5.1}, {:>5.1}]  chance {:>5.1} %  \
+                     wrong choice {:>3}, out of time {:>3}, L1 to the expert {:.3} first chunk, {:.3} later",
+                    t.successes, t.episodes, 100.0 * t.rate, 100.0 * t.ci95[0], 100.0 * t.ci95[1], 100.0 * t.chance,
+                    t.wrong, t.episodes - t.successes - t.wrong, t.expert_l1_first, t.expert_l1_later
                 );
             }
         });

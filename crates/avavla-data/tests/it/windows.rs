@@ -146,6 +146,34 @@ fn partial_windows_mask_steps_past_the_end() {
     }
 }
 
+/// Purpose: `max_start` keeps only the windows starting at or before it, in every
+/// episode, and composes with the stride.
+#[test]
+fn max_start_caps_where_windows_start() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds = write_windows_dataset(dir.path());
+    let cfg = |start_stride| WindowConfig {
+        allow_partial: true,
+        start_stride,
+        max_start: Some(7),
+        ..WindowConfig::default()
+    };
+    let starts = |s: &WindowSampler| {
+        s.windows()
+            .iter()
+            .map(|w| (w.episode, w.start))
+            .collect::<Vec<_>>()
+    };
+    let every = WindowSampler::new(&ds, cfg(1)).unwrap();
+    let expected: Vec<(usize, usize)> = (0..2).flat_map(|e| (0..=7).map(move |s| (e, s))).collect();
+    assert_eq!(starts(&every), expected);
+    let strided = WindowSampler::new(&ds, cfg(3)).unwrap();
+    assert_eq!(
+        starts(&strided),
+        vec![(0, 0), (0, 3), (0, 6), (1, 0), (1, 3), (1, 6)]
+    );
+}
+
 /// Purpose: the epoch order is a permutation of all windows, repeats for the same (seed,
 /// epoch), and changes with the epoch and the seed; batches cover it in order.
 #[test]
