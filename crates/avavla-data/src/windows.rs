@@ -114,10 +114,7 @@ impl<'a> WindowSampler<'a> {
             } else {
                 ep.frames.checked_sub(span + 1)
             };
-            let last_start = match config.max_start {
-                Some(cap) => last_start.map(|l| l.min(cap)),
-                None => last_start,
-            };
+            let last_start = last_start.map(|l| config.max_start.map_or(l, |cap| l.min(cap)));
             if let Some(last) = last_start {
                 windows.extend(
                     (0..=last)
