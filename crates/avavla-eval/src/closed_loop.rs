@@ -77,6 +77,19 @@ pub fn wilson95(k: usize, n: usize) -> [f64; 2] {
     [(centre - half).max(0.0), (centre + half).min(1.0)]
 }
 
+/// The simulator's camera images as the model's.
+pub(crate) fn camera_images(obs: &avavla_sim::Observation) -> Vec<CameraImage> {
+    obs.images
+        .iter()
+        .map(|px| CameraImage {
+            width: obs.image_size,
+            height: obs.image_size,
+            channels: 3,
+            pixels: px.clone(),
+        })
+        .collect()
+}
+
 /// The simulator's observation as the policy's, with proprio normalised.
 pub fn to_policy_observation(
     env: &Env,
@@ -85,16 +98,7 @@ pub fn to_policy_observation(
     let obs = env.observe();
     let mut proprio = obs.proprio.to_vec();
     stats.proprio.normalize(&mut proprio)?;
-    let images = obs
-        .images
-        .iter()
-        .map(|px| CameraImage {
-            width: obs.image_size,
-            height: obs.image_size,
-            channels: 3,
-            pixels: px.clone(),
-        })
-        .collect();
+    let images = camera_images(&obs);
     Ok((
         Observation {
             images,

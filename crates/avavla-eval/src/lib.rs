@@ -4,10 +4,14 @@
 //! [`closed_loop`] runs a checkpoint (through `VlaModel::step_batch`), or any other
 //! [`closed_loop::ChunkPolicy`], in the simulator and scores it per task with 95 %
 //! intervals; [`strip`] renders labelled omega heatmaps over the camera images;
-//! [`quickstart`] runs the whole ablation and [`report`] writes its files.
+//! [`quickstart`] runs the whole ablation and [`report`] writes its files;
+//! [`probe_scene`] gives `avavla probe` the simulator's scenes and [`pretrain`] makes the
+//! quickstart's pretrained base from them.
 
 pub mod closed_loop;
 pub mod demos;
+pub mod pretrain;
+pub mod probe_scene;
 pub mod quickstart;
 pub mod report;
 pub mod strip;

@@ -16,6 +16,8 @@ use avavla_data::{Dataset, FeatureMap};
 use avavla_model::bench::{measure_step, random_observation};
 use avavla_model::VlaModel;
 use avavla_sim::{SimConfig, Suite};
+use avavla_train::grounding::GroundingConfig;
+use avavla_train::optim::OptimizerKind;
 use avavla_train::{train_dataset, TrainConfig, TrainOptions};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
@@ -59,10 +61,12 @@ impl Plan {
             }
         } else {
             // Sized for the budget on 2 cores: two variants train side by side at about
-            // 2.8 (full) to 3.3 (OFT) steps per second each under Muon; the whole run took
-            // 551 s on the 2-core development machine (README's status note).
+            // 2.0 (full) to 2.8 (OFT) steps per second each under Muon. 4,000 episodes
+            // (about 100,000 frames, written in 10 s): fine-tuned from the base on 700,
+            // the OFT variant reached mdp 16.7 %, on 4,000 45-50 % on lift_cup and
+            // press_button (one run each, base1000 of the notes).
             Plan {
-                demo_episodes: 700,
+                demo_episodes: 4000,
                 train_steps: 800,
                 batch_size: 4,
                 eval_episodes_per_task: 20,
@@ -101,12 +105,23 @@ pub struct Report {
     pub kernel_threads: usize,
 }
 
-/// The training recipe every variant shares. Windows start at frame 0 of each episode
-/// and span `WINDOW` policy steps (past-the-end steps masked), so that every window holds
-/// a memory task's cue and the state is trained the way the policy runs, from r^{-1} = 0
-/// at the episode start; `WINDOW` covers the longest expert episode (44 frames).
-fn train_config(plan: &Plan, use_ava: bool, state_init: bool) -> anyhow::Result<TrainConfig> {
+/// The training recipe every variant shares: a fine-tune of the pretrained base `base`
+/// (see [`crate::pretrain`]; the AVA module and the state MLP start fresh from the run's
+/// seed) with Muon, as from scratch, and the grounding loss. Windows start at frame 0 of
+/// each episode and span `WINDOW` policy steps (past-the-end steps masked), so that every
+/// window holds a memory task's cue and the state is trained the way the policy runs,
+/// from r^{-1} = 0 at the episode start; `WINDOW` covers the longest expert episode (44
+/// frames).
+fn train_config(
+    plan: &Plan,
+    base: &Path,
+    use_ava: bool,
+    state_init: bool,
+) -> anyhow::Result<TrainConfig> {
     let mut cfg = TrainConfig::for_preset(PRESET, plan.train_steps, plan.batch_size);
+    cfg.model.preset = None;
+    cfg.model.init_checkpoint = Some(base.to_path_buf());
+    cfg.optimizer = Some(OptimizerKind::Muon);
     cfg.model.use_ava = Some(use_ava);
     cfg.model.state_init = Some(state_init);
     cfg.window = WINDOW;
@@ -116,8 +131,32 @@ fn train_config(plan: &Plan, use_ava: bool, state_init: bool) -> anyhow::Result<
     cfg.checkpoint_every = 0;
     cfg.keep_last = 1;
     cfg.log_every = (plan.train_steps / 50).max(1);
+    cfg.grounding = Some(sim_grounding());
     Ok(cfg)
 }
+
+/// The grounding loss over the simulator's named colours (see
+/// `avavla_train::grounding`): the same for every variant.
+pub fn sim_grounding() -> GroundingConfig {
+    GroundingConfig {
+        weight: GROUNDING_WEIGHT,
+        colours: sim_colours()
+            .into_iter()
+            .map(|(w, c)| (w.to_string(), c))
+            .collect(),
+    }
+}
+
+/// The simulator's colour words and their sRGB bytes.
+pub fn sim_colours() -> Vec<(&'static str, [u8; 3])> {
+    avavla_sim::tasks::PALETTE
+        .iter()
+        .map(|(word, rgb)| (*word, rgb.map(|v| (v * 255.0).round() as u8)))
+        .collect()
+}
+
+/// Weight of the grounding loss next to the action L1.
+pub const GROUNDING_WEIGHT: f64 = 1.0;
 
 /// Policy steps per training window (see [`train_config`]).
 pub const WINDOW: usize = 6;
@@ -206,6 +245,7 @@ pub fn run(out: &Path, quick: bool) -> anyhow::Result<Report> {
         ..SimConfig::default()
     };
     write_demos(&Suite::ALL, plan.demo_episodes, &sim, &data_dir, false)?;
+    let base = crate::pretrain::write_base(&out.join("base"))?;
     bar.inc(plan.demo_episodes as u64);
     let dataset = Dataset::open(&data_dir, &FeatureMap::default())?;
 
@@ -214,7 +254,7 @@ pub fn run(out: &Path, quick: bool) -> anyhow::Result<Report> {
         VARIANTS.len()
     ));
     let trained = parallel_map(&VARIANTS, workers, |&(name, use_ava, state_init)| {
-        let cfg = train_config(&plan, use_ava, state_init)?;
+        let cfg = train_config(&plan, &base, use_ava, state_init)?;
         let run_dir = out.join("train").join(name);
         if run_dir.exists() {
             std::fs::remove_dir_all(&run_dir)

@@ -59,6 +59,9 @@ pub struct StepForward {
     pub kept_tokens: Vec<Vec<usize>>,
     /// LLM sequence length that was run.
     pub seq_len: usize,
+    /// (B, keep, d) the LLM's final outputs at the kept visual tokens (what a training
+    /// loss on the visual tokens reads, e.g. the trainer's colour-word grounding).
+    pub visual_hidden: Tensor,
 }
 
 /// Token ids the sequence needs besides the prompt.
@@ -235,7 +238,9 @@ impl Vla {
             Some(mlp) => Some(mlp.forward(&read(&out.tapped)?)?),
             None => None,
         };
+        let visual_hidden = out.last.narrow(1, 1, keep)?;
         Ok(StepForward {
+            visual_hidden,
             actions,
             omega,
             next_state,

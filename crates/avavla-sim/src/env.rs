@@ -56,6 +56,33 @@ impl Observation {
     }
 }
 
+/// The proprio state of `world` (see [`Observation::proprio`]).
+pub fn proprio_of(world: &World) -> [f32; 8] {
+    let g = &world.gripper;
+    let half = g.gap(&world.objects) / 2.0;
+    [g.pos[0], g.pos[1], g.pos[2], 0.0, 0.0, 0.0, half, -half]
+}
+
+/// Both cameras' images of `world` and its proprio state.
+pub fn observe_world(world: &World, cfg: &SimConfig) -> Observation {
+    let scene = build_scene(world);
+    let size = cfg.image_size.max(1);
+    let ss = cfg.supersample.clamp(1, 8);
+    let third = render(&scene, &Camera::third_person(), MASK_THIRD, size, ss);
+    let wrist = render(
+        &scene,
+        &Camera::wrist(world.gripper.pos),
+        MASK_WRIST,
+        size,
+        ss,
+    );
+    Observation {
+        images: vec![third, wrist],
+        proprio: proprio_of(world),
+        image_size: size,
+    }
+}
+
 /// Result of one [`Env::step`].
 #[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, Deserialize)]
 pub struct StepInfo {
@@ -163,24 +190,12 @@ impl Env {
     }
 
     pub fn proprio(&self) -> [f32; 8] {
-        let g = &self.world.gripper;
-        let half = g.gap(&self.world.objects) / 2.0;
-        [g.pos[0], g.pos[1], g.pos[2], 0.0, 0.0, 0.0, half, -half]
+        proprio_of(&self.world)
     }
 
     /// Render both cameras and read the proprio state.
     pub fn observe(&self) -> Observation {
-        let scene = build_scene(&self.world);
-        let size = self.cfg.image_size.max(1);
-        let ss = self.cfg.supersample.clamp(1, 8);
-        let third = render(&scene, &Camera::third_person(), MASK_THIRD, size, ss);
-        let wrist = Camera::wrist(self.world.gripper.pos);
-        let wrist = render(&scene, &wrist, MASK_WRIST, size, ss);
-        Observation {
-            images: vec![third, wrist],
-            proprio: self.proprio(),
-            image_size: size,
-        }
+        observe_world(&self.world, &self.cfg)
     }
 
     /// Apply one 7-D action `[dx, dy, dz, droll, dpitch, dyaw, gripper]`.

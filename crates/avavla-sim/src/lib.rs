@@ -26,6 +26,7 @@
 //! - [`tasks`]: suites, task specs, scene sampling from a seed, the cue schedule,
 //!   instructions, the vocabulary and the success/failure check.
 //! - [`expert`]: the scripted expert (privileged state, no internal state).
+//! - [`reach`]: reaching scenes for pretraining (not an evaluation task).
 //! - `env` (re-exported here): [`Env`], observations, and demonstration recording.
 //!
 //! Conventions: action `[dx, dy, dz, droll, dpitch, dyaw, gripper]`, translations in
@@ -36,6 +37,7 @@
 //! frames 0, 8, 16, ...
 
 pub mod expert;
+pub mod reach;
 pub mod render;
 pub mod tasks;
 pub mod world;
@@ -43,8 +45,9 @@ pub mod world;
 mod env;
 
 pub use env::{
-    measure_steps_per_second, record_expert_episode, record_expert_episode_with_answer, Env,
-    Episode, Frame, Observation, SimConfig, StepInfo, CAMERA_NAMES,
+    measure_steps_per_second, observe_world, proprio_of, record_expert_episode,
+    record_expert_episode_with_answer, Env, Episode, Frame, Observation, SimConfig, StepInfo,
+    CAMERA_NAMES,
 };
 pub use tasks::{
     task_by_name, vocabulary, Goal, Suite, TaskKind, TaskSpec, UnknownSuite, CUE_FRAMES, TASKS,

@@ -23,6 +23,7 @@ use candle_core::{Device, Tensor};
 
 use crate::config::DataConfig;
 use crate::error::{Result, TrainError};
+use crate::grounding::{self, GroundingConfig, GroundingTargets, PatchLabeller};
 
 /// One policy step of a batch of windows, as model inputs and loss targets.
 #[derive(Debug, Clone)]
@@ -37,6 +38,8 @@ pub struct StepBatch {
     /// Number of 1.0 entries in `mask` and in `valid`.
     pub mask_count: usize,
     pub valid_count: usize,
+    /// The colour-word grounding targets, when the run has that loss.
+    pub grounding: Option<GroundingTargets>,
 }
 
 /// `T` consecutive policy steps of `B` windows.
@@ -60,9 +63,12 @@ pub struct PreparedData {
     /// Prompt token ids per task index.
     prompts: Vec<Vec<u32>>,
     stats: UnnormStatistics,
+    /// The grounding loss's labeller and the colours each task's instruction names.
+    grounding: Option<(PatchLabeller, Vec<Vec<usize>>)>,
     pad: u32,
     cameras: usize,
     image_size: usize,
+    patch: usize,
     chunk: usize,
     action_dim: usize,
     device: Device,
@@ -74,9 +80,15 @@ impl PreparedData {
         model: &VlaConfig,
         tokenizer: &PromptTokenizer,
         stats: UnnormStatistics,
+        grounding: Option<&GroundingConfig>,
         device: &Device,
     ) -> Result<Self> {
         check_dataset(dataset, model)?;
+        let grounding = grounding.map(|g| {
+            let labeller = PatchLabeller::new(g);
+            let named = dataset.tasks.iter().map(|t| labeller.named(t)).collect();
+            (labeller, named)
+        });
         let prompts = dataset
             .tasks
             .iter()
@@ -107,9 +119,11 @@ impl PreparedData {
             frames,
             prompts,
             stats,
+            grounding,
             pad: tokenizer.pad,
             cameras: model.cameras.len(),
             image_size: model.image_size,
+            patch: model.patch_size,
             chunk: model.chunk_len,
             action_dim: model.action_dim,
             device: device.clone(),
@@ -201,10 +215,17 @@ impl Batcher<'_> {
             let mut mask = Vec::with_capacity(b * lc);
             let mut valid = Vec::with_capacity(b);
             let mut prompts = Vec::with_capacity(b);
+            let mut labels = Vec::new();
+            let mut named = Vec::with_capacity(b);
             for (w, r) in windows.iter().zip(refs) {
                 let step = &w.steps[t];
                 let frame = &d.frames[r.episode][step.frame * per_frame..][..per_frame];
                 pixels.extend(frame.iter().map(|&p| p as f32 / 255.0));
+                if let Some((labeller, per_task)) = &d.grounding {
+                    let n = &per_task[step.task_index];
+                    labels.extend(labeller.labels(frame, s, d.patch, n));
+                    named.push(n.clone());
+                }
                 let mut state = step.state.clone();
                 d.stats.proprio.normalize(&mut state)?;
                 proprio.extend(state);
@@ -225,7 +246,19 @@ impl Batcher<'_> {
             let valid_count = valid.iter().filter(|&&v| v > 0.0).count();
             let dev = &d.device;
             let proprio_dim = proprio.len() / b;
+            let grounding = match d.grounding {
+                Some(_) => {
+                    let tokens = labels.len() / (b * grounding::CHANNELS);
+                    let is_valid: Vec<bool> = valid.iter().map(|&v| v > 0.0).collect();
+                    Some(GroundingTargets {
+                        labels: Tensor::from_vec(labels, (b, tokens, grounding::CHANNELS), dev)?,
+                        mask: grounding::channel_mask(&named, &is_valid, dev)?,
+                    })
+                }
+                None => None,
+            };
             steps.push(StepBatch {
+                grounding,
                 inputs: StepInputs {
                     pixels: Tensor::from_vec(pixels, (b, cams, 3, s, s), dev)?,
                     proprio: Tensor::from_vec(proprio, (b, proprio_dim), dev)?,

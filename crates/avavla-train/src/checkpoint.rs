@@ -37,6 +37,7 @@ use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainError};
+use crate::grounding::{self, GroundingHead};
 use crate::optim::Optimizer;
 use crate::params::{load_safetensors, ParamStore};
 
@@ -106,6 +107,8 @@ pub struct Snapshot<'a> {
     pub optimizer: &'a Optimizer,
     pub state: &'a TrainerState,
     pub stats: &'a DatasetStatistics,
+    /// The grounding loss's head (not part of the model), when the run trains one.
+    pub grounding: Option<&'a GroundingHead>,
 }
 
 /// `OUT/checkpoints/step-NNNNNN`.
@@ -151,6 +154,11 @@ fn write_snapshot_files(dir: &Path, s: &Snapshot) -> Result<()> {
         adapter.save(dir)?;
     }
     s.stats.save(dir.join(STATS_FILE))?;
+    if let Some(head) = s.grounding {
+        let path = dir.join(grounding::HEAD_FILE);
+        candle_core::safetensors::save(&head.tensors(), &path)
+            .map_err(|e| TrainError::checkpoint(&path, e.to_string()))?;
+    }
     let opt_path = dir.join(OPTIMIZER_FILE);
     candle_core::safetensors::save(&s.optimizer.state_tensors(), &opt_path)
         .map_err(|e| TrainError::checkpoint(&opt_path, e.to_string()))?;
@@ -259,6 +267,8 @@ pub struct Restored {
     pub optimizer_tensors: HashMap<String, Tensor>,
     pub state: TrainerState,
     pub stats: DatasetStatistics,
+    /// The grounding head's tensors, when the checkpoint has them.
+    pub grounding: Option<HashMap<String, Tensor>>,
 }
 
 /// Reads a training checkpoint folder; every missing or unreadable file is an error that
@@ -275,11 +285,17 @@ pub fn restore(dir: &Path, device: &Device) -> Result<Restored> {
     let store = ParamStore::from_checkpoint_dir(dir, device)?;
     let optimizer_tensors = load_safetensors(&dir.join(OPTIMIZER_FILE), device)?;
     let stats = DatasetStatistics::load(dir.join(STATS_FILE))?;
+    let head = dir.join(grounding::HEAD_FILE);
+    let grounding = head
+        .is_file()
+        .then(|| load_safetensors(&head, device))
+        .transpose()?;
     Ok(Restored {
         store,
         optimizer_tensors,
         state,
         stats,
+        grounding,
     })
 }
 
@@ -352,6 +368,7 @@ mod tests {
             optimizer: &opt,
             state: &first,
             stats: &stats,
+            grounding: None,
         };
         save(out, &snapshot, 3).unwrap();
 

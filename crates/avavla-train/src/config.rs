@@ -16,6 +16,7 @@ use avavla_model::VlaConfig;
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainError};
+use crate::grounding::GroundingConfig;
 use crate::optim::OptimizerKind;
 
 /// Where the model comes from, plus the two switches that turn AVA-VLA into the
@@ -264,6 +265,10 @@ pub struct TrainConfig {
     pub tau_anneal_frac: f64,
     #[serde(default)]
     pub lora: LoraConfig,
+    /// The colour-word grounding loss (a departure from the paper, see
+    /// [`crate::grounding`]); off when absent.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grounding: Option<GroundingConfig>,
     /// A training checkpoint every this many steps (and always after the last); 0: only
     /// after the last.
     #[serde(default = "d_checkpoint_every")]
@@ -412,6 +417,9 @@ impl TrainConfig {
             if self.lora.groups.is_empty() {
                 problems.push("lora.groups is empty: nothing would be adapted".to_string());
             }
+        }
+        if let Some(Err(e)) = self.grounding.as_ref().map(GroundingConfig::validate) {
+            problems.push(e);
         }
         if problems.is_empty() {
             Ok(())

@@ -6,7 +6,7 @@
 //! for bit, JSONL metrics and a PNG of the curves.
 //!
 //! Modules: [`config`] (the TOML config), [`batch`] (dataset -> window tensors),
-//! [`loss`] (objective and unroll), [`optim`] (AdamW, Muon, schedule, clipping), [`params`]
+//! [`loss`] (objective and unroll), [`grounding`] (the colour-word grounding loss), [`optim`] (AdamW, Muon, schedule, clipping), [`params`]
 //! (trained / frozen parameters, the model builder), [`lora`] (adapters and `merge`),
 //! [`checkpoint`] (training checkpoints and resume), [`trainer`] (the loop), [`plot`]
 //! (the curves), [`error`].
@@ -19,6 +19,7 @@ pub mod batch;
 pub mod checkpoint;
 pub mod config;
 pub mod error;
+pub mod grounding;
 pub mod lora;
 pub mod loss;
 pub mod optim;

@@ -18,11 +18,12 @@
 //! back-propagated (and its graph freed) as soon as the segment ends; [`run_window`] hands
 //! every finished segment to a callback for that, which halves the activation memory.
 
-use avavla_model::vla::{ForwardOptions, Vla};
+use avavla_model::vla::{ForwardOptions, StepForward, Vla};
 use candle_core::{DType, Tensor};
 
 use crate::batch::{StepBatch, WindowBatch};
 use crate::error::Result;
+use crate::grounding::GroundingHead;
 
 /// The per-window settings of the loss and the unroll.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -35,6 +36,8 @@ pub struct LossOptions {
     pub lambda_omega: f64,
     /// c.
     pub omega_target: f64,
+    /// Weight of the grounding loss (used when the run has a grounding head).
+    pub grounding_weight: f64,
 }
 
 /// Whether the recurrent state entering (0-based) step `t` is detached.
@@ -51,7 +54,9 @@ pub struct StepLoss {
     pub l_omega: Option<Tensor>,
     /// Mean omega over tokens and valid items (AVA only; for logging).
     pub omega_mean: Option<Tensor>,
-    /// L^t + lambda L_omega^t.
+    /// The colour-word grounding loss (see [`crate::grounding`]), when trained.
+    pub grounding: Option<Tensor>,
+    /// L^t + lambda L_omega^t (+ the grounding loss times its weight).
     pub total: Tensor,
 }
 
@@ -61,6 +66,7 @@ pub struct StepValues {
     pub l1: f64,
     pub l_omega: Option<f64>,
     pub omega_mean: Option<f64>,
+    pub grounding: Option<f64>,
     pub total: f64,
 }
 
@@ -71,6 +77,7 @@ impl StepLoss {
             l1: num(&self.l1)?,
             l_omega: self.l_omega.as_ref().map(num).transpose()?,
             omega_mean: self.omega_mean.as_ref().map(num).transpose()?,
+            grounding: self.grounding.as_ref().map(num).transpose()?,
             total: num(&self.total)?,
         })
     }
@@ -94,13 +101,15 @@ pub fn omega_penalty(omega: &Tensor, step: &StepBatch, c: f64) -> Result<(Tensor
     Ok((penalty, mean))
 }
 
-/// One step's loss terms from the model's outputs.
+/// One step's loss terms from the model's outputs (and the grounding head's, when the
+/// run trains one).
 pub fn step_loss(
-    actions: &Tensor,
-    omega: Option<&Tensor>,
+    out: &StepForward,
     step: &StepBatch,
     opts: &LossOptions,
+    grounding: Option<&GroundingHead>,
 ) -> Result<StepLoss> {
+    let (actions, omega) = (&out.actions, out.omega.as_ref());
     let l1 = masked_l1(actions, step)?;
     let (l_omega, omega_mean, total) = match omega {
         Some(omega) => {
@@ -110,10 +119,19 @@ pub fn step_loss(
         }
         None => (None, None, l1.clone()),
     };
+    let grounding = match (grounding, &step.grounding) {
+        (Some(head), Some(targets)) => Some(head.loss(&out.visual_hidden, targets)?),
+        _ => None,
+    };
+    let total = match &grounding {
+        Some(g) => (total + (g * opts.grounding_weight)?)?,
+        None => total,
+    };
     Ok(StepLoss {
         l1,
         l_omega,
         omega_mean,
+        grounding,
         total,
     })
 }
@@ -129,6 +147,7 @@ pub fn run_window(
     vla: &Vla,
     batch: &WindowBatch,
     opts: &LossOptions,
+    grounding: Option<&GroundingHead>,
     mut on_segment: impl FnMut(&[StepLoss]) -> Result<()>,
 ) -> Result<Vec<StepValues>> {
     let cfg = vla.config();
@@ -155,7 +174,7 @@ pub fn run_window(
             state = state.detach();
         }
         let out = vla.forward(&step.inputs, &state, &fwd_opts)?;
-        segment.push(step_loss(&out.actions, out.omega.as_ref(), step, opts)?);
+        segment.push(step_loss(&out, step, opts, grounding)?);
         // The OFT baseline has no state: r stays 0 (and is never read).
         if let Some(next) = out.next_state {
             state = next;

@@ -3,10 +3,13 @@
 //!
 //! Every manipulation task needs that skill, and it is the one the quickstart's policies
 //! failed to learn (their actions did not depend on the images). The probe isolates it
-//! from the simulator, the data and the schedule: each batch is fresh synthetic images
-//! (one coloured square on grey in the first camera, the others grey) and the target is
-//! the square's centre (x, y) in [-1, 1], so the best prediction that ignores the image
-//! has an L1 of about 0.4. The same seeded model is trained (the trainer's optimiser,
+//! from the data and the schedule: each batch is fresh observations of a [`Scene`] and
+//! the target a position in about [-1, 1]. [`Squares`] (one coloured square on grey in
+//! the first camera, the others grey; the target is the square's centre, and the best
+//! prediction that ignores the image has an L1 of about 0.4) isolates it from the
+//! simulator too; the simulator's own scenes (`avavla_eval::probe_scene`) add the
+//! conjunction the tasks need: which of several objects the instruction names. The same
+//! seeded model is trained (the trainer's optimiser,
 //! `adamw` or `muon`, at a constant lr, no weight decay, no clipping) with three
 //! read-outs of the same vision features:
 //! - [`Readout::Policy`]: the model's own path (vision -> projector -> LLM -> action
@@ -14,6 +17,11 @@
 //! - [`Readout::SquareToken`]: a linear map of the projector output at the patch that
 //!   holds the square's centre (the features carry the position; no search needed);
 //! - [`Readout::AllTokens`]: a linear map of all projector outputs concatenated.
+//!
+//! The policy read-out can be trained with the colour-word grounding loss beside it
+//! ([`ProbeOptions::grounding`], see [`crate::grounding`]), and its trained model saved
+//! as a checkpoint ([`ProbeOptions::save`]): that is how the quickstart's base is
+//! pretrained.
 //!
 //! When the two linear read-outs learn and the policy does not, the gap lies in the path
 //! from the visual tokens through the LLM and the action head: attention has to find the
@@ -24,13 +32,13 @@
 use std::collections::BTreeMap;
 use std::time::Instant;
 
-use avavla_model::checkpoint::init_model;
+use avavla_model::checkpoint::{init_model, save_checkpoint, varmap_tensors};
 use avavla_model::projector::VisionProjector;
 use avavla_model::vit::VisionBackbone;
 use avavla_model::vla::ForwardOptions;
 use avavla_model::{CameraImage, Observation, PromptTokenizer, VlaConfig, VlaModel};
 use candle_core::{DType, Device, Module, Tensor, Var};
-use candle_nn::VarBuilder;
+use candle_nn::{Linear, VarBuilder};
 use indicatif::{ProgressBar, ProgressStyle};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -38,6 +46,7 @@ use serde::Serialize;
 
 use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
+use crate::grounding::{self, GroundingConfig, GroundingHead, GroundingTargets, PatchLabeller};
 use crate::optim::{Optimizer, OptimizerKind};
 
 const COLOURS: [(&str, [u8; 3]); 3] = [
@@ -78,8 +87,11 @@ pub struct ProbeOptions {
     pub optimizer: OptimizerKind,
     /// Seed of the model init and of the images.
     pub seed: u64,
-    /// Side of the square in pixels.
-    pub square: usize,
+    /// Weight of the colour-word grounding loss next to the policy read-out's L1 (see
+    /// [`crate::grounding`]; over the scene's colours); `None`: off.
+    pub grounding: Option<f64>,
+    /// Write the trained model here as a checkpoint (policy read-out only).
+    pub save: Option<std::path::PathBuf>,
     pub quiet: bool,
 }
 
@@ -105,22 +117,86 @@ impl ProbeRow {
     }
 }
 
-/// One batch of synthetic observations.
-struct Batch {
-    observations: Vec<Observation>,
-    /// (B, 2) square centres in [-1, 1].
-    targets: Tensor,
-    /// Index (camera 0, row-major) of the patch holding each square's centre.
-    square_token: Vec<usize>,
+/// One batch of a scene's observations.
+pub struct ProbeBatch {
+    pub observations: Vec<Observation>,
+    /// (B, 2) the positions to read out, in about [-1, 1].
+    pub targets: Tensor,
+    /// Index (camera 0, row-major) of the patch holding each target, where the scene
+    /// knows it (the [`Readout::SquareToken`] read-out needs it).
+    pub target_token: Option<Vec<usize>>,
 }
 
-fn draw_batch(
+/// What the probe shows the model: fresh observations and the position to read out.
+pub trait Scene {
+    /// `--scene` name.
+    fn name(&self) -> &'static str;
+    /// Every instruction word the scene uses (for the word-level tokenizer).
+    fn vocabulary(&self) -> Vec<&'static str>;
+    /// Instruction colour words and their sRGB colours, for the grounding loss.
+    fn colours(&self) -> Vec<(&'static str, [u8; 3])>;
+    fn draw(
+        &mut self,
+        rng: &mut ChaCha8Rng,
+        cfg: &VlaConfig,
+        batch: usize,
+        dev: &Device,
+    ) -> Result<ProbeBatch>;
+}
+
+/// One coloured square on grey in the first camera, the others grey; the target is the
+/// square's centre (x, y) in [-1, 1].
+pub struct Squares {
+    /// Side of the square in pixels.
+    side: usize,
+}
+
+impl Squares {
+    /// Squares of `side` pixels, which must fit the preset's images.
+    pub fn new(cfg: &VlaConfig, side: usize) -> Result<Self> {
+        if side == 0 || side > cfg.image_size {
+            return Err(probe_error(format!(
+                "--square must be in 1..={} (the image size of preset {}), found {side}",
+                cfg.image_size, cfg.name
+            )));
+        }
+        Ok(Squares { side })
+    }
+}
+
+impl Scene for Squares {
+    fn name(&self) -> &'static str {
+        "squares"
+    }
+
+    fn vocabulary(&self) -> Vec<&'static str> {
+        let mut words = vec!["find", "the", "square"];
+        words.extend(COLOURS.iter().map(|(n, _)| *n));
+        words
+    }
+
+    fn colours(&self) -> Vec<(&'static str, [u8; 3])> {
+        COLOURS.to_vec()
+    }
+
+    fn draw(
+        &mut self,
+        rng: &mut ChaCha8Rng,
+        cfg: &VlaConfig,
+        batch: usize,
+        dev: &Device,
+    ) -> Result<ProbeBatch> {
+        draw_squares(rng, cfg, batch, self.side, dev)
+    }
+}
+
+fn draw_squares(
     rng: &mut ChaCha8Rng,
     cfg: &VlaConfig,
     batch: usize,
     square: usize,
     dev: &Device,
-) -> Result<Batch> {
+) -> Result<ProbeBatch> {
     let s = cfg.image_size;
     let grid = s / cfg.patch_size;
     let blank = CameraImage {
@@ -154,38 +230,20 @@ fn draw_batch(
             instruction: format!("find the {name} square"),
         });
     }
-    Ok(Batch {
+    Ok(ProbeBatch {
         observations,
         targets: Tensor::from_vec(targets, (batch, 2), dev)?,
-        square_token,
+        target_token: Some(square_token),
     })
 }
 
-/// The instruction words of the probe, for a word-level tokenizer.
-pub fn probe_vocabulary() -> Vec<&'static str> {
-    let mut words = vec!["find", "the", "square"];
-    words.extend(COLOURS.iter().map(|(n, _)| *n));
-    words
-}
-
-fn check_options(cfg: &VlaConfig, opts: &ProbeOptions) -> Result<()> {
-    let bad = |message: String| {
-        Err(TrainError::Config {
-            origin: "probe options".into(),
-            message,
-        })
-    };
+fn check_options(opts: &ProbeOptions) -> Result<()> {
+    let bad = |message: String| Err(probe_error(message));
     if opts.steps < 10 {
         return bad(format!("--steps must be at least 10, found {}", opts.steps));
     }
     if opts.batch == 0 {
         return bad("--batch must be at least 1".into());
-    }
-    if opts.square == 0 || opts.square > cfg.image_size {
-        return bad(format!(
-            "--square must be in 1..={} (the image size of preset {}), found {}",
-            cfg.image_size, cfg.name, opts.square
-        ));
     }
     for (flag, lr) in [("--lr", opts.lr), ("--muon-lr", opts.muon_lr)] {
         if !(lr > 0.0 && lr.is_finite()) {
@@ -209,40 +267,138 @@ fn probe_optimizer(cfg: &VlaConfig, opts: &ProbeOptions) -> Optimizer {
     Optimizer::new(&tc)
 }
 
-/// Trains a fresh copy of `cfg` with `readout` and reports its L1 before and after.
-pub fn run(cfg: &VlaConfig, readout: Readout, opts: &ProbeOptions) -> Result<ProbeRow> {
-    check_options(cfg, opts)?;
+/// The linear read-outs' modules: the same seeded vision stack and projector as the
+/// policy (rebuilt over the same variables) plus one linear head.
+struct LinearReadout {
+    vision: VisionBackbone,
+    projector: VisionProjector,
+    head: Linear,
+}
+
+impl LinearReadout {
+    fn new(vb: &VarBuilder, cfg: &VlaConfig, readout: Readout) -> Result<Option<Self>> {
+        let inputs = match readout {
+            Readout::Policy => return Ok(None),
+            Readout::SquareToken => cfg.llm.hidden,
+            Readout::AllTokens => cfg.visual_tokens() * cfg.llm.hidden,
+        };
+        Ok(Some(LinearReadout {
+            vision: VisionBackbone::new(vb.clone(), cfg)?,
+            projector: VisionProjector::new(
+                vb.pp("projector"),
+                cfg.vision_dim(),
+                cfg.projector_hidden,
+                cfg.llm.hidden,
+            )?,
+            head: candle_nn::linear(inputs, 2, vb.pp(PROBE_HEAD))?,
+        }))
+    }
+
+    /// (B, 1, 2): the head over all projector outputs, or over the target's one.
+    fn forward(
+        &self,
+        cfg: &VlaConfig,
+        pixels: &Tensor,
+        target_token: Option<&[usize]>,
+    ) -> Result<Tensor> {
+        let (b, cams, c, s) = (pixels.dim(0)?, cfg.cameras.len(), 3, cfg.image_size);
+        let feats = self
+            .vision
+            .forward(&pixels.reshape((b * cams, c, s, s))?, None)?;
+        let tokens = self.projector.forward(&feats.reshape((
+            b,
+            cfg.visual_tokens(),
+            cfg.vision_dim(),
+        ))?)?;
+        let x = match target_token {
+            None => tokens.flatten_from(1)?,
+            Some(idx) => {
+                let rows = (0..b)
+                    .map(|i| tokens.get(i)?.get(idx[i]))
+                    .collect::<candle_core::Result<Vec<_>>>()?;
+                Tensor::stack(&rows, 0)?
+            }
+        };
+        Ok(self.head.forward(&x)?.unsqueeze(1)?)
+    }
+}
+
+/// The grounding loss of the policy read-out: its weight, labeller and head.
+struct ProbeGrounding {
+    weight: f64,
+    labeller: PatchLabeller,
+    head: GroundingHead,
+}
+
+impl ProbeGrounding {
+    fn new(scene: &dyn Scene, weight: f64, hidden: usize, dev: &Device) -> Result<Self> {
+        let colours = scene
+            .colours()
+            .into_iter()
+            .map(|(w, c)| (w.to_string(), c))
+            .collect();
+        let labeller = PatchLabeller::new(&GroundingConfig { weight, colours });
+        Ok(ProbeGrounding {
+            weight,
+            labeller,
+            head: GroundingHead::zeros(hidden, dev)?,
+        })
+    }
+
+    /// `weight` times the grounding loss of one batch.
+    fn loss(&self, cfg: &VlaConfig, obs: &[Observation], hidden: &Tensor) -> Result<Tensor> {
+        let (mut labels, mut named) = (Vec::new(), Vec::new());
+        for o in obs {
+            let n = self.labeller.named(&o.instruction);
+            let images: Vec<&[u8]> = o.images.iter().map(|i| i.pixels.as_slice()).collect();
+            labels.extend(
+                self.labeller
+                    .labels_hwc(&images, cfg.image_size, cfg.patch_size, &n),
+            );
+            named.push(n);
+        }
+        let dev = hidden.device();
+        let shape = (obs.len(), cfg.visual_tokens(), grounding::CHANNELS);
+        let targets = GroundingTargets {
+            labels: Tensor::from_vec(labels, shape, dev)?,
+            mask: grounding::channel_mask(&named, &vec![true; obs.len()], dev)?,
+        };
+        Ok((self.head.loss(hidden, &targets)? * self.weight)?)
+    }
+}
+
+/// Trains a fresh copy of `cfg` with `readout` on `scene` and reports its L1 before and
+/// after.
+pub fn run(
+    cfg: &VlaConfig,
+    readout: Readout,
+    opts: &ProbeOptions,
+    scene: &mut dyn Scene,
+) -> Result<ProbeRow> {
+    check_options(opts)?;
     let dev = Device::Cpu;
-    let tokenizer = PromptTokenizer::word_level(probe_vocabulary())?;
+    let tokenizer = PromptTokenizer::word_level(scene.vocabulary())?;
     let (vla, varmap) = init_model(cfg, &tokenizer, opts.seed, &dev)?;
-    let model = VlaModel::new(cfg.clone(), vla, tokenizer, dev.clone());
-    // The linear read-outs see the same seeded vision stack and projector as the policy:
-    // the modules are rebuilt over the same variables, plus one linear head each.
+    let model = VlaModel::new(cfg.clone(), vla, tokenizer.clone(), dev.clone());
     let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
-    let vision = VisionBackbone::new(vb.clone(), cfg)?;
-    let projector = VisionProjector::new(
-        vb.pp("projector"),
-        cfg.vision_dim(),
-        cfg.projector_hidden,
-        cfg.llm.hidden,
-    )?;
-    let head_inputs = match readout {
-        Readout::Policy => None,
-        Readout::SquareToken => Some(cfg.llm.hidden),
-        Readout::AllTokens => Some(cfg.visual_tokens() * cfg.llm.hidden),
+    let linear = LinearReadout::new(&vb, cfg, readout)?;
+    let grounding = match (readout, opts.grounding) {
+        (Readout::Policy, Some(w)) => Some(ProbeGrounding::new(scene, w, cfg.llm.hidden, &dev)?),
+        _ => None,
     };
-    let head = head_inputs
-        .map(|n| candle_nn::linear(n, 2, vb.pp(PROBE_HEAD)))
-        .transpose()?;
     let mut optimizer = probe_optimizer(cfg, opts);
     optimizer.keep_with_adamw(PROBE_HEAD_WEIGHT);
-    let params: BTreeMap<String, Var> = varmap
+    optimizer.keep_with_adamw(&format!("{}.weight", grounding::HEAD));
+    let mut params: BTreeMap<String, Var> = varmap
         .data()
         .lock()
         .expect("not poisoned")
         .clone()
         .into_iter()
         .collect();
+    if let Some(g) = &grounding {
+        params.extend(g.head.vars().clone());
+    }
     let state = Tensor::zeros(
         (opts.batch, cfg.action_tokens(), cfg.llm.hidden),
         DType::F32,
@@ -258,39 +414,42 @@ pub fn run(cfg: &VlaConfig, readout: Readout, opts: &ProbeOptions) -> Result<Pro
     let mut all_targets: [Vec<f32>; 2] = Default::default();
     let started = Instant::now();
     for _ in 0..opts.steps {
-        let batch = draw_batch(&mut rng, cfg, opts.batch, opts.square, &dev)?;
-        let b = opts.batch;
+        let batch = scene.draw(&mut rng, cfg, opts.batch, &dev)?;
         let inputs = model.inputs(&batch.observations)?;
-        let prediction = match &head {
+        let (prediction, aux) = match &linear {
             None => {
+                let out = model.vla().forward(&inputs, &state, &forward_opts)?;
+                let aux = grounding
+                    .as_ref()
+                    .map(|g| g.loss(cfg, &batch.observations, &out.visual_hidden))
+                    .transpose()?;
                 // (B, L_c, D) -> the (x, y) guess of every chunk step: (B, L_c, 2).
-                let actions = model.vla().forward(&inputs, &state, &forward_opts)?.actions;
-                actions.narrow(2, 0, 2)?
+                (out.actions.narrow(2, 0, 2)?, aux)
             }
-            Some(head) => {
-                let (cams, c, s) = (cfg.cameras.len(), 3, cfg.image_size);
-                let feats = vision.forward(&inputs.pixels.reshape((b * cams, c, s, s))?, None)?;
-                let tokens = projector.forward(&feats.reshape((
-                    b,
-                    cfg.visual_tokens(),
-                    cfg.vision_dim(),
-                ))?)?;
-                let x = if readout == Readout::AllTokens {
-                    tokens.flatten_from(1)?
-                } else {
-                    let rows = (0..b)
-                        .map(|i| tokens.get(i)?.get(batch.square_token[i]))
-                        .collect::<candle_core::Result<Vec<_>>>()?;
-                    Tensor::stack(&rows, 0)?
+            Some(l) => {
+                let token = match readout {
+                    Readout::SquareToken => {
+                        Some(batch.target_token.as_deref().ok_or_else(|| {
+                            probe_error(format!(
+                                "the {} scene has no square_token read-out",
+                                scene.name()
+                            ))
+                        })?)
+                    }
+                    _ => None,
                 };
-                head.forward(&x)?.unsqueeze(1)?
+                (l.forward(cfg, &inputs.pixels, token)?, None)
             }
         };
         let loss = prediction
             .broadcast_sub(&batch.targets.unsqueeze(1)?)?
             .abs()?
             .mean_all()?;
-        let grads = loss.backward()?;
+        let total = match &aux {
+            Some(a) => (&loss + a)?,
+            None => loss.clone(),
+        };
+        let grads = total.backward()?;
         let grads: BTreeMap<String, Tensor> = params
             .iter()
             .filter_map(|(name, var)| Some((name.clone(), grads.get(var)?.clone())))
@@ -309,17 +468,36 @@ pub fn run(cfg: &VlaConfig, readout: Readout, opts: &ProbeOptions) -> Result<Pro
         bar.inc(1);
     }
     bar.finish_and_clear();
-    let tenth = (opts.steps / 10).max(1);
+    if let (Some(dir), Readout::Policy) = (&opts.save, readout) {
+        save_checkpoint(dir, cfg, &varmap_tensors(&varmap), &tokenizer)?;
+    }
+    Ok(summary(readout, &losses, &mut all_targets, started))
+}
+
+fn probe_error(message: String) -> TrainError {
+    TrainError::Config {
+        origin: "probe options".into(),
+        message,
+    }
+}
+
+fn summary(
+    readout: Readout,
+    losses: &[f64],
+    all_targets: &mut [Vec<f32>; 2],
+    started: Instant,
+) -> ProbeRow {
+    let tenth = (losses.len() / 10).max(1);
     let mean = |xs: &[f64]| xs.iter().sum::<f64>() / xs.len() as f64;
-    Ok(ProbeRow {
+    ProbeRow {
         readout,
-        steps: opts.steps,
+        steps: losses.len(),
         first_l1: mean(&losses[..tenth]),
         final_l1: mean(&losses[losses.len() - tenth..]),
         tenths: losses.chunks(tenth).take(10).map(mean).collect(),
         constant_l1: all_targets.iter_mut().map(|t| median_l1(t)).sum::<f64>() / 2.0,
         seconds: started.elapsed().as_secs_f64(),
-    })
+    }
 }
 
 /// Mean |t - median(t)|: the L1 of the best constant guess.
@@ -352,6 +530,10 @@ fn progress_bar(opts: &ProbeOptions, readout: Readout) -> ProgressBar {
 mod tests {
     use super::*;
 
+    fn squares(cfg: &VlaConfig) -> Squares {
+        Squares::new(cfg, 6).unwrap()
+    }
+
     fn opts(steps: usize) -> ProbeOptions {
         ProbeOptions {
             steps,
@@ -360,7 +542,8 @@ mod tests {
             muon_lr: 2e-3,
             optimizer: OptimizerKind::Muon,
             seed: 0,
-            square: 6,
+            grounding: None,
+            save: None,
             quiet: true,
         }
     }
@@ -369,7 +552,7 @@ mod tests {
     fn targets_and_square_tokens_match_the_drawn_pixels() {
         let cfg = VlaConfig::preset("tiny").unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(3);
-        let b = draw_batch(&mut rng, &cfg, 4, 6, &Device::Cpu).unwrap();
+        let b = draw_squares(&mut rng, &cfg, 4, 6, &Device::Cpu).unwrap();
         let s = cfg.image_size;
         let grid = s / cfg.patch_size;
         let targets = b.targets.to_vec2::<f32>().unwrap();
@@ -383,7 +566,7 @@ mod tests {
             assert!((targets[i][0] - expect(x0)).abs() < 1e-6);
             assert!((targets[i][1] - expect(y0)).abs() < 1e-6);
             let centre = ((y0 + 3) / cfg.patch_size) * grid + (x0 + 3) / cfg.patch_size;
-            assert_eq!(b.square_token[i], centre);
+            assert_eq!(b.target_token.as_ref().unwrap()[i], centre);
             assert!(obs.images[1].pixels.iter().all(|&v| v == BACKGROUND));
         }
     }
@@ -395,7 +578,7 @@ mod tests {
         let cfg = VlaConfig::preset("tiny").unwrap();
         let mut o = opts(120);
         o.optimizer = OptimizerKind::Adamw;
-        let row = run(&cfg, Readout::AllTokens, &o).unwrap();
+        let row = run(&cfg, Readout::AllTokens, &o, &mut squares(&cfg)).unwrap();
         assert!(row.first_l1 > 0.3, "{row:?}");
         assert!(row.ratio() < 0.6, "{row:?}");
     }
@@ -411,7 +594,7 @@ mod tests {
         (cfg.use_ava, cfg.state_init) = (false, false);
         let mut o = opts(700);
         o.batch = 16;
-        let row = run(&cfg, Readout::Policy, &o).unwrap();
+        let row = run(&cfg, Readout::Policy, &o, &mut squares(&cfg)).unwrap();
         assert!(row.first_l1 > 0.35, "{row:?}");
         assert!(row.ratio() < 0.5, "{row:?}");
     }
@@ -419,11 +602,9 @@ mod tests {
     #[test]
     fn bad_options_are_named() {
         let cfg = VlaConfig::preset("tiny").unwrap();
-        let mut o = opts(10);
-        o.square = 99;
-        let e = run(&cfg, Readout::Policy, &o).unwrap_err().to_string();
+        let e = Squares::new(&cfg, 99).err().unwrap().to_string();
         assert!(e.contains("--square") && e.contains("99"), "{e}");
-        let e = run(&cfg, Readout::Policy, &opts(3))
+        let e = run(&cfg, Readout::Policy, &opts(3), &mut squares(&cfg))
             .unwrap_err()
             .to_string();
         assert!(e.contains("--steps"), "{e}");

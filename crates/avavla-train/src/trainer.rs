@@ -16,7 +16,7 @@
 //! machine. Metrics lines are means over the steps since the previous line; after a
 //! resume the lines past the checkpoint's step are dropped so the file has no duplicates.
 
-use std::collections::BTreeMap;
+use std::collections::{BTreeMap, HashMap};
 use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
@@ -31,6 +31,7 @@ use crate::batch::{Batcher, PreparedData};
 use crate::checkpoint::{self, DatasetFingerprint, Snapshot, TrainerState, STATE_FORMAT};
 use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
+use crate::grounding::{self, GroundingHead};
 use crate::loss::{run_window, LossOptions, StepValues};
 use crate::optim::{clip_grad_norm, LrSchedule, Optimizer};
 use crate::params::{initial_parameters, ParamStore};
@@ -53,6 +54,9 @@ pub struct Metrics {
     pub l_omega: Option<f64>,
     /// Mean omega over tokens, items and steps (AVA only).
     pub omega_mean: Option<f64>,
+    /// The grounding loss, mean over the window's steps (when the run trains it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub grounding: Option<f64>,
     pub lr: f64,
     pub tau: f64,
     /// Global gradient norm before clipping.
@@ -118,6 +122,7 @@ struct Sums {
     l1: f64,
     l_omega: f64,
     omega_mean: f64,
+    grounding: Option<f64>,
     grad_norm: f64,
 }
 
@@ -128,6 +133,10 @@ impl Sums {
         self.l1 += other.l1;
         self.l_omega += other.l_omega;
         self.omega_mean += other.omega_mean;
+        self.grounding = match (self.grounding, other.grounding) {
+            (None, None) => None,
+            (a, b) => Some(a.unwrap_or(0.0) + b.unwrap_or(0.0)),
+        };
         self.grad_norm += other.grad_norm;
     }
 
@@ -139,6 +148,7 @@ impl Sums {
             l1: self.l1 / n,
             l_omega: ava.then_some(self.l_omega / n),
             omega_mean: ava.then_some(self.omega_mean / n),
+            grounding: self.grounding.map(|g| g / n),
             lr,
             tau,
             grad_norm: self.grad_norm / n,
@@ -191,6 +201,7 @@ pub fn train_dataset(
         mut optimizer,
         start,
         saved,
+        grounding,
     } = begin(
         cfg,
         dataset,
@@ -204,8 +215,10 @@ pub fn train_dataset(
         store.config(),
         store.tokenizer(),
         stats.get(&unnorm_key)?.clone(),
+        cfg.grounding.as_ref(),
         &device,
     )?;
+    let trained = trained_vars(&store, grounding.as_ref());
     let mut batcher = prepared.batcher(cfg.window, &cfg.data, cfg.seed)?;
     let fingerprint = DatasetFingerprint {
         episodes: dataset.episodes.len(),
@@ -257,7 +270,12 @@ pub fn train_dataset(
         let step_started = Instant::now();
         let lr = schedule.at(step);
         let tau = cfg.tau_at(step);
-        let sums = optimiser_step(cfg, &store, &mut optimizer, &mut batcher, step, lr, tau)?;
+        let model = Trained {
+            store: &store,
+            grounding: grounding.as_ref(),
+            vars: &trained,
+        };
+        let sums = optimiser_step(cfg, &model, &mut optimizer, &mut batcher, step, lr, tau)?;
         let done = step + 1;
 
         let step_metrics = sums.metrics(
@@ -302,6 +320,7 @@ pub fn train_dataset(
                 optimizer: &optimizer,
                 state: &state,
                 stats: &stats,
+                grounding: grounding.as_ref(),
             };
             let dir = checkpoint::save(out_dir, &snapshot, cfg.keep_last)?;
             tracing::info!("checkpoint {}", dir.display());
@@ -370,6 +389,45 @@ struct Begin {
     start: usize,
     /// The checkpoint's trainer state, when resuming.
     saved: Option<TrainerState>,
+    /// The grounding loss's head, when the config asks for that loss.
+    grounding: Option<GroundingHead>,
+}
+
+/// What one optimiser step trains: the model's parameters and the grounding head.
+struct Trained<'a> {
+    store: &'a ParamStore,
+    grounding: Option<&'a GroundingHead>,
+    /// Every trained variable of both, by name.
+    vars: &'a BTreeMap<String, Var>,
+}
+
+fn trained_vars(store: &ParamStore, grounding: Option<&GroundingHead>) -> BTreeMap<String, Var> {
+    let mut vars = store.trainable().clone();
+    if let Some(head) = grounding {
+        vars.extend(head.vars().clone());
+    }
+    vars
+}
+
+/// The grounding head of a run: fresh, or the one a resumed checkpoint saved. Its weight
+/// stays with AdamW under Muon, like the action head's output layer.
+fn grounding_head(
+    cfg: &TrainConfig,
+    hidden: usize,
+    saved: Option<(&Path, &HashMap<String, Tensor>)>,
+    optimizer: &mut Optimizer,
+    device: &Device,
+) -> Result<Option<GroundingHead>> {
+    if cfg.grounding.is_none() {
+        return Ok(None);
+    }
+    optimizer.keep_with_adamw(&format!("{}.weight", grounding::HEAD));
+    let head = match saved {
+        None => GroundingHead::zeros(hidden, device)?,
+        Some((dir, tensors)) => GroundingHead::from_tensors(tensors, hidden)
+            .map_err(|m| TrainError::checkpoint(dir.join(grounding::HEAD_FILE), m))?,
+    };
+    Ok(Some(head))
 }
 
 fn begin(
@@ -384,11 +442,16 @@ fn begin(
     if let Some(dir) = resume_from {
         let restored = checkpoint::restore(dir, device)?;
         check_resumable(cfg, &restored.state, dir)?;
+        let hidden = restored.store.config().llm.hidden;
+        let no_head = HashMap::new();
+        let saved_head = restored.grounding.as_ref().unwrap_or(&no_head);
+        let grounding =
+            grounding_head(cfg, hidden, Some((dir, saved_head)), &mut optimizer, device)?;
         optimizer
             .restore(
                 restored.state.step as u64,
                 restored.optimizer_tensors,
-                restored.store.trainable(),
+                &trained_vars(&restored.store, grounding.as_ref()),
             )
             .map_err(|m| TrainError::checkpoint(dir.join(checkpoint::OPTIMIZER_FILE), m))?;
         return Ok(Begin {
@@ -397,12 +460,15 @@ fn begin(
             optimizer,
             start: restored.state.step,
             saved: Some(restored.state),
+            grounding,
         });
     }
     let (model_cfg, tokenizer, params) = initial_parameters(cfg, &dataset.tasks, device)?;
+    let hidden = model_cfg.llm.hidden;
     let store = ParamStore::new(
         model_cfg, tokenizer, params, &cfg.lora, None, cfg.seed, device,
     )?;
+    let grounding = grounding_head(cfg, hidden, None, &mut optimizer, device)?;
     let stats = DatasetStatistics::from_dataset(dataset, unnorm_key, cfg.data.action_mask.clone())?;
     let copy = out_dir.join(CONFIG_COPY_FILE);
     std::fs::write(&copy, cfg.to_toml()).map_err(|e| TrainError::io(&copy, e))?;
@@ -412,6 +478,7 @@ fn begin(
         optimizer,
         start: 0,
         saved: None,
+        grounding,
     })
 }
 
@@ -419,7 +486,7 @@ fn begin(
 /// norm.
 fn optimiser_step(
     cfg: &TrainConfig,
-    store: &ParamStore,
+    model: &Trained,
     optimizer: &mut Optimizer,
     batcher: &mut Batcher,
     step: usize,
@@ -431,8 +498,9 @@ fn optimiser_step(
         detach_after: cfg.detach_after,
         lambda_omega: cfg.lambda_omega,
         omega_target: cfg.omega_target,
+        grounding_weight: cfg.grounding.as_ref().map_or(0.0, |g| g.weight),
     };
-    let vla = store.build_vla()?;
+    let vla = model.store.build_vla()?;
     let mut grads = BTreeMap::new();
     let mut sums = Sums {
         n: 1,
@@ -443,19 +511,19 @@ fn optimiser_step(
         let index = (step * cfg.grad_accum + k) as u64;
         let refs = batcher.micro_batch(index, cfg.batch_size);
         let batch = batcher.load(&refs)?;
-        let values = run_window(&vla, &batch, &loss_opts, |segment| {
+        let values = run_window(&vla, &batch, &loss_opts, model.grounding, |segment| {
             // No gradient crosses a segment boundary: back-propagate it now, free its graph.
             let mut total = segment[0].total.clone();
             for s in &segment[1..] {
                 total = (total + &s.total)?;
             }
             let g = (total / accum)?.backward()?;
-            accumulate(&mut grads, store.trainable(), &g)
+            accumulate(&mut grads, model.vars, &g)
         })?;
         add_window(&mut sums, &values, accum);
     }
     sums.grad_norm = clip_grad_norm(&mut grads, cfg.max_grad_norm)?;
-    optimizer.step(store.trainable(), &grads, lr)?;
+    optimizer.step(model.vars, &grads, lr)?;
     Ok(sums)
 }
 
@@ -467,6 +535,10 @@ fn add_window(sums: &mut Sums, values: &[StepValues], accum: f64) {
     sums.l1 += values.iter().map(|v| v.l1).sum::<f64>() / t / accum;
     sums.l_omega += values.iter().filter_map(|v| v.l_omega).sum::<f64>() / t / accum;
     sums.omega_mean += values.iter().filter_map(|v| v.omega_mean).sum::<f64>() / t / accum;
+    if values.iter().any(|v| v.grounding.is_some()) {
+        let g = values.iter().filter_map(|v| v.grounding).sum::<f64>() / t / accum;
+        sums.grounding = Some(sums.grounding.unwrap_or(0.0) + g);
+    }
 }
 
 /// Adds the gradients of the trained parameters in `g` to `grads`.

@@ -11,6 +11,7 @@ use avavla_model::vla::{ForwardOptions, StepInputs};
 use avavla_model::{PromptTokenizer, VlaConfig, VlaModel};
 use avavla_train::batch::PreparedData;
 use avavla_train::checkpoint::{step_dir, FINAL_DIR, LATEST_FILE};
+use avavla_train::grounding::{self, GroundingConfig};
 use avavla_train::loss::{run_window, step_loss, LossOptions, StepLoss};
 use avavla_train::params::{initial_parameters, ParamStore};
 use avavla_train::{merge, train, train_dataset, DataConfig, TrainConfig, TrainOptions};
@@ -74,6 +75,7 @@ fn one_episode(
         &model_cfg,
         &tok,
         stats.get("ds").unwrap().clone(),
+        None,
         &Device::Cpu,
     )
     .unwrap();
@@ -117,9 +119,10 @@ fn detach_stops_the_gradient_between_segments_and_the_state_carries_it_within() 
             detach_after,
             lambda_omega: 1.0,
             omega_target: 0.6,
+            grounding_weight: 0.0,
         };
         let mut losses = Vec::new();
-        run_window(&vla, &batch, &opts, |seg| {
+        run_window(&vla, &batch, &opts, None, |seg| {
             losses.extend_from_slice(seg);
             Ok(())
         })
@@ -184,8 +187,9 @@ fn detach_stops_the_gradient_between_segments_and_the_state_carries_it_within() 
         detach_after: 0,
         lambda_omega: 1.0,
         omega_target: 0.6,
+        grounding_weight: 0.0,
     };
-    run_window(&vla, &batch, &opts, |seg| {
+    run_window(&vla, &batch, &opts, None, |seg| {
         losses.extend_from_slice(seg);
         Ok(())
     })
@@ -213,6 +217,7 @@ fn steps_past_every_window_end_are_skipped_because_their_loss_is_exactly_zero() 
         detach_after: 2,
         lambda_omega: 1.0,
         omega_target: 0.6,
+        grounding_weight: 0.0,
     };
     // The premise: a padding step's loss (L1 and L_omega) is exactly 0 whatever the state.
     let state = Tensor::ones(
@@ -227,11 +232,11 @@ fn steps_past_every_window_end_are_skipped_because_their_loss_is_exactly_zero() 
     };
     for step in &batch.steps[3..] {
         let out = vla.forward(&step.inputs, &state, &fwd).unwrap();
-        let loss = step_loss(&out.actions, out.omega.as_ref(), step, &opts).unwrap();
+        let loss = step_loss(&out, step, &opts, None).unwrap();
         assert_eq!(loss.total.to_scalar::<f32>().unwrap(), 0.0);
     }
     let mut run = 0;
-    let values = run_window(&vla, &batch, &opts, |seg| {
+    let values = run_window(&vla, &batch, &opts, None, |seg| {
         run += seg.len();
         Ok(())
     })
@@ -297,6 +302,8 @@ fn resumed_runs_end_bit_identical_to_uninterrupted_ones() {
         cfg.lora.enabled = lora;
         cfg.lora.rank = 4;
         cfg.lora.alpha = 8.0;
+        // The full run also trains the grounding loss: its head resumes too.
+        cfg.grounding = (!lora).then(colour_grounding);
         let straight = tmp.path().join(format!("{name}-straight"));
         let resumed = tmp.path().join(format!("{name}-resumed"));
         train_dataset(&cfg, &ds, &straight, &quiet(), None).unwrap();
@@ -313,11 +320,15 @@ fn resumed_runs_end_bit_identical_to_uninterrupted_ones() {
         };
         let rest = train_dataset(&cfg, &ds, &resumed, &again, None).unwrap();
         assert_eq!((rest.steps, rest.steps_run), (6, 3));
+        let head_file = cfg.grounding.as_ref().map(|_| grounding::HEAD_FILE);
         for file in [
             "model.safetensors",
             "optimizer.safetensors",
             "trainer_state.json",
-        ] {
+        ]
+        .into_iter()
+        .chain(head_file)
+        {
             let a = file_bytes(&step_dir(&straight, 6).join(file));
             let b = file_bytes(&step_dir(&resumed, 6).join(file));
             assert!(
@@ -346,6 +357,10 @@ fn resumed_runs_end_bit_identical_to_uninterrupted_ones() {
         let m2 = avavla_train::trainer::read_metrics(&resumed.join("metrics.jsonl")).unwrap();
         let steps: Vec<usize> = m2.iter().map(|m| m.step).collect();
         assert_eq!(steps, [1, 2, 3, 4, 5, 6]);
+        assert!(m2.iter().all(|m| m.grounding.is_some() != lora), "{m2:?}");
+        // The head is not part of the model: final/ is a plain checkpoint.
+        assert!(!straight.join("final").join(grounding::HEAD_FILE).exists());
+        VlaModel::load(&straight.join("final"), &Device::Cpu).unwrap();
         for (a, b) in m1.iter().zip(&m2) {
             assert_eq!(
                 a.loss.to_bits(),
@@ -354,6 +369,18 @@ fn resumed_runs_end_bit_identical_to_uninterrupted_ones() {
                 a.step
             );
         }
+    }
+}
+
+/// The grounding loss over the simulator's four colour words.
+fn colour_grounding() -> GroundingConfig {
+    let colours = avavla_sim::tasks::PALETTE
+        .iter()
+        .map(|(w, c)| (w.to_string(), c.map(|v| (v * 255.0) as u8)))
+        .collect();
+    GroundingConfig {
+        weight: 1.0,
+        colours,
     }
 }
 
@@ -672,4 +699,83 @@ fn film_switched_on_over_an_init_checkpoint_starts_its_projections_fresh() {
             None => assert!(film.contains(&name), "{name} is neither loaded nor FiLM's"),
         }
     }
+}
+
+/// On the simulator's own frames the grounding targets mark the named objects: every
+/// first frame shows the instruction's first colour (the scene starts with every object
+/// in view of the third-person camera), a second channel is live exactly for the
+/// instructions naming two colours (pick and place), and the loss is a finite positive
+/// number (ln 2 from the zero-initialised head) whose gradient reaches the head.
+#[test]
+fn grounding_targets_mark_the_named_colour_in_sim_frames() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = open(&sim_dataset(&tmp.path().join("ds"), 3, 9, 32));
+    let cfg = tiny_config(1, 3);
+    let dev = Device::Cpu;
+    let (model_cfg, tok, params) = initial_parameters(&cfg, &ds.tasks, &dev).unwrap();
+    let stats = DatasetStatistics::from_dataset(&ds, "ds", None).unwrap();
+    let g = colour_grounding();
+    let prepared = PreparedData::new(
+        &ds,
+        &model_cfg,
+        &tok,
+        stats.get("ds").unwrap().clone(),
+        Some(&g),
+        &dev,
+    )
+    .unwrap();
+    let mut batcher = prepared.batcher(1, &stride(usize::MAX, true), 0).unwrap();
+    let refs = batcher.micro_batch(0, 3);
+    let batch = batcher.load(&refs).unwrap();
+    let step = &batch.steps[0];
+    let targets = step.grounding.as_ref().unwrap();
+    let labels = targets.labels.to_vec3::<f32>().unwrap();
+    let mask = targets.mask.to_vec3::<f32>().unwrap();
+    assert_eq!(labels[0].len(), model_cfg.visual_tokens());
+    for (i, r) in refs.iter().enumerate() {
+        let task = &ds.tasks[ds.episodes[r.episode].task_index];
+        let colours = task
+            .split(' ')
+            .filter(|w| g.colours.contains_key(*w))
+            .count();
+        assert_eq!(
+            mask[i][0],
+            [1.0, if colours == 2 { 1.0 } else { 0.0 }],
+            "{task}"
+        );
+        let named: f32 = labels[i].iter().map(|l| l[0]).sum();
+        assert!(named > 0.05, "{task}: {named}");
+        assert!(labels[i]
+            .iter()
+            .flatten()
+            .all(|&v| (0.0..=1.0).contains(&v)));
+    }
+    let store = ParamStore::new(model_cfg, tok, params, &cfg.lora, None, 0, &dev).unwrap();
+    let vla = store.build_vla().unwrap();
+    let head = grounding::GroundingHead::zeros(store.config().llm.hidden, &dev).unwrap();
+    let opts = LossOptions {
+        tau: 1.0,
+        detach_after: 0,
+        lambda_omega: 1.0,
+        omega_target: 0.6,
+        grounding_weight: 1.0,
+    };
+    let fwd = ForwardOptions {
+        tau: 1.0,
+        prune_ratio: 0.0,
+    };
+    let state = Tensor::zeros(
+        (3, store.config().action_tokens(), store.config().llm.hidden),
+        DType::F32,
+        &dev,
+    )
+    .unwrap();
+    let out = vla.forward(&step.inputs, &state, &fwd).unwrap();
+    let loss = step_loss(&out, step, &opts, Some(&head)).unwrap();
+    let l = loss.grounding.as_ref().unwrap().to_scalar::<f32>().unwrap();
+    // A zero head predicts 0.5 everywhere: the BCE is ln 2 whatever the targets.
+    assert!((l - std::f32::consts::LN_2).abs() < 1e-5, "{l}");
+    let grads = loss.grounding.unwrap().backward().unwrap();
+    let w = &head.vars()["grounding_head.weight"];
+    assert!(grads.get(w.as_tensor()).is_some());
 }

@@ -304,6 +304,37 @@ pub fn merge(args: MergeArgs) -> anyhow::Result<()> {
 }
 
 #[derive(Args)]
+pub struct PretrainArgs {
+    /// Output model checkpoint directory (the committed base is assets/quickstart-base).
+    #[arg(long)]
+    out: PathBuf,
+    #[arg(long, default_value_t = avavla_eval::pretrain::STEPS)]
+    steps: usize,
+    #[arg(long, default_value_t = avavla_eval::pretrain::BATCH)]
+    batch: usize,
+    /// Seed of the init and of the scenes.
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
+}
+
+pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
+    let row = avavla_eval::pretrain::pretrain(&args.out, args.steps, args.batch, args.seed, false)?;
+    println!(
+        "pretrained the quickstart base on reaching scenes: {} steps x batch {}, L1 {:.4} -> {:.4} \
+         (constant {:.4}, final/constant {:.2}) in {:.0} s; wrote {}",
+        row.steps,
+        args.batch,
+        row.first_l1,
+        row.final_l1,
+        row.constant_l1,
+        row.ratio(),
+        row.seconds,
+        args.out.display()
+    );
+    Ok(())
+}
+
+#[derive(Args)]
 pub struct ProbeArgs {
     /// Model preset to probe.
     #[arg(long, default_value = avavla_eval::quickstart::PRESET)]
@@ -328,9 +359,22 @@ pub struct ProbeArgs {
     /// Seed of the model init and of the images.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// Side of the coloured square in pixels.
+    /// What the images show: `squares` (one coloured square on grey; the target is its
+    /// centre), `sim` (the first frame of a fully observable simulator task; the target
+    /// is the named object's offset from the fingertip), `sim-target-only` (the same
+    /// without the distractors) or `reach` (the reaching scenes of the pretraining).
+    #[arg(long, default_value = "squares")]
+    scene: String,
+    /// Side of the coloured square in pixels (`--scene squares`).
     #[arg(long, default_value_t = 6)]
     square: usize,
+    /// Train the policy read-out with the colour-word grounding loss at this weight (the
+    /// quickstart's recipe uses 1).
+    #[arg(long)]
+    grounding: Option<f64>,
+    /// Write the policy read-out's trained model here as a checkpoint.
+    #[arg(long)]
+    save: Option<PathBuf>,
     /// Read-outs to train, comma-separated (policy, square_token, all_tokens).
     #[arg(
         long,
@@ -379,6 +423,19 @@ pub fn probe(args: ProbeArgs) -> anyhow::Result<()> {
                 args.optimizer
             )
         })?;
+    use avavla_eval::probe_scene::SimScenes;
+    let mut scene: Box<dyn probe::Scene> = match args.scene.as_str() {
+        "squares" => Box::new(probe::Squares::new(&cfg, args.square)?),
+        name => match SimScenes::ALL
+            .into_iter()
+            .find(|s| probe::Scene::name(s) == name)
+        {
+            Some(s) => Box::new(s),
+            None => anyhow::bail!(
+                "unknown --scene {name:?} (expected squares, sim, sim-target-only or reach)"
+            ),
+        },
+    };
     let opts = ProbeOptions {
         steps: args.steps,
         batch: args.batch,
@@ -386,14 +443,17 @@ pub fn probe(args: ProbeArgs) -> anyhow::Result<()> {
         muon_lr: args.muon_lr,
         optimizer,
         seed: args.seed,
-        square: args.square,
+        grounding: args.grounding,
+        save: args.save.clone(),
         quiet: args.json,
     };
     if !args.json {
         println!(
-            "preset {} variant {}: {} visual tokens, {} steps x batch {}, {} (lr {}, muon lr {})",
+            "preset {} variant {}, scene {}{}: {} visual tokens, {} steps x batch {}, {} (lr {}, muon lr {})",
             cfg.name,
             args.variant,
+            scene.name(),
+            opts.grounding.map_or(String::new(), |w| format!(", grounding loss x {w}")),
             cfg.visual_tokens(),
             opts.steps,
             opts.batch,
@@ -407,7 +467,7 @@ pub fn probe(args: ProbeArgs) -> anyhow::Result<()> {
         );
     }
     for readout in readouts {
-        let row = probe::run(&cfg, readout, &opts)?;
+        let row = probe::run(&cfg, readout, &opts, scene.as_mut())?;
         if args.json {
             println!("{}", serde_json::to_string(&row)?);
         } else {

@@ -24,6 +24,8 @@ enum Command {
     Bench(commands::BenchArgs),
     /// Can a preset learn, from scratch, where a square is in its image? Three read-outs.
     Probe(commands::ProbeArgs),
+    /// Pretrain the quickstart's base on the simulator's reaching scenes (not an evaluation task).
+    Pretrain(commands::PretrainArgs),
     /// Train AVA-VLA or the OFT baseline on a LeRobot dataset (truncated BPTT).
     Train(commands::TrainArgs),
     /// Merge a LoRA training checkpoint into a plain model checkpoint.
@@ -65,6 +67,7 @@ fn main() -> anyhow::Result<()> {
         Command::Init(args) => commands::init(args),
         Command::Bench(args) => commands::bench(args),
         Command::Probe(args) => commands::probe(args),
+        Command::Pretrain(args) => commands::pretrain(args),
         Command::Train(args) => commands::train(args),
         Command::Merge(args) => commands::merge(args),
         Command::Sim(SimCommand::Demos(args)) => commands::demos(args),

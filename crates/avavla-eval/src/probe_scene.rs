@@ -1,0 +1,108 @@
+//! The simulator's own scenes for `avavla probe --scene sim` (see
+//! `avavla_train::probe`): each item is the first frame of a fresh episode of a fully
+//! observable task (both cameras at the preset's size, the real proprio and instruction)
+//! and the target is where the instruction's object (the block to pick, the button, the
+//! cup) lies from the fingertip, (dx, dy) in the table plane over 0.3 m. The first
+//! action the expert takes points there. With distractors the colour word is the only
+//! thing that says which object that is, so this probe measures whether a preset can
+//! learn the language-image conjunction the mdp tasks need; `target_only` keeps just the
+//! goal's objects (no conjunction, only localisation). `reach` draws the simulator's
+//! reaching scenes instead (`avavla_sim::reach`: any objects anywhere, "reach the red
+//! cup"), which are not an evaluation task: the quickstart's pretrained base learns on
+//! those.
+
+use avavla_model::{Observation, VlaConfig};
+use avavla_sim::reach::reach_scene;
+use avavla_sim::world::World;
+use avavla_sim::{observe_world, Env, Goal, SimConfig, Suite};
+use avavla_train::probe::{ProbeBatch, Scene};
+use avavla_train::Result;
+
+use crate::closed_loop::camera_images;
+use candle_core::{Device, Tensor};
+use rand::Rng;
+use rand_chacha::ChaCha8Rng;
+
+/// Half the table's width: the offsets' scale.
+const SCALE: f32 = 0.3;
+
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum SimScenes {
+    /// First frames of the fully observable tasks.
+    Mdp,
+    /// The same with only the goal's objects (see `SimConfig::target_only`).
+    MdpTargetOnly,
+    /// The reaching scenes.
+    Reach,
+}
+
+impl SimScenes {
+    pub const ALL: [SimScenes; 3] = [SimScenes::Mdp, SimScenes::MdpTargetOnly, SimScenes::Reach];
+
+    /// One scene's world, instruction and the index of the object it names.
+    fn sample(&self, rng: &mut ChaCha8Rng, sim: &SimConfig) -> (World, String, usize) {
+        if *self == SimScenes::Reach {
+            let s = reach_scene(rng.random(), sim.max_step);
+            return (s.world, s.instruction, s.target);
+        }
+        let tasks = Suite::Mdp.tasks();
+        let task = tasks[rng.random_range(0..tasks.len())];
+        let env = Env::new(&task, rng.random(), sim);
+        let first = match env.goal() {
+            Goal::Place { block, .. } => block,
+            Goal::Press { button } => button,
+            Goal::Lift { cup } => cup,
+        };
+        (env.world().clone(), env.instruction().to_string(), first)
+    }
+}
+
+impl Scene for SimScenes {
+    fn name(&self) -> &'static str {
+        match self {
+            SimScenes::Mdp => "sim",
+            SimScenes::MdpTargetOnly => "sim-target-only",
+            SimScenes::Reach => "reach",
+        }
+    }
+
+    fn vocabulary(&self) -> Vec<&'static str> {
+        avavla_sim::vocabulary()
+    }
+
+    fn colours(&self) -> Vec<(&'static str, [u8; 3])> {
+        crate::quickstart::sim_colours()
+    }
+
+    fn draw(
+        &mut self,
+        rng: &mut ChaCha8Rng,
+        cfg: &VlaConfig,
+        batch: usize,
+        dev: &Device,
+    ) -> Result<ProbeBatch> {
+        let sim = SimConfig {
+            image_size: cfg.image_size,
+            target_only: *self == SimScenes::MdpTargetOnly,
+            ..SimConfig::default()
+        };
+        let mut observations = Vec::with_capacity(batch);
+        let mut targets = Vec::with_capacity(batch * 2);
+        for _ in 0..batch {
+            let (world, instruction, named) = self.sample(rng, &sim);
+            let (obj, tip) = (world.objects[named].pos, world.gripper.pos);
+            targets.extend([(obj[0] - tip[0]) / SCALE, (obj[1] - tip[1]) / SCALE]);
+            let o = observe_world(&world, &sim);
+            observations.push(Observation {
+                images: camera_images(&o),
+                proprio: o.proprio.to_vec(),
+                instruction,
+            });
+        }
+        Ok(ProbeBatch {
+            observations,
+            targets: Tensor::from_vec(targets, (batch, 2), dev)?,
+            target_token: None,
+        })
+    }
+}
