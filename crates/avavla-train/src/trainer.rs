@@ -219,6 +219,11 @@ pub fn train_dataset(
         &device,
     )?;
     let trained = trained_vars(&store, grounding.as_ref());
+    let model = Trained {
+        store: &store,
+        grounding: grounding.as_ref(),
+        vars: &trained,
+    };
     let mut batcher = prepared.batcher(cfg.window, &cfg.data, cfg.seed)?;
     let fingerprint = DatasetFingerprint {
         episodes: dataset.episodes.len(),
@@ -270,11 +275,6 @@ pub fn train_dataset(
         let step_started = Instant::now();
         let lr = schedule.at(step);
         let tau = cfg.tau_at(step);
-        let model = Trained {
-            store: &store,
-            grounding: grounding.as_ref(),
-            vars: &trained,
-        };
         let sums = optimiser_step(cfg, &model, &mut optimizer, &mut batcher, step, lr, tau)?;
         let done = step + 1;
 

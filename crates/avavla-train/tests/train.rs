@@ -733,7 +733,7 @@ fn grounding_targets_mark_the_named_colour_in_sim_frames() {
     let mask = targets.mask.to_vec3::<f32>().unwrap();
     assert_eq!(labels[0].len(), model_cfg.visual_tokens());
     for (i, r) in refs.iter().enumerate() {
-        let task = &ds.tasks[ds.episodes[r.episode].task_index];
+        let task = &ds.tasks[ds.episodes[r.episode].task_indices[0]];
         let colours = task
             .split(' ')
             .filter(|w| g.colours.contains_key(*w))
