@@ -272,6 +272,26 @@ mod tests {
     }
 
     #[test]
+    fn a_training_config_reads_and_checks_its_grounding_table() {
+        use crate::config::TrainConfig;
+        let text = "steps = 1\nbatch_size = 1\n[model]\npreset = \"tiny\"\n\
+                    [grounding]\nweight = 0.5\n[grounding.colours]\nred = [219, 26, 20]\n";
+        let cfg = TrainConfig::from_toml(text, "t.toml").unwrap();
+        let g = cfg.grounding.unwrap();
+        assert_eq!((g.weight, g.colours["red"]), (0.5, [219, 26, 20]));
+        let bad = text.replace("weight = 0.5", "weight = -1.0");
+        let e = TrainConfig::from_toml(&bad, "t.toml")
+            .unwrap_err()
+            .to_string();
+        assert!(
+            e.contains("grounding.weight") && e.contains("t.toml"),
+            "{e}"
+        );
+        let bad = text.replace("219", "300");
+        assert!(TrainConfig::from_toml(&bad, "t.toml").is_err());
+    }
+
+    #[test]
     fn named_colours_come_in_instruction_order() {
         let l = PatchLabeller::new(&cfg());
         // Keys are sorted: blue 0, red 1, yellow 2.
