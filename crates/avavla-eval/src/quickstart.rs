@@ -62,9 +62,9 @@ impl Plan {
         } else {
             // Sized for the budget on 2 cores: two variants train side by side at about
             // 2.0 (full) to 2.8 (OFT) steps per second each under Muon. 4,000 episodes
-            // (about 100,000 frames, written in 10 s): fine-tuned from the base on 700,
-            // the OFT variant reached mdp 16.7 %, on 4,000 45-50 % on lift_cup and
-            // press_button (one run each, base1000 of the notes).
+            // (about 100,000 frames, written in 10 s): fine-tuned from an experimental
+            // base (pretrained on the mdp tasks' own scenes) on 700 episodes the OFT
+            // variant reached mdp 16.7 %, on 4,000 31.7 % (one run each; README).
             Plan {
                 demo_episodes: 4000,
                 train_steps: 800,
