@@ -231,7 +231,7 @@ fn mean((sum, n): (f64, usize)) -> f64 {
     sum / n.max(1) as f64
 }
 
-/// Runs `opts.episodes_per_task` episodes of `task`.
+/// Runs `opts.episodes_per_task` episodes of `task`, at most [`MAX_BATCH`] at a time.
 fn run_task<P: ChunkPolicy>(
     policy: &P,
     stats: &UnnormStatistics,
@@ -250,59 +250,7 @@ fn run_task<P: ChunkPolicy>(
         .collect();
     for (batch_index, batch) in seeds.chunks(MAX_BATCH).enumerate() {
         let mut envs: Vec<Env> = batch.iter().map(|&s| Env::new(task, s, &sim)).collect();
-        let mut states: Vec<P::State> = envs.iter().map(|_| P::State::default()).collect();
-        let mut strip = Vec::new();
-        while envs.iter().any(|e| !e.is_done()) {
-            let active: Vec<usize> = (0..envs.len()).filter(|&i| !envs[i].is_done()).collect();
-            let mut observations = Vec::with_capacity(active.len());
-            for &i in &active {
-                let (obs, raw) = to_policy_observation(&envs[i], stats)?;
-                if i == 0 && batch_index == 0 {
-                    strip.push(StripFrame {
-                        t: envs[i].t(),
-                        images: raw,
-                        omega: None,
-                    });
-                }
-                observations.push(obs);
-            }
-            let mut active_states: Vec<P::State> = active
-                .iter()
-                .map(|&i| std::mem::take(&mut states[i]))
-                .collect();
-            let chunks = policy
-                .act(&observations, &mut active_states)
-                .with_context(|| format!("policy step on task {}", task.name))?;
-            anyhow::ensure!(
-                chunks.len() == active.len(),
-                "the policy returned {} chunks for {} episodes",
-                chunks.len(),
-                active.len()
-            );
-            for ((&i, state), chunk) in active.iter().zip(active_states).zip(chunks) {
-                // An empty chunk would never advance the episode.
-                anyhow::ensure!(!chunk.actions.is_empty(), "the policy returned no actions");
-                states[i] = state;
-                if i == 0 && batch_index == 0 {
-                    if let Some(last) = strip.last_mut() {
-                        last.omega = chunk.omega;
-                    }
-                }
-                let later = &mut tally.expert_l1[usize::from(envs[i].t() > 0)];
-                tally_expert_l1(&envs[i], &chunk.actions, stats, later)?;
-                for action in chunk.actions {
-                    if envs[i].is_done() {
-                        break;
-                    }
-                    let mut a = action;
-                    stats.action.unnormalize(&mut a)?;
-                    let a: [f32; 7] = a
-                        .try_into()
-                        .map_err(|_| anyhow::anyhow!("the simulator needs 7-D actions"))?;
-                    envs[i].step(&a);
-                }
-            }
-        }
+        let strip = run_episodes(policy, stats, task, &mut envs, batch_index == 0, &mut tally)?;
         tally.successes += envs.iter().filter(|e| e.is_success()).count();
         tally.wrong += envs.iter().filter(|e| e.is_failed()).count();
         bar.inc(envs.len() as u64);
@@ -318,6 +266,83 @@ fn run_task<P: ChunkPolicy>(
         }
     }
     Ok(tally)
+}
+
+/// Runs the episodes of `envs` to their ends, one chunk of every running episode per call
+/// of the policy, and adds the chunks' disagreement with the expert to `tally`. Returns
+/// the first episode's strip frames when `record` (none otherwise).
+fn run_episodes<P: ChunkPolicy>(
+    policy: &P,
+    stats: &UnnormStatistics,
+    task: &TaskSpec,
+    envs: &mut [Env],
+    record: bool,
+    tally: &mut TaskTally,
+) -> anyhow::Result<Vec<StripFrame>> {
+    let mut states: Vec<P::State> = envs.iter().map(|_| P::State::default()).collect();
+    let mut strip = Vec::new();
+    while envs.iter().any(|e| !e.is_done()) {
+        let active: Vec<usize> = (0..envs.len()).filter(|&i| !envs[i].is_done()).collect();
+        let mut observations = Vec::with_capacity(active.len());
+        for &i in &active {
+            let (obs, raw) = to_policy_observation(&envs[i], stats)?;
+            if i == 0 && record {
+                strip.push(StripFrame {
+                    t: envs[i].t(),
+                    images: raw,
+                    omega: None,
+                });
+            }
+            observations.push(obs);
+        }
+        let mut active_states: Vec<P::State> = active
+            .iter()
+            .map(|&i| std::mem::take(&mut states[i]))
+            .collect();
+        let chunks = policy
+            .act(&observations, &mut active_states)
+            .with_context(|| format!("policy step on task {}", task.name))?;
+        anyhow::ensure!(
+            chunks.len() == active.len(),
+            "the policy returned {} chunks for {} episodes",
+            chunks.len(),
+            active.len()
+        );
+        for ((&i, state), chunk) in active.iter().zip(active_states).zip(chunks) {
+            // An empty chunk would never advance the episode.
+            anyhow::ensure!(!chunk.actions.is_empty(), "the policy returned no actions");
+            states[i] = state;
+            if i == 0 && record {
+                if let Some(last) = strip.last_mut() {
+                    last.omega = chunk.omega;
+                }
+            }
+            let later = &mut tally.expert_l1[usize::from(envs[i].t() > 0)];
+            tally_expert_l1(&envs[i], &chunk.actions, stats, later)?;
+            execute_chunk(&mut envs[i], chunk.actions, stats)?;
+        }
+    }
+    Ok(strip)
+}
+
+/// Steps `env` with a chunk's (normalised) actions, un-normalised, until the episode ends.
+fn execute_chunk(
+    env: &mut Env,
+    actions: Vec<Vec<f32>>,
+    stats: &UnnormStatistics,
+) -> anyhow::Result<()> {
+    for action in actions {
+        if env.is_done() {
+            break;
+        }
+        let mut a = action;
+        stats.action.unnormalize(&mut a)?;
+        let a: [f32; 7] = a
+            .try_into()
+            .map_err(|_| anyhow::anyhow!("the simulator needs 7-D actions"))?;
+        env.step(&a);
+    }
+    Ok(())
 }
 
 /// Evaluates `model` on every task of `suite` (pruning `opts.prune_ratio` of its visual

@@ -4,10 +4,12 @@
 //! [`closed_loop`] runs a checkpoint (through `VlaModel::step_batch`), or any other
 //! [`closed_loop::ChunkPolicy`], in the simulator and scores it per task with 95 %
 //! intervals; [`strip`] renders labelled omega heatmaps over the camera images;
-//! [`quickstart`] runs the whole ablation and [`report`] writes its files;
+//! [`ablation`] says what the quickstart compares and with which recipe, [`quickstart`]
+//! runs it and [`report`] writes its files;
 //! [`probe_scene`] gives `avavla probe` the simulator's scenes and [`pretrain`] makes the
 //! quickstart's pretrained base from them.
 
+pub mod ablation;
 pub mod closed_loop;
 pub mod demos;
 pub mod pretrain;

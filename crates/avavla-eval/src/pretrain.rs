@@ -23,9 +23,10 @@ use anyhow::Context;
 use avavla_model::VlaConfig;
 use avavla_train::optim::{OptimizerKind, DEFAULT_MUON_LR};
 use avavla_train::probe::{self, ProbeOptions, ProbeRow, Readout};
+use candle_core::Device;
 
+use crate::ablation::{GROUNDING_WEIGHT, PRESET};
 use crate::probe_scene::SimScenes;
-use crate::quickstart::{GROUNDING_WEIGHT, PRESET};
 
 /// The committed base's recipe: `avavla pretrain`'s defaults.
 pub const STEPS: usize = 2000;
@@ -63,6 +64,7 @@ pub fn pretrain(
     batch: usize,
     seed: u64,
     quiet: bool,
+    device: &Device,
 ) -> anyhow::Result<ProbeRow> {
     let cfg = base_config()?;
     let opts = ProbeOptions {
@@ -75,6 +77,7 @@ pub fn pretrain(
         grounding: Some(GROUNDING_WEIGHT),
         save: Some(out.to_path_buf()),
         quiet,
+        device: device.clone(),
     };
     Ok(probe::run(
         &cfg,

@@ -71,7 +71,7 @@ impl Scene for SimScenes {
     }
 
     fn colours(&self) -> Vec<(&'static str, [u8; 3])> {
-        crate::quickstart::sim_colours()
+        crate::ablation::sim_colours()
     }
 
     fn draw(

@@ -12,156 +12,18 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use anyhow::Context;
-use avavla_data::{Dataset, FeatureMap};
+use avavla_data::{Dataset, FeatureMap, UnnormStatistics};
 use avavla_model::bench::{measure_step, random_observation};
 use avavla_model::VlaModel;
 use avavla_sim::{SimConfig, Suite};
-use avavla_train::grounding::GroundingConfig;
-use avavla_train::optim::OptimizerKind;
-use avavla_train::{train_dataset, TrainConfig, TrainOptions};
+use avavla_train::{train_dataset, TrainOptions};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
-use serde::Serialize;
 
+use crate::ablation::{train_config, Plan, PRESET, PRUNE_RATIOS, VARIANTS};
 use crate::closed_loop::{evaluate, EvalOptions, SuiteResult, EVAL_SEED_BASE};
 use crate::demos::write_demos;
-use crate::report;
-
-/// The model preset every variant starts from.
-pub const PRESET: &str = "quickstart";
-pub const PRUNE_RATIOS: [f64; 4] = [0.0, 0.5, 0.7, 0.9];
-
-/// The four ablation variants: (name, use_ava, state_init).
-pub const VARIANTS: [(&str, bool, bool); 4] = [
-    ("oft", false, false),
-    ("state_init", false, true),
-    ("ava", true, false),
-    ("full", true, true),
-];
-
-/// Sizes of one quickstart run.
-#[derive(Debug, Clone, Copy, Serialize)]
-pub struct Plan {
-    pub demo_episodes: usize,
-    pub train_steps: usize,
-    pub batch_size: usize,
-    pub eval_episodes_per_task: usize,
-    pub prune_episodes_per_task: usize,
-}
-
-impl Plan {
-    pub fn new(quick: bool) -> Self {
-        if quick {
-            Plan {
-                demo_episodes: 14,
-                train_steps: 4,
-                batch_size: 2,
-                eval_episodes_per_task: 2,
-                prune_episodes_per_task: 1,
-            }
-        } else {
-            // Sized for the budget on 2 cores: two variants train side by side at about
-            // 2.0 (full) to 2.8 (OFT) steps per second each under Muon. 4,000 episodes
-            // (about 100,000 frames, written in 10 s): fine-tuned from an experimental
-            // base (pretrained on the mdp tasks' own scenes) on 700 episodes the OFT
-            // variant reached mdp 16.7 %, on 4,000 31.7 % (one run each; README).
-            Plan {
-                demo_episodes: 4000,
-                train_steps: 800,
-                batch_size: 4,
-                eval_episodes_per_task: 20,
-                prune_episodes_per_task: 10,
-            }
-        }
-    }
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct PruneRow {
-    pub ratio: f64,
-    pub memory_rate: f64,
-    pub mdp_rate: f64,
-    pub step_ms: f64,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct TrainingRow {
-    pub final_loss: f64,
-    pub final_l1: f64,
-    pub steps: usize,
-    pub seconds: f64,
-}
-
-#[derive(Debug, Clone, Serialize)]
-pub struct Report {
-    pub wall_seconds: f64,
-    pub plan: Plan,
-    pub preset: String,
-    pub training: BTreeMap<String, TrainingRow>,
-    pub variants: BTreeMap<String, BTreeMap<String, SuiteResult>>,
-    pub prune_sweep: Vec<PruneRow>,
-    /// Threads of candle's kernels during the run (the prune sweep's `step_ms` is a
-    /// latency on this many threads).
-    pub kernel_threads: usize,
-}
-
-/// The training recipe every variant shares: a fine-tune of the pretrained base `base`
-/// (see [`crate::pretrain`]; the AVA module and the state MLP start fresh from the run's
-/// seed) with Muon, as from scratch, and the grounding loss. Windows start at frame 0 of
-/// each episode and span `WINDOW` policy steps (past-the-end steps masked), so that every
-/// window holds a memory task's cue and the state is trained the way the policy runs,
-/// from r^{-1} = 0 at the episode start; `WINDOW` covers the longest expert episode (44
-/// frames).
-fn train_config(
-    plan: &Plan,
-    base: &Path,
-    use_ava: bool,
-    state_init: bool,
-) -> anyhow::Result<TrainConfig> {
-    let mut cfg = TrainConfig::for_preset(PRESET, plan.train_steps, plan.batch_size);
-    cfg.model.preset = None;
-    cfg.model.init_checkpoint = Some(base.to_path_buf());
-    cfg.optimizer = Some(OptimizerKind::Muon);
-    cfg.model.use_ava = Some(use_ava);
-    cfg.model.state_init = Some(state_init);
-    cfg.window = WINDOW;
-    cfg.lr = LR;
-    cfg.data.start_stride = usize::MAX;
-    cfg.data.allow_partial = true;
-    cfg.checkpoint_every = 0;
-    cfg.keep_last = 1;
-    cfg.log_every = (plan.train_steps / 50).max(1);
-    cfg.grounding = Some(sim_grounding());
-    Ok(cfg)
-}
-
-/// The grounding loss over the simulator's named colours (see
-/// `avavla_train::grounding`): the same for every variant.
-pub fn sim_grounding() -> GroundingConfig {
-    GroundingConfig {
-        weight: GROUNDING_WEIGHT,
-        colours: sim_colours()
-            .into_iter()
-            .map(|(w, c)| (w.to_string(), c))
-            .collect(),
-    }
-}
-
-/// The simulator's colour words and their sRGB bytes.
-pub fn sim_colours() -> Vec<(&'static str, [u8; 3])> {
-    avavla_sim::tasks::PALETTE
-        .iter()
-        .map(|(word, rgb)| (*word, rgb.map(|v| (v * 255.0).round() as u8)))
-        .collect()
-}
-
-/// Weight of the grounding loss next to the action L1.
-pub const GROUNDING_WEIGHT: f64 = 1.0;
-
-/// Policy steps per training window (see [`train_config`]).
-pub const WINDOW: usize = 6;
-/// Peak learning rate of the shared recipe (3e-3 trained slower in a side-by-side run).
-pub const LR: f64 = 1e-3;
+use crate::report::{self, PruneRow, Report, TrainingRow};
 
 /// How many variants train (and evaluate) side by side: one per core, at most four.
 fn workers() -> usize {
@@ -205,8 +67,9 @@ fn parallel_map<T: Sync, R: Send>(
     Ok(out)
 }
 
-/// Runs the whole quickstart into `out`; returns the report (also written to disk).
-pub fn run(out: &Path, quick: bool) -> anyhow::Result<Report> {
+/// Runs the whole quickstart into `out` on `device`; returns the report (also written to
+/// disk).
+pub fn run(out: &Path, quick: bool, device: &Device) -> anyhow::Result<Report> {
     let started = Instant::now();
     let plan = Plan::new(quick);
     let workers = workers();
@@ -217,134 +80,19 @@ pub fn run(out: &Path, quick: bool) -> anyhow::Result<Report> {
         // candle reads this variable at every matmul; set it before any thread starts.
         std::env::set_var("RAYON_NUM_THREADS", "1");
     }
-    let model_cfg = avavla_model::VlaConfig::preset(PRESET)?;
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
-    let data_dir = out.join("data");
-    if data_dir.exists() {
-        std::fs::remove_dir_all(&data_dir)
-            .with_context(|| format!("removing the previous {}", data_dir.display()))?;
-    }
-
-    let eval_units = |episodes: usize| -> u64 {
-        (Suite::ALL.iter().map(|s| s.tasks().len()).sum::<usize>() * episodes) as u64
+    let job = Job {
+        plan,
+        out,
+        workers,
+        device,
+        bar: progress_bar(&plan),
     };
-    let total = plan.demo_episodes as u64
-        + (VARIANTS.len() * plan.train_steps) as u64
-        + VARIANTS.len() as u64 * eval_units(plan.eval_episodes_per_task)
-        + (PRUNE_RATIOS.len() - 1) as u64 * eval_units(plan.prune_episodes_per_task);
-    let bar = ProgressBar::new(total).with_style(
-        ProgressStyle::with_template(
-            "quickstart {bar:30} {percent:>3}% [{elapsed_precise} < {eta_precise}] {msg}",
-        )
-        .expect("valid template"),
-    );
-
-    bar.set_message("demonstrations");
-    let sim = SimConfig {
-        image_size: model_cfg.image_size,
-        ..SimConfig::default()
-    };
-    write_demos(&Suite::ALL, plan.demo_episodes, &sim, &data_dir, false)?;
-    let base = crate::pretrain::write_base(&out.join("base"))?;
-    bar.inc(plan.demo_episodes as u64);
-    let dataset = Dataset::open(&data_dir, &FeatureMap::default())?;
-
-    bar.set_message(format!(
-        "training {} variants, {workers} at a time",
-        VARIANTS.len()
-    ));
-    let trained = parallel_map(&VARIANTS, workers, |&(name, use_ava, state_init)| {
-        let cfg = train_config(&plan, &base, use_ava, state_init)?;
-        let run_dir = out.join("train").join(name);
-        if run_dir.exists() {
-            std::fs::remove_dir_all(&run_dir)
-                .with_context(|| format!("removing the previous {}", run_dir.display()))?;
-        }
-        let opts = TrainOptions {
-            quiet: true,
-            ..Default::default()
-        };
-        let mut tick = |_: &avavla_train::Metrics| bar.inc(1);
-        let summary = train_dataset(&cfg, &dataset, &run_dir, &opts, Some(&mut tick))
-            .with_context(|| format!("training variant {name}"))?;
-        let final_dir = summary
-            .final_dir
-            .clone()
-            .context("training finished without a final checkpoint")?;
-        if let Some(curves) = &summary.curves {
-            std::fs::copy(curves, out.join(format!("training_curves_{name}.png")))
-                .with_context(|| format!("copying {}", curves.display()))?;
-        }
-        let row = TrainingRow {
-            final_loss: summary.final_loss,
-            final_l1: summary.final_l1,
-            steps: summary.steps,
-            seconds: summary.wall_time.as_secs_f64(),
-        };
-        Ok((row, final_dir))
-    })?;
-
-    bar.set_message("evaluating");
-    let evaluated = parallel_map(&VARIANTS, workers, |&(name, _, _)| {
-        let dir = &trained[variant_index(name)].1;
-        let model = VlaModel::load(dir, &Device::Cpu)?;
-        let stats = crate::checkpoint_statistics(dir)?;
-        let strips = (name == "full").then(|| out.join("omega_strips"));
-        let mut per_suite = BTreeMap::new();
-        for suite in Suite::ALL {
-            let opts = EvalOptions {
-                episodes_per_task: plan.eval_episodes_per_task,
-                seed_base: EVAL_SEED_BASE,
-                prune_ratio: 0.0,
-                strip_dir: strips.clone().filter(|_| suite == Suite::Memory),
-                target_only: false,
-            };
-            per_suite.insert(
-                suite.to_string(),
-                evaluate(&model, &stats, suite, &opts, &bar)
-                    .with_context(|| format!("evaluating variant {name} on {suite}"))?,
-            );
-        }
-        Ok((per_suite, model, stats))
-    })?;
-
-    let (full, stats) = {
-        let e = &evaluated[variant_index("full")];
-        (&e.1, &e.2)
-    };
-    bar.set_message("prune sweep");
-    let pruned = parallel_map(&PRUNE_RATIOS[1..], workers, |&ratio| {
-        let opts = EvalOptions {
-            episodes_per_task: plan.prune_episodes_per_task,
-            seed_base: EVAL_SEED_BASE,
-            prune_ratio: ratio,
-            strip_dir: None,
-            target_only: false,
-        };
-        Ok([
-            evaluate(full, stats, Suite::Memory, &opts, &bar)?.rate,
-            evaluate(full, stats, Suite::Mdp, &opts, &bar)?.rate,
-        ])
-    })?;
-    // Latency is timed alone, after the parallel work, one ratio after the other.
-    let obs = random_observation(full.config(), 0);
-    let full_rates = &evaluated[variant_index("full")].0;
-    let mut prune_sweep = Vec::new();
-    for (i, ratio) in PRUNE_RATIOS.into_iter().enumerate() {
-        let [memory_rate, mdp_rate] = match i {
-            // The unpruned full model was evaluated above; reuse those episodes.
-            0 => [full_rates["memory"].rate, full_rates["mdp"].rate],
-            _ => pruned[i - 1],
-        };
-        let timing = measure_step(full, &obs, ratio, 10)?;
-        prune_sweep.push(PruneRow {
-            ratio,
-            memory_rate,
-            mdp_rate,
-            step_ms: timing.step_ms_median,
-        });
-    }
-    bar.finish_and_clear();
+    let (dataset, base) = job.demonstrations()?;
+    let trained = job.train_variants(&dataset, &base)?;
+    let evaluated = job.evaluate_variants(&trained)?;
+    let prune_sweep = job.prune_sweep(&evaluated[variant_index("full")])?;
+    job.bar.finish_and_clear();
 
     let mut training = BTreeMap::new();
     let mut variants = BTreeMap::new();
@@ -363,6 +111,169 @@ pub fn run(out: &Path, quick: bool) -> anyhow::Result<Report> {
     };
     report::write(out, &report)?;
     Ok(report)
+}
+
+/// One progress bar over the run: demonstrations, training steps and evaluation episodes.
+fn progress_bar(plan: &Plan) -> ProgressBar {
+    let eval_units = |episodes: usize| -> u64 {
+        (Suite::ALL.iter().map(|s| s.tasks().len()).sum::<usize>() * episodes) as u64
+    };
+    let total = plan.demo_episodes as u64
+        + (VARIANTS.len() * plan.train_steps) as u64
+        + VARIANTS.len() as u64 * eval_units(plan.eval_episodes_per_task)
+        + (PRUNE_RATIOS.len() - 1) as u64 * eval_units(plan.prune_episodes_per_task);
+    ProgressBar::new(total).with_style(
+        ProgressStyle::with_template(
+            "quickstart {bar:30} {percent:>3}% [{elapsed_precise} < {eta_precise}] {msg}",
+        )
+        .expect("valid template"),
+    )
+}
+
+/// A trained variant: its training row and its final checkpoint.
+type TrainedVariant = (TrainingRow, PathBuf);
+/// An evaluated variant: its results per suite, the loaded model and its statistics.
+type EvaluatedVariant = (BTreeMap<String, SuiteResult>, VlaModel, UnnormStatistics);
+
+/// The parts of a quickstart run, sharing its plan, folder, workers and progress bar.
+struct Job<'a> {
+    plan: Plan,
+    out: &'a Path,
+    workers: usize,
+    device: &'a Device,
+    bar: ProgressBar,
+}
+
+impl Job<'_> {
+    /// Writes the demonstrations (fresh) and the pretrained base; opens the dataset.
+    fn demonstrations(&self) -> anyhow::Result<(Dataset, PathBuf)> {
+        self.bar.set_message("demonstrations");
+        let data_dir = self.out.join("data");
+        if data_dir.exists() {
+            std::fs::remove_dir_all(&data_dir)
+                .with_context(|| format!("removing the previous {}", data_dir.display()))?;
+        }
+        let sim = SimConfig {
+            image_size: avavla_model::VlaConfig::preset(PRESET)?.image_size,
+            ..SimConfig::default()
+        };
+        write_demos(&Suite::ALL, self.plan.demo_episodes, &sim, &data_dir, false)?;
+        let base = crate::pretrain::write_base(&self.out.join("base"))?;
+        self.bar.inc(self.plan.demo_episodes as u64);
+        Ok((Dataset::open(&data_dir, &FeatureMap::default())?, base))
+    }
+
+    /// Fine-tunes every variant from `base` on `dataset`, `workers` at a time.
+    fn train_variants(
+        &self,
+        dataset: &Dataset,
+        base: &Path,
+    ) -> anyhow::Result<Vec<TrainedVariant>> {
+        self.bar.set_message(format!(
+            "training {} variants, {} at a time",
+            VARIANTS.len(),
+            self.workers
+        ));
+        parallel_map(&VARIANTS, self.workers, |&(name, use_ava, state_init)| {
+            let cfg = train_config(&self.plan, base, use_ava, state_init)?;
+            let run_dir = self.out.join("train").join(name);
+            if run_dir.exists() {
+                std::fs::remove_dir_all(&run_dir)
+                    .with_context(|| format!("removing the previous {}", run_dir.display()))?;
+            }
+            let opts = TrainOptions {
+                quiet: true,
+                device: self.device.clone(),
+                ..Default::default()
+            };
+            let mut tick = |_: &avavla_train::Metrics| self.bar.inc(1);
+            let summary = train_dataset(&cfg, dataset, &run_dir, &opts, Some(&mut tick))
+                .with_context(|| format!("training variant {name}"))?;
+            let final_dir = summary
+                .final_dir
+                .clone()
+                .context("training finished without a final checkpoint")?;
+            if let Some(curves) = &summary.curves {
+                std::fs::copy(curves, self.out.join(format!("training_curves_{name}.png")))
+                    .with_context(|| format!("copying {}", curves.display()))?;
+            }
+            let row = TrainingRow {
+                final_loss: summary.final_loss,
+                final_l1: summary.final_l1,
+                steps: summary.steps,
+                seconds: summary.wall_time.as_secs_f64(),
+            };
+            Ok((row, final_dir))
+        })
+    }
+
+    /// Evaluates every trained variant on both suites (omega strips of the full model's
+    /// memory episodes).
+    fn evaluate_variants(
+        &self,
+        trained: &[TrainedVariant],
+    ) -> anyhow::Result<Vec<EvaluatedVariant>> {
+        self.bar.set_message("evaluating");
+        parallel_map(&VARIANTS, self.workers, |&(name, _, _)| {
+            let dir = &trained[variant_index(name)].1;
+            let model = VlaModel::load(dir, self.device)?;
+            let stats = crate::checkpoint_statistics(dir)?;
+            let strips = (name == "full").then(|| self.out.join("omega_strips"));
+            let mut per_suite = BTreeMap::new();
+            for suite in Suite::ALL {
+                let opts = EvalOptions {
+                    episodes_per_task: self.plan.eval_episodes_per_task,
+                    seed_base: EVAL_SEED_BASE,
+                    prune_ratio: 0.0,
+                    strip_dir: strips.clone().filter(|_| suite == Suite::Memory),
+                    target_only: false,
+                };
+                per_suite.insert(
+                    suite.to_string(),
+                    evaluate(&model, &stats, suite, &opts, &self.bar)
+                        .with_context(|| format!("evaluating variant {name} on {suite}"))?,
+                );
+            }
+            Ok((per_suite, model, stats))
+        })
+    }
+
+    /// The full model's success rates at every prune ratio, then its step latency at each
+    /// (timed alone, after the parallel work, one ratio after the other).
+    fn prune_sweep(&self, full: &EvaluatedVariant) -> anyhow::Result<Vec<PruneRow>> {
+        let (full_rates, full, stats) = full;
+        self.bar.set_message("prune sweep");
+        let pruned = parallel_map(&PRUNE_RATIOS[1..], self.workers, |&ratio| {
+            let opts = EvalOptions {
+                episodes_per_task: self.plan.prune_episodes_per_task,
+                seed_base: EVAL_SEED_BASE,
+                prune_ratio: ratio,
+                strip_dir: None,
+                target_only: false,
+            };
+            Ok([
+                evaluate(full, stats, Suite::Memory, &opts, &self.bar)?.rate,
+                evaluate(full, stats, Suite::Mdp, &opts, &self.bar)?.rate,
+            ])
+        })?;
+        let obs = random_observation(full.config(), 0);
+        let mut prune_sweep = Vec::new();
+        for (i, ratio) in PRUNE_RATIOS.into_iter().enumerate() {
+            let [memory_rate, mdp_rate] = match i {
+                // The unpruned full model was evaluated above; reuse those episodes.
+                0 => [full_rates["memory"].rate, full_rates["mdp"].rate],
+                _ => pruned[i - 1],
+            };
+            let timing = measure_step(full, &obs, ratio, 10)?;
+            prune_sweep.push(PruneRow {
+                ratio,
+                memory_rate,
+                mdp_rate,
+                step_ms: timing.step_ms_median,
+            });
+        }
+        Ok(prune_sweep)
+    }
 }
 
 fn variant_index(name: &str) -> usize {

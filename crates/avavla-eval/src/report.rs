@@ -1,14 +1,46 @@
 //! The quickstart's output files: `report.json` (schema in the README), `report.md` (the
 //! ablation table, per-task rates with intervals and chance, the prune sweep) and
-//! `success_rates.png` (grouped bars per variant and suite).
+//! `success_rates.png` (grouped bars per variant and suite), and the [`Report`] they show.
 
+use std::collections::BTreeMap;
 use std::fmt::Write as _;
 use std::path::Path;
 
 use anyhow::Context;
 use plotters::prelude::*;
+use serde::Serialize;
 
-use crate::quickstart::{Report, VARIANTS};
+use crate::ablation::{Plan, VARIANTS};
+use crate::closed_loop::SuiteResult;
+
+#[derive(Debug, Clone, Serialize)]
+pub struct PruneRow {
+    pub ratio: f64,
+    pub memory_rate: f64,
+    pub mdp_rate: f64,
+    pub step_ms: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct TrainingRow {
+    pub final_loss: f64,
+    pub final_l1: f64,
+    pub steps: usize,
+    pub seconds: f64,
+}
+
+#[derive(Debug, Clone, Serialize)]
+pub struct Report {
+    pub wall_seconds: f64,
+    pub plan: Plan,
+    pub preset: String,
+    pub training: BTreeMap<String, TrainingRow>,
+    pub variants: BTreeMap<String, BTreeMap<String, SuiteResult>>,
+    pub prune_sweep: Vec<PruneRow>,
+    /// Threads of candle's kernels during the run (the prune sweep's `step_ms` is a
+    /// latency on this many threads).
+    pub kernel_threads: usize,
+}
 
 const SUITES: [&str; 2] = ["mdp", "memory"];
 
@@ -25,6 +57,7 @@ fn pct(x: f64) -> String {
     format!("{:.1}", 100.0 * x)
 }
 
+/// `report.md`: the ablation table, the per-task tables and the prune sweep.
 pub fn markdown(r: &Report) -> String {
     let mut s = String::new();
     let _ = writeln!(s, "# avavla quickstart report\n");
@@ -59,34 +92,7 @@ pub fn markdown(r: &Report) -> String {
         );
     }
     for suite in SUITES {
-        let _ = writeln!(
-            s,
-            "\n## Per task: {suite} (rate %, 95 % interval, wrong choices; chance %)\n"
-        );
-        let tasks: Vec<&String> = r.variants["full"][suite].tasks.keys().collect();
-        let _ = writeln!(
-            s,
-            "| task | chance | {} |",
-            VARIANTS.map(|v| v.0).join(" | ")
-        );
-        let _ = writeln!(s, "|---|---|{}", "---|".repeat(VARIANTS.len()));
-        for task in tasks {
-            let chance = r.variants["full"][suite].tasks[task].chance;
-            let cells: Vec<String> = VARIANTS
-                .iter()
-                .map(|(v, _, _)| {
-                    let t = &r.variants[*v][suite].tasks[task];
-                    format!(
-                        "{} [{}, {}] w{}",
-                        pct(t.rate),
-                        pct(t.ci95[0]),
-                        pct(t.ci95[1]),
-                        t.wrong
-                    )
-                })
-                .collect();
-            let _ = writeln!(s, "| {task} | {} | {} |", pct(chance), cells.join(" | "));
-        }
+        per_task_table(&mut s, r, suite);
     }
     let _ = writeln!(s, "\n## Token pruning of the full model\n");
     let _ = writeln!(s, "| pruned | memory % | mdp % | step ms |");
@@ -108,6 +114,38 @@ pub fn markdown(r: &Report) -> String {
          blue = omega below 1, red = above)."
     );
     s
+}
+
+/// The per-task table of `suite`: every variant's rate with its interval and wrong choices.
+fn per_task_table(s: &mut String, r: &Report, suite: &str) {
+    let _ = writeln!(
+        s,
+        "\n## Per task: {suite} (rate %, 95 % interval, wrong choices; chance %)\n"
+    );
+    let tasks: Vec<&String> = r.variants["full"][suite].tasks.keys().collect();
+    let _ = writeln!(
+        s,
+        "| task | chance | {} |",
+        VARIANTS.map(|v| v.0).join(" | ")
+    );
+    let _ = writeln!(s, "|---|---|{}", "---|".repeat(VARIANTS.len()));
+    for task in tasks {
+        let chance = r.variants["full"][suite].tasks[task].chance;
+        let cells: Vec<String> = VARIANTS
+            .iter()
+            .map(|(v, _, _)| {
+                let t = &r.variants[*v][suite].tasks[task];
+                format!(
+                    "{} [{}, {}] w{}",
+                    pct(t.rate),
+                    pct(t.ci95[0]),
+                    pct(t.ci95[1]),
+                    t.wrong
+                )
+            })
+            .collect();
+        let _ = writeln!(s, "| {task} | {} | {} |", pct(chance), cells.join(" | "));
+    }
 }
 
 fn success_bars(path: &Path, r: &Report) -> anyhow::Result<()> {

@@ -17,11 +17,11 @@ use std::cell::Cell;
 use std::sync::OnceLock;
 
 use avavla_data::{Dataset, DatasetStatistics, FeatureMap, UnnormStatistics};
+use avavla_eval::ablation::{Plan, PRESET};
 use avavla_eval::closed_loop::{
     evaluate_policy, wilson95, Chunk, ChunkPolicy, EvalOptions, SuiteResult, EVAL_SEED_BASE,
 };
 use avavla_eval::demos::write_demos;
-use avavla_eval::quickstart::{Plan, PRESET};
 use avavla_model::{Observation, VlaConfig};
 use avavla_sim::{
     record_expert_episode, record_expert_episode_with_answer, Env, Episode, SimConfig, Suite,

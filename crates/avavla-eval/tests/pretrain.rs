@@ -34,7 +34,7 @@ fn pretrain_writes_a_loadable_checkpoint_and_learns_on_reaching_scenes() {
     std::env::set_var("RAYON_NUM_THREADS", "1");
     let tmp = tempfile::tempdir().unwrap();
     let out = tmp.path().join("base");
-    let row = pretrain(&out, 10, 2, 0, true).unwrap();
+    let row = pretrain(&out, 10, 2, 0, true, &candle_core::Device::Cpu).unwrap();
     assert_eq!(row.steps, 10);
     assert!(
         row.final_l1.is_finite() && row.constant_l1 > 0.05,

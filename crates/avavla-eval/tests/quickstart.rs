@@ -124,7 +124,7 @@ fn check_suite(s: &Value, episodes_per_task: u64, what: &str) {
 fn quick_quickstart_writes_the_report_files_with_the_documented_schema() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("qs");
-    avavla_eval::quickstart::run(&out, true).unwrap();
+    avavla_eval::quickstart::run(&out, true, &candle_core::Device::Cpu).unwrap();
     for f in ["report.md", "report.json", "success_rates.png"]
         .into_iter()
         .map(String::from)
@@ -167,13 +167,13 @@ fn quick_quickstart_writes_the_report_files_with_the_documented_schema() {
     }
     assert_eq!(
         plan,
-        &serde_json::to_value(avavla_eval::quickstart::Plan::new(true)).unwrap(),
+        &serde_json::to_value(avavla_eval::ablation::Plan::new(true)).unwrap(),
         "plan: the --quick plan"
     );
 
     assert_eq!(
         report["preset"].as_str(),
-        Some(avavla_eval::quickstart::PRESET),
+        Some(avavla_eval::ablation::PRESET),
         "preset"
     );
 

@@ -130,13 +130,13 @@ impl AvaModule {
 
     /// `visual`: (B, L_I, d) projected patch tokens z_I^t; `text`: (B, Ls, d) instruction
     /// token embeddings with `text_mask` (B, Ls) 1.0 for real tokens and 0.0 for padding;
-    /// `state`: (B, L_A, d) recurrent state r^{t-1}; `tau`: softmax temperature.
+    /// `r_prev`: (B, L_A, d) recurrent state r^{t-1}; `tau`: softmax temperature.
     pub fn forward(
         &self,
         visual: &Tensor,
         text: &Tensor,
         text_mask: &Tensor,
-        state: &Tensor,
+        r_prev: &Tensor,
         tau: f64,
     ) -> Result<AvaOutput> {
         let b = visual.dim(0)?;
@@ -161,7 +161,7 @@ impl AvaModule {
         let x = z_img
             .broadcast_mul(&(film_scale + 1.0)?)?
             .broadcast_add(&film_shift)?;
-        let r_hat = self.state_encoder.forward(state)?;
+        let r_encoded = self.state_encoder.forward(r_prev)?;
 
         let head_dim = dp / self.cfg.heads;
         let rope = |start: usize, len: usize| -> Result<(Tensor, Tensor)> {
@@ -175,7 +175,7 @@ impl AvaModule {
         let state_rope = rope(self.visual_tokens, self.action_tokens)?;
         let x = self
             .cross_attn
-            .forward(&x, &r_hat, &img_rope, &state_rope)?;
+            .forward(&x, &r_encoded, &img_rope, &state_rope)?;
         let x = self.self_attn.forward(&x, &z_img, &img_rope, &img_rope)?;
         let h = self
             .ffn_fc1

@@ -17,7 +17,7 @@ use crate::checkpoint;
 use crate::config::VlaConfig;
 use crate::error::{ModelError, Result};
 use crate::tokenizer::PromptTokenizer;
-use crate::vla::{ForwardOptions, StepInputs, Vla};
+use crate::vla::{check_prune_ratio, ForwardOptions, StepInputs, Vla};
 
 /// One camera image, HWC, 8-bit.
 #[derive(Debug, Clone, PartialEq)]
@@ -242,18 +242,7 @@ impl VlaModel {
         if obs.is_empty() {
             return Ok(Vec::new());
         }
-        if !(0.0..1.0).contains(&opts.prune_ratio) {
-            return Err(ModelError::Observation(format!(
-                "prune ratio must be in [0, 1), found {}",
-                opts.prune_ratio
-            )));
-        }
-        if opts.prune_ratio > 0.0 && !self.cfg.use_ava {
-            return Err(ModelError::Unsupported(
-                "token pruning ranks visual tokens by omega: this model has use_ava = false"
-                    .to_string(),
-            ));
-        }
+        check_prune_ratio(opts.prune_ratio, self.cfg.use_ava)?;
         let inputs = self.inputs(obs)?;
         let (l_a, d) = (self.cfg.action_tokens(), self.cfg.llm.hidden);
         let zero = Tensor::zeros((l_a, d), DType::F32, &self.device)?;
@@ -272,9 +261,9 @@ impl VlaModel {
         )?;
         let actions = fwd.actions.to_vec3::<f32>()?;
         let omega = fwd.omega.as_ref().map(|o| o.to_vec2::<f32>()).transpose()?;
-        if let Some(next) = &fwd.next_state {
+        if let Some(r) = &fwd.r {
             for (i, s) in states.iter_mut().enumerate() {
-                s.r = Some(next.get(i)?);
+                s.r = Some(r.get(i)?);
             }
         }
         let grid = self.cfg.grid();

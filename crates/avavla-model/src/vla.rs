@@ -17,10 +17,25 @@ use candle_nn::VarBuilder;
 use crate::action_head::ActionHead;
 use crate::ava::AvaModule;
 use crate::config::VlaConfig;
+use crate::error::ModelError;
 use crate::llm::Llm;
 use crate::ops::SiluMlp;
 use crate::projector::{ProprioProjector, VisionProjector};
 use crate::vit::VisionBackbone;
+
+/// Parameter-name prefixes of the AVA additions to an OpenVLA-OFT model: the AVA module
+/// and B, the recurrent-state MLP (what an OFT checkpoint lacks).
+pub const AVA_PREFIX: &str = "ava";
+pub const STATE_MLP_PREFIX: &str = "recurrent_state_mlp";
+
+/// Whether parameter `name` belongs to the AVA additions ([`AVA_PREFIX`],
+/// [`STATE_MLP_PREFIX`]).
+pub fn is_ava_addition(name: &str) -> bool {
+    [AVA_PREFIX, STATE_MLP_PREFIX].iter().any(|p| {
+        name.strip_prefix(p)
+            .is_some_and(|rest| rest.starts_with('.'))
+    })
+}
 
 /// Score bias for masked (padded) keys; finite so that no softmax row can become NaN.
 const MASKED: f32 = -1e9;
@@ -53,8 +68,8 @@ pub struct StepForward {
     pub actions: Tensor,
     /// (B, L_I) omega^t, when `use_ava`.
     pub omega: Option<Tensor>,
-    /// (B, L_A, d) r^t = B(h^t), when the model is recurrent.
-    pub next_state: Option<Tensor>,
+    /// (B, L_A, d) r^t = B(h^t), when the model is recurrent (the next step's r^{t-1}).
+    pub r: Option<Tensor>,
     /// Indices of the visual tokens that stayed in the sequence, per item, ascending.
     pub kept_tokens: Vec<Vec<usize>>,
     /// LLM sequence length that was run.
@@ -89,13 +104,13 @@ impl Vla {
     pub fn new(vb: VarBuilder, cfg: &VlaConfig, special: SpecialTokens) -> Result<Self> {
         let d = cfg.llm.hidden;
         let ava = if cfg.use_ava {
-            Some(AvaModule::new(vb.pp("ava"), cfg)?)
+            Some(AvaModule::new(vb.pp(AVA_PREFIX), cfg)?)
         } else {
             None
         };
         let recurrent_state_mlp = if cfg.recurrent() {
             Some(SiluMlp::new(
-                vb.pp("recurrent_state_mlp"),
+                vb.pp(STATE_MLP_PREFIX),
                 (d, cfg.ava.state_mlp_hidden, d),
                 false,
             )?)
@@ -128,93 +143,40 @@ impl Vla {
         &self.cfg
     }
 
-    /// One policy step for a batch. `state`: (B, L_A, d) r^{t-1} (zeros at an episode start).
+    /// One policy step for a batch. `r_prev`: (B, L_A, d) r^{t-1} (zeros at an episode
+    /// start).
     pub fn forward(
         &self,
         inputs: &StepInputs,
-        state: &Tensor,
+        r_prev: &Tensor,
         opts: &ForwardOptions,
     ) -> Result<StepForward> {
         let cfg = &self.cfg;
         let dev = inputs.pixels.device();
-        let (b, cams, c, h, w) = inputs.pixels.dims5()?;
-        let (l_i, l_a, d) = (cfg.visual_tokens(), cfg.action_tokens(), cfg.llm.hidden);
+        let (l_i, l_a) = (cfg.visual_tokens(), cfg.action_tokens());
 
         let prompt = self.llm.embed(&inputs.prompt_ids)?;
         let ls = inputs.prompt_ids.dim(1)?;
         let prompt_mask = prompt_mask(&inputs.prompt_lens, ls, dev)?;
-
-        // FiLM's input: the mean embedding of the real prompt tokens, once per image.
-        let language = if cfg.film {
-            let sum = prompt.broadcast_mul(&prompt_mask.unsqueeze(2)?)?.sum(1)?;
-            let mean = sum.broadcast_div(&prompt_mask.sum_keepdim(1)?.clamp(1.0, f64::MAX)?)?;
-            Some(
-                mean.unsqueeze(1)?
-                    .repeat((1, cams, 1))?
-                    .reshape((b * cams, d))?,
-            )
-        } else {
-            None
-        };
-        // z_I^t: (B, L_I, d), cameras in order, patches row-major inside each camera.
-        let pixels = inputs.pixels.reshape((b * cams, c, h, w))?;
-        let feats = self.vision.forward(&pixels, language.as_ref())?;
-        let feats = feats.reshape((b, l_i, cfg.vision_dim()))?;
-        let visual = self.projector.forward(&feats)?;
-
+        let visual = self.visual_tokens(&inputs.pixels, &prompt, &prompt_mask)?;
         let omega = match &self.ava {
             Some(ava) => Some(
-                ava.forward(&visual, &prompt, &prompt_mask, state, opts.tau)?
+                ava.forward(&visual, &prompt, &prompt_mask, r_prev, opts.tau)?
                     .omega,
             ),
             None => None,
         };
 
+        let b = visual.dim(0)?;
         let kept_tokens = select_tokens(omega.as_ref(), b, l_i, opts.prune_ratio)?;
         let keep = kept_tokens[0].len();
         let (visual, kept_omega) = if keep == l_i {
             (visual, omega.clone())
         } else {
-            let gather = |x: &Tensor| -> Result<Tensor> {
-                let rows = kept_tokens
-                    .iter()
-                    .enumerate()
-                    .map(|(i, idx)| {
-                        let idx = Tensor::from_iter(idx.iter().map(|&j| j as u32), dev)?;
-                        x.get(i)?.index_select(&idx, 0)
-                    })
-                    .collect::<Result<Vec<_>>>()?;
-                Tensor::stack(&rows, 0)
-            };
-            (gather(&visual)?, omega.as_ref().map(&gather).transpose()?)
+            let gather = |x: &Tensor| gather_tokens(x, &kept_tokens);
+            (gather(&visual)?, omega.as_ref().map(gather).transpose()?)
         };
-
-        let special = |id: u32| -> Result<Tensor> {
-            self.llm
-                .embed(&Tensor::from_slice(&[id], 1, dev)?)?
-                .unsqueeze(0)?
-                .broadcast_as((b, 1, d))
-        };
-        let proprio = self
-            .proprio_projector
-            .forward(&inputs.proprio)?
-            .unsqueeze(1)?;
-        let placeholders = if cfg.state_init {
-            state.clone()
-        } else {
-            Tensor::zeros((b, l_a, d), DType::F32, dev)?
-        };
-        let x = Tensor::cat(
-            &[
-                &special(self.special.bos)?,
-                &visual,
-                &proprio,
-                &prompt,
-                &placeholders,
-                &special(self.special.eos)?,
-            ],
-            1,
-        )?;
+        let x = self.sequence(&visual, &inputs.proprio, &prompt, r_prev)?;
         let seq_len = x.dim(1)?;
         let first_placeholder = 2 + keep + ls;
 
@@ -234,7 +196,7 @@ impl Vla {
         // The action head and B read the positions one to the left of each placeholder.
         let read = |h: &Tensor| h.narrow(1, first_placeholder - 1, l_a);
         let actions = self.action_head.forward(&read(&out.last)?)?;
-        let next_state = match &self.recurrent_state_mlp {
+        let r = match &self.recurrent_state_mlp {
             Some(mlp) => Some(mlp.forward(&read(&out.tapped)?)?),
             None => None,
         };
@@ -243,11 +205,95 @@ impl Vla {
             visual_hidden,
             actions,
             omega,
-            next_state,
+            r,
             kept_tokens,
             seq_len,
         })
     }
+
+    /// z_I^t: (B, L_I, d) the projected visual tokens, cameras in order, patches row-major
+    /// inside each camera. With FiLM, the vision backbone is modulated by the mean
+    /// embedding of the real prompt tokens (`prompt`, `prompt_mask`).
+    fn visual_tokens(
+        &self,
+        pixels: &Tensor,
+        prompt: &Tensor,
+        prompt_mask: &Tensor,
+    ) -> Result<Tensor> {
+        let cfg = &self.cfg;
+        let (b, cams, c, h, w) = pixels.dims5()?;
+        let d = cfg.llm.hidden;
+        // FiLM's input: the mean embedding of the real prompt tokens, once per image.
+        let language = if cfg.film {
+            let sum = prompt.broadcast_mul(&prompt_mask.unsqueeze(2)?)?.sum(1)?;
+            let mean = sum.broadcast_div(&prompt_mask.sum_keepdim(1)?.clamp(1.0, f64::MAX)?)?;
+            Some(
+                mean.unsqueeze(1)?
+                    .repeat((1, cams, 1))?
+                    .reshape((b * cams, d))?,
+            )
+        } else {
+            None
+        };
+        let pixels = pixels.reshape((b * cams, c, h, w))?;
+        let feats = self.vision.forward(&pixels, language.as_ref())?;
+        let feats = feats.reshape((b, cfg.visual_tokens(), cfg.vision_dim()))?;
+        self.projector.forward(&feats)
+    }
+
+    /// The LLM's input sequence `[BOS][visual][proprio][prompt][placeholders][EOS]`; the
+    /// placeholders are r^{t-1} with state-init, zeros otherwise.
+    fn sequence(
+        &self,
+        visual: &Tensor,
+        proprio: &Tensor,
+        prompt: &Tensor,
+        r_prev: &Tensor,
+    ) -> Result<Tensor> {
+        let dev = visual.device();
+        let (b, d, l_a) = (
+            visual.dim(0)?,
+            self.cfg.llm.hidden,
+            self.cfg.action_tokens(),
+        );
+        let special = |id: u32| -> Result<Tensor> {
+            self.llm
+                .embed(&Tensor::from_slice(&[id], 1, dev)?)?
+                .unsqueeze(0)?
+                .broadcast_as((b, 1, d))
+        };
+        let proprio = self.proprio_projector.forward(proprio)?.unsqueeze(1)?;
+        let placeholders = if self.cfg.state_init {
+            r_prev.clone()
+        } else {
+            Tensor::zeros((b, l_a, d), DType::F32, dev)?
+        };
+        Tensor::cat(
+            &[
+                &special(self.special.bos)?,
+                visual,
+                &proprio,
+                prompt,
+                &placeholders,
+                &special(self.special.eos)?,
+            ],
+            1,
+        )
+    }
+}
+
+/// The rows `kept[i]` of item `i` of `x` (B, L, ...), stacked: (B, keep, ...).
+fn gather_tokens(x: &Tensor, kept: &[Vec<usize>]) -> Result<Tensor> {
+    let dev = x.device();
+    let rows = kept
+        .iter()
+        .enumerate()
+        .map(|(i, idx)| {
+            let idx = Tensor::from_iter(idx.iter().map(|&j| j as u32), dev)?;
+            x.get(i)?.index_select(&idx, 0)
+        })
+        .collect::<Result<Vec<_>>>()?;
+    Tensor::stack(&rows, 0)
 }
 
 /// (B, Ls) 1.0 at real prompt tokens, 0.0 at the left padding.
@@ -257,6 +303,23 @@ fn prompt_mask(lens: &[usize], ls: usize, dev: &Device) -> Result<Tensor> {
         .flat_map(|&n| (0..ls).map(move |j| if j >= ls - n { 1.0 } else { 0.0 }))
         .collect();
     Tensor::from_vec(data, (lens.len(), ls), dev)
+}
+
+/// A prune ratio must lie in [0, 1), and a positive one needs AVA: pruning ranks the
+/// visual tokens by omega.
+pub fn check_prune_ratio(prune_ratio: f64, use_ava: bool) -> std::result::Result<(), ModelError> {
+    if !(0.0..1.0).contains(&prune_ratio) {
+        return Err(ModelError::Observation(format!(
+            "prune ratio must be in [0, 1), found {prune_ratio}"
+        )));
+    }
+    if prune_ratio > 0.0 && !use_ava {
+        return Err(ModelError::Unsupported(
+            "token pruning ranks visual tokens by omega: this model has use_ava = false"
+                .to_string(),
+        ));
+    }
+    Ok(())
 }
 
 /// Number of visual tokens kept at `prune_ratio`.
@@ -272,17 +335,11 @@ fn select_tokens(
     visual_tokens: usize,
     prune_ratio: f64,
 ) -> Result<Vec<Vec<usize>>> {
-    if !(0.0..1.0).contains(&prune_ratio) {
-        candle_core::bail!("prune_ratio must be in [0, 1), found {prune_ratio}");
-    }
+    check_prune_ratio(prune_ratio, omega.is_some())
+        .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
     let keep = kept_count(visual_tokens, prune_ratio);
-    if keep == visual_tokens {
+    let Some(omega) = omega.filter(|_| keep < visual_tokens) else {
         return Ok(vec![(0..visual_tokens).collect(); batch]);
-    }
-    let Some(omega) = omega else {
-        candle_core::bail!(
-            "token pruning ranks visual tokens by omega, which needs use_ava = true"
-        );
     };
     omega
         .to_vec2::<f32>()?

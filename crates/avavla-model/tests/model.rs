@@ -618,7 +618,7 @@ fn every_trainable_parameter_gets_a_gradient() {
             .unwrap();
         loss = (loss + out.actions.abs().unwrap().mean_all().unwrap()).unwrap();
         loss = (loss + out.omega.unwrap().mean_all().unwrap()).unwrap();
-        state = out.next_state.unwrap();
+        state = out.r.unwrap();
     }
     let grads = loss.backward().unwrap();
     let vars = varmap.data().lock().unwrap();

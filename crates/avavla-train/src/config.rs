@@ -336,6 +336,7 @@ impl TrainConfig {
         toml::to_string(self).expect("TrainConfig always serialises")
     }
 
+    /// Every problem of the config, joined (none: `Ok`).
     fn validate(&self) -> std::result::Result<(), String> {
         let mut problems = Vec::new();
         match (&self.model.preset, &self.model.init_checkpoint) {
@@ -347,6 +348,31 @@ impl TrainConfig {
             }
             _ => {}
         }
+        self.schedule_problems(&mut problems);
+        self.optimiser_problems(&mut problems);
+        if self.lora.enabled {
+            if self.lora.rank == 0 {
+                problems.push("lora.rank must be at least 1".to_string());
+            }
+            if self.lora.alpha.is_nan() || self.lora.alpha <= 0.0 {
+                problems.push(format!("lora.alpha must be > 0, found {}", self.lora.alpha));
+            }
+            if self.lora.groups.is_empty() {
+                problems.push("lora.groups is empty: nothing would be adapted".to_string());
+            }
+        }
+        if let Some(Err(e)) = self.grounding.as_ref().map(GroundingConfig::validate) {
+            problems.push(e);
+        }
+        if problems.is_empty() {
+            Ok(())
+        } else {
+            Err(problems.join("; "))
+        }
+    }
+
+    /// Problems of the counts and the schedule's fractions.
+    fn schedule_problems(&self, problems: &mut Vec<String>) {
         for (key, v) in [
             ("steps", self.steps),
             ("batch_size", self.batch_size),
@@ -370,6 +396,10 @@ impl TrainConfig {
                 problems.push(format!("{key} must be in [0, 1], found {v}"));
             }
         }
+    }
+
+    /// Problems of the optimiser's and the loss's settings.
+    fn optimiser_problems(&self, problems: &mut Vec<String>) {
         if !(self.lr > 0.0 && self.lr.is_finite()) {
             problems.push(format!("lr must be positive, found {}", self.lr));
         }
@@ -406,25 +436,6 @@ impl TrainConfig {
                 "tau_start and tau_end must be > 0, found {} and {}",
                 self.tau_start, self.tau_end
             ));
-        }
-        if self.lora.enabled {
-            if self.lora.rank == 0 {
-                problems.push("lora.rank must be at least 1".to_string());
-            }
-            if self.lora.alpha.is_nan() || self.lora.alpha <= 0.0 {
-                problems.push(format!("lora.alpha must be > 0, found {}", self.lora.alpha));
-            }
-            if self.lora.groups.is_empty() {
-                problems.push("lora.groups is empty: nothing would be adapted".to_string());
-            }
-        }
-        if let Some(Err(e)) = self.grounding.as_ref().map(GroundingConfig::validate) {
-            problems.push(e);
-        }
-        if problems.is_empty() {
-            Ok(())
-        } else {
-            Err(problems.join("; "))
         }
     }
 

@@ -8,8 +8,8 @@
 //! Modules: [`config`] (the TOML config), [`batch`] (dataset -> window tensors),
 //! [`loss`] (objective and unroll), [`grounding`] (the colour-word grounding loss), [`optim`] (AdamW, Muon, schedule, clipping), [`params`]
 //! (trained / frozen parameters, the model builder), [`lora`] (adapters and `merge`),
-//! [`checkpoint`] (training checkpoints and resume), [`trainer`] (the loop), [`plot`]
-//! (the curves), [`error`].
+//! [`checkpoint`] (training checkpoints and resume), [`trainer`] (the loop), [`metrics`]
+//! (the metrics log), [`plot`] (the curves), [`error`].
 //!
 //! Entry points for a CLI: [`train`] (`avavla train --config FILE --data DIR --out DIR
 //! [--resume]`, with [`TrainConfig::load`]) and [`merge`] (`avavla merge --checkpoint DIR
@@ -22,6 +22,7 @@ pub mod error;
 pub mod grounding;
 pub mod lora;
 pub mod loss;
+pub mod metrics;
 pub mod optim;
 pub mod params;
 pub mod plot;
@@ -31,4 +32,5 @@ pub mod trainer;
 pub use config::{DataConfig, LoraConfig, LoraGroup, ModelSource, TrainConfig};
 pub use error::{Result, TrainError};
 pub use lora::merge;
-pub use trainer::{train, train_dataset, Metrics, TrainOptions, TrainSummary};
+pub use metrics::Metrics;
+pub use trainer::{train, train_dataset, TrainOptions, TrainSummary};

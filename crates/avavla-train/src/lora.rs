@@ -2,10 +2,11 @@
 //! adapter config file, and `merge`.
 //!
 //! An adapted linear weight `X.weight` (out x in) gets two trainable matrices,
-//! `X.lora_A.weight` (r x in, uniform in +-1/sqrt(in), PEFT's default) and
-//! `X.lora_B.weight` (out x r, zeros, so training starts from the base model), and the
-//! model sees W' = W + (alpha / r) B A. The parameter store ([`crate::params`]) hands W' to
-//! the model constructors as a graph node, so the gradient reaches A and B.
+//! `X.lora_A.weight` (rank x in, uniform in +-1/sqrt(in), PEFT's default) and
+//! `X.lora_B.weight` (out x rank, zeros, so training starts from the base model), and the
+//! model sees W' = W + (alpha / rank) lora_B lora_A. The parameter store
+//! ([`crate::params`]) hands W' to the model constructors as a graph node, so the gradient
+//! reaches both adapter matrices.
 //!
 //! Adapted: in the LLM (`llm` group) every decoder layer's q/k/v/o and gate/up/down
 //! projections; in the vision backbone (`vision` group) every ViT block's `attn.qkv`,
@@ -14,7 +15,7 @@
 //!
 //! Checkpoint layout of a LoRA run: `model.safetensors` holds the base weights under their
 //! model names plus the adapters under the `lora_A` / `lora_B` names, and
-//! `adapter_config.json` gives `r`, `lora_alpha` and the groups. Because of the adapter
+//! `adapter_config.json` gives `r` (PEFT's key for the rank), `lora_alpha` and the groups. Because of the adapter
 //! tensors, `VlaModel::load` refuses such a directory (unexpected tensors) instead of
 //! silently loading the base model; [`merge`] turns it into a plain checkpoint.
 
@@ -77,28 +78,29 @@ pub fn is_target(name: &str) -> bool {
     }
 }
 
-/// Names of the A and B matrices of the adapted weight `weight` (`X.weight`).
+/// Names of the lora_A and lora_B matrices of the adapted weight `weight` (`X.weight`).
 pub fn adapter_names(weight: &str) -> (String, String) {
     let module = weight.strip_suffix(".weight").unwrap_or(weight);
     (format!("{module}{A_SUFFIX}"), format!("{module}{B_SUFFIX}"))
 }
 
-/// W' = W + scale * B A. The one place the adapted weight is computed: training, the
+/// W' = W + scale * lora_B lora_A. The one place the adapted weight is computed: training, the
 /// unmerged model and [`merge`] all call it, so merged weights are bit-identical to the
 /// ones the LoRA model ran with.
 pub fn adapted_weight(
     w: &Tensor,
-    a: &Tensor,
-    b: &Tensor,
+    lora_a: &Tensor,
+    lora_b: &Tensor,
     scale: f64,
 ) -> candle_core::Result<Tensor> {
-    w + (avavla_model::ops::matmul(b, a)? * scale)?
+    w + (avavla_model::ops::matmul(lora_b, lora_a)? * scale)?
 }
 
 /// `adapter_config.json` (PEFT's key names for rank and alpha).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct AdapterConfig {
-    pub r: usize,
+    #[serde(rename = "r")]
+    pub rank: usize,
     pub lora_alpha: f64,
     pub groups: Vec<LoraGroup>,
 }
@@ -106,15 +108,15 @@ pub struct AdapterConfig {
 impl AdapterConfig {
     pub fn from_lora(cfg: &LoraConfig) -> Self {
         AdapterConfig {
-            r: cfg.rank,
+            rank: cfg.rank,
             lora_alpha: cfg.alpha,
             groups: cfg.groups.clone(),
         }
     }
 
-    /// alpha / r, the factor on B A.
+    /// alpha / rank, the factor on lora_B lora_A.
     pub fn scale(&self) -> f64 {
-        self.lora_alpha / self.r as f64
+        self.lora_alpha / self.rank as f64
     }
 
     pub fn save(&self, dir: &Path) -> Result<()> {
@@ -135,7 +137,7 @@ impl AdapterConfig {
                 path: path.clone(),
                 source,
             })?;
-        if cfg.r == 0 {
+        if cfg.rank == 0 {
             return Err(TrainError::checkpoint(&path, "r must be at least 1"));
         }
         Ok(Some(cfg))

@@ -158,7 +158,7 @@ pub fn run_window(
         .expect("a window batch has at least one step");
     let dev = first.inputs.pixels.device();
     // r^{-1} = 0.
-    let mut state = Tensor::zeros((b, cfg.action_tokens(), cfg.llm.hidden), DType::F32, dev)?;
+    let mut r_prev = Tensor::zeros((b, cfg.action_tokens(), cfg.llm.hidden), DType::F32, dev)?;
     let fwd_opts = ForwardOptions {
         tau: opts.tau,
         prune_ratio: 0.0,
@@ -171,13 +171,13 @@ pub fn run_window(
         }
         if detached_before(t, opts.detach_after) {
             finish_segment(&mut segment, &mut values, &mut on_segment)?;
-            state = state.detach();
+            r_prev = r_prev.detach();
         }
-        let out = vla.forward(&step.inputs, &state, &fwd_opts)?;
+        let out = vla.forward(&step.inputs, &r_prev, &fwd_opts)?;
         segment.push(step_loss(&out, step, opts, grounding)?);
         // The OFT baseline has no state: r stays 0 (and is never read).
-        if let Some(next) = out.next_state {
-            state = next;
+        if let Some(r) = out.r {
+            r_prev = r;
         }
     }
     finish_segment(&mut segment, &mut values, &mut on_segment)?;

@@ -1,13 +1,13 @@
 //! The parameter store: which parameters are trained (as candle `Var`s), which are frozen,
-//! the LoRA adapters, and a `VarBuilder` backend that builds a [`Vla`] from them.
+//! the LoRA adapters, and the [`Vla`] built from them.
 //!
 //! The model crate's constructors ask a `VarBuilder` for every parameter by name, so the
-//! store is just another backend: a trained parameter comes back as its `Var`'s tensor
-//! (autodiff tracks it, and the model's ops switch to their differentiable forms), a frozen
-//! one as a plain tensor, and a LoRA-adapted weight as the graph node W + (alpha / r) B A
-//! computed from the frozen W and the `Var`s A and B. That node is evaluated when the model
-//! is built, so the trainer rebuilds the (cheap, tensors-only) `Vla` after every
-//! optimiser step. Without LoRA everything is trained.
+//! store hands them a map of named tensors (candle's own map backend): a trained parameter
+//! as its `Var`'s tensor (autodiff tracks it, and the model's ops switch to their
+//! differentiable forms), a frozen one as a plain tensor, and a LoRA-adapted weight as the
+//! graph node W + (alpha / rank) lora_B lora_A computed from the frozen W and the two
+//! adapter `Var`s. That node is evaluated when the model is built, so the trainer rebuilds
+//! the (cheap, tensors-only) `Vla` after every optimiser step. Without LoRA everything is trained.
 //!
 //! This module also creates the starting parameters of a run: a seeded random init for a
 //! preset, or the tensors of an `init_checkpoint` (with a fresh AVA module and state MLP
@@ -21,24 +21,21 @@ use avavla_model::checkpoint::{
     SeededInit, WEIGHTS_FILE,
 };
 use avavla_model::vit::{is_film_parameter, unused_checkpoint_prefixes};
+use avavla_model::vla::is_ava_addition;
 use avavla_model::vla::Vla;
 use avavla_model::{PromptTokenizer, VlaConfig};
-use candle_core::{DType, Device, Shape, Tensor, Var};
-use candle_nn::var_builder::SimpleBackend;
+use candle_core::{DType, Device, Tensor, Var};
 use candle_nn::{Init, VarBuilder, VarMap};
 
 use crate::config::{LoraConfig, TrainConfig};
 use crate::error::{Result, TrainError};
 use crate::lora::{self, AdapterConfig};
 
-/// Parameter-name prefixes of the parts AVA-VLA adds to OpenVLA-OFT.
-const AVA_PREFIXES: [&str; 2] = ["ava.", "recurrent_state_mlp."];
-
-/// An adapted weight's A and B parameter names.
+/// An adapted weight's lora_A and lora_B parameter names.
 #[derive(Debug, Clone)]
 struct AdapterPair {
-    a: String,
-    b: String,
+    lora_a: String,
+    lora_b: String,
 }
 
 /// Parameters of one model under training.
@@ -78,8 +75,8 @@ impl ParamStore {
                 lora.enabled && lora::group_of(&name).is_some_and(|g| lora.groups.contains(&g));
             if in_lora_group {
                 if lora::is_target(&name) {
-                    let (a, b) = lora::adapter_names(&name);
-                    adapted.insert(name.clone(), AdapterPair { a, b });
+                    let (lora_a, lora_b) = lora::adapter_names(&name);
+                    adapted.insert(name.clone(), AdapterPair { lora_a, lora_b });
                 }
                 frozen.insert(name, t.detach());
             } else {
@@ -102,7 +99,8 @@ impl ParamStore {
         Ok(store)
     }
 
-    /// A = U(+-1/sqrt(in)) (PEFT's kaiming-uniform default), B = 0, seeded per name.
+    /// lora_A = U(+-1/sqrt(in)) (PEFT's kaiming-uniform default), lora_B = 0, seeded per
+    /// name.
     fn init_adapters(&mut self, seed: u64) -> Result<()> {
         let Some(lora) = &self.lora else {
             return Ok(());
@@ -117,14 +115,14 @@ impl ParamStore {
             let (out_dim, in_dim) = self.frozen[weight].dims2()?;
             let bound = 1.0 / (in_dim as f64).sqrt();
             vb.get_with_hints(
-                (lora.r, in_dim),
-                &pair.a,
+                (lora.rank, in_dim),
+                &pair.lora_a,
                 Init::Uniform {
                     lo: -bound,
                     up: bound,
                 },
             )?;
-            vb.get_with_hints((out_dim, lora.r), &pair.b, Init::Const(0.0))?;
+            vb.get_with_hints((out_dim, lora.rank), &pair.lora_b, Init::Const(0.0))?;
         }
         let vars = varmap.data().lock().expect("varmap lock");
         for (name, var) in vars.iter() {
@@ -134,11 +132,14 @@ impl ParamStore {
     }
 
     fn insert_adapters(&mut self, mut saved: HashMap<String, Tensor>) -> Result<()> {
-        let r = self.lora.as_ref().map_or(0, |l| l.r);
+        let rank = self.lora.as_ref().map_or(0, |l| l.rank);
         let mut problems = Vec::new();
         for (weight, pair) in &self.adapters {
             let (out_dim, in_dim) = self.frozen[weight].dims2()?;
-            for (name, shape) in [(&pair.a, [r, in_dim]), (&pair.b, [out_dim, r])] {
+            for (name, shape) in [
+                (&pair.lora_a, [rank, in_dim]),
+                (&pair.lora_b, [out_dim, rank]),
+            ] {
                 match saved.remove(name) {
                     Some(t) if t.dims() == shape => {
                         self.trainable
@@ -187,33 +188,33 @@ impl ParamStore {
         (trained, trained + frozen)
     }
 
-    /// The tensor the model sees under `name` (for an adapted weight, W + s B A).
-    fn model_tensor(&self, name: &str) -> candle_core::Result<Tensor> {
-        if let (Some(pair), Some(lora)) = (self.adapters.get(name), &self.lora) {
-            return lora::adapted_weight(
-                &self.frozen[name],
-                self.trainable[&pair.a].as_tensor(),
-                self.trainable[&pair.b].as_tensor(),
-                lora.scale(),
-            );
+    /// Every tensor the model sees, by name: the parameters, and an adapted weight as
+    /// W + s lora_B lora_A (the adapter matrices are there too, under their own names).
+    fn model_tensors(&self) -> candle_core::Result<HashMap<String, Tensor>> {
+        let mut tensors = self.frozen.clone();
+        tensors.extend(
+            self.trainable
+                .iter()
+                .map(|(k, v)| (k.clone(), v.as_tensor().clone())),
+        );
+        if let Some(lora) = &self.lora {
+            for (name, pair) in &self.adapters {
+                let w = lora::adapted_weight(
+                    &self.frozen[name],
+                    self.trainable[&pair.lora_a].as_tensor(),
+                    self.trainable[&pair.lora_b].as_tensor(),
+                    lora.scale(),
+                )?;
+                tensors.insert(name.clone(), w);
+            }
         }
-        if let Some(v) = self.trainable.get(name) {
-            return Ok(v.as_tensor().clone());
-        }
-        match self.frozen.get(name) {
-            Some(t) => Ok(t.clone()),
-            None => candle_core::bail!("parameter {name} is not in the parameter store"),
-        }
+        Ok(tensors)
     }
 
     /// Builds the model from the current parameter values (see the module docs for why
     /// this happens after every optimiser step).
     pub fn build_vla(&self) -> Result<Vla> {
-        let vb = VarBuilder::from_backend(
-            Box::new(StoreBackend { store: self }),
-            DType::F32,
-            self.device.clone(),
-        );
+        let vb = VarBuilder::from_tensors(self.model_tensors()?, DType::F32, &self.device);
         Ok(Vla::new(vb, &self.cfg, special_tokens(&self.tokenizer))?)
     }
 
@@ -257,7 +258,7 @@ impl ParamStore {
         let lora = match &adapter {
             Some(a) => LoraConfig {
                 enabled: true,
-                rank: a.r,
+                rank: a.rank,
                 alpha: a.lora_alpha,
                 groups: a.groups.clone(),
             },
@@ -270,36 +271,6 @@ impl ParamStore {
             ));
         }
         Self::new(cfg, tokenizer, params, &lora, Some(adapters), 0, device)
-    }
-}
-
-/// The `VarBuilder` backend over a [`ParamStore`].
-struct StoreBackend<'a> {
-    store: &'a ParamStore,
-}
-
-impl SimpleBackend for StoreBackend<'_> {
-    fn get(
-        &self,
-        s: Shape,
-        name: &str,
-        _: Init,
-        dtype: DType,
-        _: &Device,
-    ) -> candle_core::Result<Tensor> {
-        let t = self.store.model_tensor(name)?;
-        if t.shape() != &s {
-            candle_core::bail!("{name}: shape {s:?} requested, {:?} stored", t.shape());
-        }
-        t.to_dtype(dtype)
-    }
-
-    fn get_unchecked(&self, name: &str, dtype: DType, _: &Device) -> candle_core::Result<Tensor> {
-        self.store.model_tensor(name)?.to_dtype(dtype)
-    }
-
-    fn contains_tensor(&self, name: &str) -> bool {
-        self.store.trainable.contains_key(name) || self.store.frozen.contains_key(name)
     }
 }
 
@@ -387,9 +358,7 @@ pub fn initial_parameters(
             Some(t) => {
                 params.insert(name, t.to_dtype(DType::F32)?);
             }
-            None if AVA_PREFIXES.iter().any(|p| name.starts_with(p))
-                || is_film_parameter(&name) =>
-            {
+            None if is_ava_addition(&name) || is_film_parameter(&name) => {
                 tracing::info!("{name}: not in the init checkpoint, freshly initialised");
                 params.insert(name.clone(), fresh[&name].clone());
             }
@@ -398,10 +367,7 @@ pub fn initial_parameters(
     }
     // Tensors the model does not use: the unused ViT block / heads, and the AVA parts
     // when this run trains the baseline from an AVA checkpoint.
-    loaded.retain(|k, _| {
-        !ignorable.iter().any(|p| k.starts_with(p))
-            && !AVA_PREFIXES.iter().any(|p| k.starts_with(p))
-    });
+    loaded.retain(|k, _| !ignorable.iter().any(|p| k.starts_with(p)) && !is_ava_addition(k));
     if !missing.is_empty() || !loaded.is_empty() {
         let mut problems: Vec<String> = missing
             .into_iter()

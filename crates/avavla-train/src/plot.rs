@@ -11,7 +11,7 @@ use std::path::Path;
 use plotters::coord::Shift;
 use plotters::prelude::*;
 
-use crate::trainer::Metrics;
+use crate::metrics::Metrics;
 
 type PlotResult<T = ()> = Result<T, Box<dyn std::error::Error>>;
 

@@ -93,6 +93,8 @@ pub struct ProbeOptions {
     /// Write the trained model here as a checkpoint (policy read-out only).
     pub save: Option<std::path::PathBuf>,
     pub quiet: bool,
+    /// Where the model and the batches live.
+    pub device: Device,
 }
 
 #[derive(Clone, Debug, Serialize)]
@@ -367,80 +369,106 @@ impl ProbeGrounding {
     }
 }
 
-/// Trains a fresh copy of `cfg` with `readout` on `scene` and reports its L1 before and
-/// after.
-pub fn run(
-    cfg: &VlaConfig,
+/// The model a probe trains: the seeded policy, its read-out, the optional grounding loss
+/// and the optimiser over all of their variables.
+struct ProbeModel {
     readout: Readout,
-    opts: &ProbeOptions,
-    scene: &mut dyn Scene,
-) -> Result<ProbeRow> {
-    check_options(opts)?;
-    let dev = Device::Cpu;
-    let tokenizer = PromptTokenizer::word_level(scene.vocabulary())?;
-    let (vla, varmap) = init_model(cfg, &tokenizer, opts.seed, &dev)?;
-    let model = VlaModel::new(cfg.clone(), vla, tokenizer.clone(), dev.clone());
-    let vb = VarBuilder::from_varmap(&varmap, DType::F32, &dev);
-    let linear = LinearReadout::new(&vb, cfg, readout)?;
-    let grounding = match (readout, opts.grounding) {
-        (Readout::Policy, Some(w)) => Some(ProbeGrounding::new(scene, w, cfg.llm.hidden, &dev)?),
-        _ => None,
-    };
-    let mut optimizer = probe_optimizer(cfg, opts);
-    optimizer.keep_with_adamw(PROBE_HEAD_WEIGHT);
-    optimizer.keep_with_adamw(&format!("{}.weight", grounding::HEAD));
-    let mut params: BTreeMap<String, Var> = varmap
-        .data()
-        .lock()
-        .expect("not poisoned")
-        .clone()
-        .into_iter()
-        .collect();
-    if let Some(g) = &grounding {
-        params.extend(g.head.vars().clone());
-    }
-    let state = Tensor::zeros(
-        (opts.batch, cfg.action_tokens(), cfg.llm.hidden),
-        DType::F32,
-        &dev,
-    )?;
-    let forward_opts = ForwardOptions {
-        tau: cfg.ava.tau,
-        prune_ratio: 0.0,
-    };
-    let bar = progress_bar(opts, readout);
-    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
-    let mut losses = Vec::with_capacity(opts.steps);
-    let mut all_targets: [Vec<f32>; 2] = Default::default();
-    let started = Instant::now();
-    for _ in 0..opts.steps {
-        let batch = scene.draw(&mut rng, cfg, opts.batch, &dev)?;
-        let inputs = model.inputs(&batch.observations)?;
-        let (prediction, aux) = match &linear {
-            None => {
-                let out = model.vla().forward(&inputs, &state, &forward_opts)?;
-                let aux = grounding
-                    .as_ref()
-                    .map(|g| g.loss(cfg, &batch.observations, &out.visual_hidden))
-                    .transpose()?;
-                // (B, L_c, D) -> the (x, y) guess of every chunk step: (B, L_c, 2).
-                (out.actions.narrow(2, 0, 2)?, aux)
-            }
-            Some(l) => {
-                let token = match readout {
-                    Readout::SquareToken => {
-                        Some(batch.target_token.as_deref().ok_or_else(|| {
-                            probe_error(format!(
-                                "the {} scene has no square_token read-out",
-                                scene.name()
-                            ))
-                        })?)
-                    }
-                    _ => None,
-                };
-                (l.forward(cfg, &inputs.pixels, token)?, None)
-            }
+    model: VlaModel,
+    varmap: candle_nn::VarMap,
+    linear: Option<LinearReadout>,
+    grounding: Option<ProbeGrounding>,
+    optimizer: Optimizer,
+    params: BTreeMap<String, Var>,
+    /// r^{-1} = 0 for every item of a batch.
+    r_prev: Tensor,
+    forward_opts: ForwardOptions,
+}
+
+impl ProbeModel {
+    fn new(
+        cfg: &VlaConfig,
+        readout: Readout,
+        opts: &ProbeOptions,
+        scene: &dyn Scene,
+    ) -> Result<Self> {
+        let dev = &opts.device;
+        let tokenizer = PromptTokenizer::word_level(scene.vocabulary())?;
+        let (vla, varmap) = init_model(cfg, &tokenizer, opts.seed, dev)?;
+        let model = VlaModel::new(cfg.clone(), vla, tokenizer, dev.clone());
+        let vb = VarBuilder::from_varmap(&varmap, DType::F32, dev);
+        let linear = LinearReadout::new(&vb, cfg, readout)?;
+        let grounding = match (readout, opts.grounding) {
+            (Readout::Policy, Some(w)) => Some(ProbeGrounding::new(scene, w, cfg.llm.hidden, dev)?),
+            _ => None,
         };
+        let mut optimizer = probe_optimizer(cfg, opts);
+        optimizer.keep_with_adamw(PROBE_HEAD_WEIGHT);
+        optimizer.keep_with_adamw(&format!("{}.weight", grounding::HEAD));
+        let mut params: BTreeMap<String, Var> = varmap
+            .data()
+            .lock()
+            .expect("not poisoned")
+            .clone()
+            .into_iter()
+            .collect();
+        if let Some(g) = &grounding {
+            params.extend(g.head.vars().clone());
+        }
+        let r_prev = Tensor::zeros(
+            (opts.batch, cfg.action_tokens(), cfg.llm.hidden),
+            DType::F32,
+            dev,
+        )?;
+        let forward_opts = ForwardOptions {
+            tau: cfg.ava.tau,
+            prune_ratio: 0.0,
+        };
+        Ok(ProbeModel {
+            readout,
+            model,
+            varmap,
+            linear,
+            grounding,
+            optimizer,
+            params,
+            r_prev,
+            forward_opts,
+        })
+    }
+
+    /// The read-out's (B, L_c, 2) guesses for a batch, and the weighted grounding loss
+    /// when it is on.
+    fn predict(&self, batch: &ProbeBatch, scene: &dyn Scene) -> Result<(Tensor, Option<Tensor>)> {
+        let cfg = self.model.config();
+        let inputs = self.model.inputs(&batch.observations)?;
+        let Some(linear) = &self.linear else {
+            let out = self
+                .model
+                .vla()
+                .forward(&inputs, &self.r_prev, &self.forward_opts)?;
+            let aux = self
+                .grounding
+                .as_ref()
+                .map(|g| g.loss(cfg, &batch.observations, &out.visual_hidden))
+                .transpose()?;
+            // (B, L_c, D) -> the (x, y) guess of every chunk step: (B, L_c, 2).
+            return Ok((out.actions.narrow(2, 0, 2)?, aux));
+        };
+        let token = match self.readout {
+            Readout::SquareToken => Some(batch.target_token.as_deref().ok_or_else(|| {
+                probe_error(format!(
+                    "the {} scene has no square_token read-out",
+                    scene.name()
+                ))
+            })?),
+            _ => None,
+        };
+        Ok((linear.forward(cfg, &inputs.pixels, token)?, None))
+    }
+
+    /// One optimiser step on a batch; returns the batch's L1.
+    fn train_step(&mut self, batch: &ProbeBatch, scene: &dyn Scene, lr: f64) -> Result<f64> {
+        let (prediction, aux) = self.predict(batch, scene)?;
         let loss = prediction
             .broadcast_sub(&batch.targets.unsqueeze(1)?)?
             .abs()?
@@ -450,12 +478,34 @@ pub fn run(
             None => loss.clone(),
         };
         let grads = total.backward()?;
-        let grads: BTreeMap<String, Tensor> = params
+        let grads: BTreeMap<String, Tensor> = self
+            .params
             .iter()
             .filter_map(|(name, var)| Some((name.clone(), grads.get(var)?.clone())))
             .collect();
-        optimizer.step(&params, &grads, opts.lr)?;
-        losses.push(loss.to_scalar::<f32>()? as f64);
+        self.optimizer.step(&self.params, &grads, lr)?;
+        Ok(loss.to_scalar::<f32>()? as f64)
+    }
+}
+
+/// Trains a fresh copy of `cfg` with `readout` on `scene` and reports its L1 before and
+/// after.
+pub fn run(
+    cfg: &VlaConfig,
+    readout: Readout,
+    opts: &ProbeOptions,
+    scene: &mut dyn Scene,
+) -> Result<ProbeRow> {
+    check_options(opts)?;
+    let mut probe = ProbeModel::new(cfg, readout, opts, scene)?;
+    let bar = progress_bar(opts, readout);
+    let mut rng = ChaCha8Rng::seed_from_u64(opts.seed);
+    let mut losses = Vec::with_capacity(opts.steps);
+    let mut all_targets: [Vec<f32>; 2] = Default::default();
+    let started = Instant::now();
+    for _ in 0..opts.steps {
+        let batch = scene.draw(&mut rng, cfg, opts.batch, &opts.device)?;
+        losses.push(probe.train_step(&batch, scene, opts.lr)?);
         for (axis, column) in all_targets.iter_mut().enumerate() {
             column.extend(
                 batch
@@ -469,7 +519,8 @@ pub fn run(
     }
     bar.finish_and_clear();
     if let (Some(dir), Readout::Policy) = (&opts.save, readout) {
-        save_checkpoint(dir, cfg, &varmap_tensors(&varmap), &tokenizer)?;
+        let tensors = varmap_tensors(&probe.varmap);
+        save_checkpoint(dir, cfg, &tensors, probe.model.tokenizer())?;
     }
     Ok(summary(readout, &losses, &mut all_targets, started))
 }
@@ -545,6 +596,7 @@ mod tests {
             grounding: None,
             save: None,
             quiet: true,
+            device: Device::Cpu,
         }
     }
 

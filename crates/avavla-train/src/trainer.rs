@@ -17,7 +17,6 @@
 //! resume the lines past the checkpoint's step are dropped so the file has no duplicates.
 
 use std::collections::{BTreeMap, HashMap};
-use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
@@ -25,47 +24,23 @@ use avavla_data::{Dataset, DatasetStatistics};
 use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor, Var};
 use indicatif::{ProgressBar, ProgressStyle};
-use serde::{Deserialize, Serialize};
 
 use crate::batch::{Batcher, PreparedData};
 use crate::checkpoint::{self, DatasetFingerprint, Snapshot, TrainerState, STATE_FORMAT};
 use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
 use crate::grounding::{self, GroundingHead};
-use crate::loss::{run_window, LossOptions, StepValues};
+use crate::loss::{run_window, LossOptions};
+use crate::metrics::{progress_message, Metrics, MetricsLog, Sums};
 use crate::optim::{clip_grad_norm, LrSchedule, Optimizer};
 use crate::params::{initial_parameters, ParamStore};
 use crate::plot;
 
-pub const METRICS_FILE: &str = "metrics.jsonl";
 pub const CURVES_FILE: &str = "training_curves.png";
 pub const CONFIG_COPY_FILE: &str = "train_config.toml";
 
-/// One line of `metrics.jsonl` (and what the per-step callback receives).
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-pub struct Metrics {
-    /// Optimiser steps completed.
-    pub step: usize,
-    /// L_total = sum_t (L^t + lambda L_omega^t), batch-mean.
-    pub loss: f64,
-    /// L^t, mean over the window's steps.
-    pub l1: f64,
-    /// L_omega^t, mean over the window's steps (AVA only).
-    pub l_omega: Option<f64>,
-    /// Mean omega over tokens, items and steps (AVA only).
-    pub omega_mean: Option<f64>,
-    /// The grounding loss, mean over the window's steps (when the run trains it).
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub grounding: Option<f64>,
-    pub lr: f64,
-    pub tau: f64,
-    /// Global gradient norm before clipping.
-    pub grad_norm: f64,
-    pub steps_per_s: f64,
-}
-
 /// How [`train_dataset`] runs, besides the config.
-#[derive(Debug, Clone, Default)]
+#[derive(Debug, Clone)]
 pub struct TrainOptions {
     /// Continue from the newest checkpoint in the output folder (a fresh start when there
     /// is none).
@@ -75,6 +50,19 @@ pub struct TrainOptions {
     /// Stop (with a checkpoint) once this many steps are done, before `steps`; the run
     /// can be continued with `resume`.
     pub stop_at: Option<usize>,
+    /// Where the parameters and the batches live (the CPU by default).
+    pub device: Device,
+}
+
+impl Default for TrainOptions {
+    fn default() -> Self {
+        TrainOptions {
+            resume: false,
+            quiet: false,
+            stop_at: None,
+            device: Device::Cpu,
+        }
+    }
 }
 
 #[derive(Debug, Clone)]
@@ -104,57 +92,10 @@ pub fn train(
     cfg: &TrainConfig,
     data_dir: &Path,
     out_dir: &Path,
-    resume: bool,
+    opts: &TrainOptions,
 ) -> Result<TrainSummary> {
     let dataset = Dataset::open(data_dir, &cfg.data.features)?;
-    let opts = TrainOptions {
-        resume,
-        ..TrainOptions::default()
-    };
-    train_dataset(cfg, &dataset, out_dir, &opts, None)
-}
-
-/// Per-step totals of one optimiser step, and their running sums over a log interval.
-#[derive(Debug, Clone, Copy, Default)]
-struct Sums {
-    n: usize,
-    loss: f64,
-    l1: f64,
-    l_omega: f64,
-    omega_mean: f64,
-    grounding: Option<f64>,
-    grad_norm: f64,
-}
-
-impl Sums {
-    fn add(&mut self, other: &Sums) {
-        self.n += other.n;
-        self.loss += other.loss;
-        self.l1 += other.l1;
-        self.l_omega += other.l_omega;
-        self.omega_mean += other.omega_mean;
-        self.grounding = match (self.grounding, other.grounding) {
-            (None, None) => None,
-            (a, b) => Some(a.unwrap_or(0.0) + b.unwrap_or(0.0)),
-        };
-        self.grad_norm += other.grad_norm;
-    }
-
-    fn metrics(&self, step: usize, lr: f64, tau: f64, ava: bool, steps_per_s: f64) -> Metrics {
-        let n = self.n.max(1) as f64;
-        Metrics {
-            step,
-            loss: self.loss / n,
-            l1: self.l1 / n,
-            l_omega: ava.then_some(self.l_omega / n),
-            omega_mean: ava.then_some(self.omega_mean / n),
-            grounding: self.grounding.map(|g| g / n),
-            lr,
-            tau,
-            grad_norm: self.grad_norm / n,
-            steps_per_s,
-        }
-    }
+    train_dataset(cfg, &dataset, out_dir, opts, None)
 }
 
 /// Trains on an opened dataset (see the module docs). `on_step` is called after every
@@ -164,220 +105,292 @@ pub fn train_dataset(
     dataset: &Dataset,
     out_dir: &Path,
     opts: &TrainOptions,
-    mut on_step: Option<&mut dyn FnMut(&Metrics)>,
+    on_step: Option<&mut dyn FnMut(&Metrics)>,
 ) -> Result<TrainSummary> {
     let started = Instant::now();
-    let device = Device::Cpu;
-    std::fs::create_dir_all(out_dir).map_err(|e| TrainError::io(out_dir, e))?;
-    checkpoint::remove_partial_writes(out_dir)?;
-    if !opts.resume && checkpoint::has_checkpoints(out_dir)? {
-        return Err(TrainError::checkpoint(
-            out_dir.join(checkpoint::CHECKPOINTS_DIR),
-            "already holds checkpoints: resume the run or use a new output folder",
-        ));
-    }
-    let unnorm_key = cfg.data.unnorm_key.clone().unwrap_or_else(|| {
-        dataset.root.file_name().map_or_else(
-            || "dataset".to_string(),
-            |n| n.to_string_lossy().to_string(),
-        )
-    });
-    let resume_from = if opts.resume {
-        let found = checkpoint::latest(out_dir)?;
-        if found.is_none() {
-            tracing::warn!(
-                "no checkpoint in {}: starting from scratch",
-                out_dir.display()
-            );
-        }
-        found
-    } else {
-        None
-    };
-
-    let Begin {
-        store,
-        stats,
-        mut optimizer,
-        start,
-        saved,
-        grounding,
-    } = begin(
+    let device = &opts.device;
+    let resume_from = prepare_out_dir(out_dir, opts.resume)?;
+    let unnorm_key = unnorm_key(cfg, dataset);
+    let mut run = begin(
         cfg,
         dataset,
         out_dir,
         resume_from.as_deref(),
         &unnorm_key,
-        &device,
+        device,
     )?;
     let prepared = PreparedData::new(
         dataset,
-        store.config(),
-        store.tokenizer(),
-        stats.get(&unnorm_key)?.clone(),
+        run.store.config(),
+        run.store.tokenizer(),
+        run.stats.get(&unnorm_key)?.clone(),
         cfg.grounding.as_ref(),
-        &device,
+        device,
     )?;
-    let trained = trained_vars(&store, grounding.as_ref());
-    let model = Trained {
-        store: &store,
-        grounding: grounding.as_ref(),
-        vars: &trained,
-    };
     let mut batcher = prepared.batcher(cfg.window, &cfg.data, cfg.seed)?;
-    let fingerprint = DatasetFingerprint {
-        episodes: dataset.episodes.len(),
-        frames: dataset.num_frames(),
-        tasks: dataset.tasks.len(),
-        windows_per_epoch: batcher.windows_per_epoch(),
+    let record = RunRecord {
+        cfg,
+        out_dir,
+        fingerprint: DatasetFingerprint {
+            episodes: dataset.episodes.len(),
+            frames: dataset.num_frames(),
+            tasks: dataset.tasks.len(),
+            windows_per_epoch: batcher.windows_per_epoch(),
+        },
+        unnorm_key,
     };
-    if let (Some(dir), Some(saved)) = (&resume_from, &saved) {
-        if saved.dataset != fingerprint || saved.unnorm_key != unnorm_key {
-            return Err(TrainError::checkpoint(
-                dir,
-                format!(
-                    "trained on another dataset ({:?}, unnorm_key {:?}); this one is {:?}, {:?}",
-                    saved.dataset, saved.unnorm_key, fingerprint, unnorm_key
-                ),
-            ));
-        }
+    if let (Some(dir), Some(saved)) = (&resume_from, &run.saved) {
+        record.check_same_dataset(dir, saved)?;
     }
-
-    let metrics_path = out_dir.join(METRICS_FILE);
-    let mut history = read_metrics(&metrics_path)?;
-    history.retain(|m| m.step <= start);
-    rewrite_metrics(&metrics_path, &history)?;
-    let mut metrics_file = std::fs::OpenOptions::new()
-        .append(true)
-        .open(&metrics_path)
-        .map_err(|e| TrainError::io(&metrics_path, e))?;
-
-    let use_ava = store.config().use_ava;
-    let (trained_parameters, total_parameters) = store.counts();
     let end = opts
         .stop_at
-        .map_or(cfg.steps, |s| s.clamp(start, cfg.steps));
-    let bar = progress_bar(cfg.steps, start, opts.quiet);
-    tracing::info!(
-        "training {} ({} of {} parameters trained) on {} windows, steps {start}..{end}",
-        store.config().name,
+        .map_or(cfg.steps, |s| s.clamp(run.start, cfg.steps));
+    let steps = run_steps(&record, &mut run, &mut batcher, end, opts.quiet, on_step)?;
+    let final_dir = if end == cfg.steps {
+        Some(checkpoint::write_final(out_dir, &run.store, &run.stats)?)
+    } else {
+        None
+    };
+    let (final_loss, final_l1) = match (&steps.last, steps.log.history.last()) {
+        (Some(m), _) | (None, Some(m)) => (m.loss, m.l1),
+        (None, None) => (f64::NAN, f64::NAN),
+    };
+    let (trained_parameters, total_parameters) = run.store.counts();
+    let summary = TrainSummary {
+        final_loss,
+        final_l1,
+        steps: end,
+        steps_run: end - run.start,
+        wall_time: started.elapsed(),
+        checkpoint: steps.checkpoint.or(resume_from).ok_or_else(|| {
+            TrainError::checkpoint(out_dir, "no step was run and no checkpoint exists")
+        })?,
+        final_dir,
+        curves: draw_curves(&steps.log.history, &run.store.config().name, out_dir),
+        metrics: steps.log.path,
         trained_parameters,
         total_parameters,
-        fingerprint.windows_per_epoch
-    );
+    };
+    if !opts.quiet {
+        print_summary(&run.store.config().name, &summary);
+    }
+    Ok(summary)
+}
 
+/// What the steps of one invocation leave behind.
+struct Steps {
+    /// The metrics of the last step run.
+    last: Option<Metrics>,
+    log: MetricsLog,
+    /// The newest checkpoint written.
+    checkpoint: Option<PathBuf>,
+}
+
+/// Runs the optimiser steps `run.start..end` with metrics, progress and checkpoints.
+fn run_steps(
+    record: &RunRecord,
+    run: &mut Begin,
+    batcher: &mut Batcher,
+    end: usize,
+    quiet: bool,
+    mut on_step: Option<&mut dyn FnMut(&Metrics)>,
+) -> Result<Steps> {
+    let cfg = record.cfg;
+    let start = run.start;
+    let mut log = MetricsLog::open(record.out_dir, start)?;
+    let (trained_parameters, total_parameters) = run.store.counts();
+    tracing::info!(
+        "training {} ({} of {} parameters trained) on {} windows, steps {start}..{end}",
+        run.store.config().name,
+        trained_parameters,
+        total_parameters,
+        record.fingerprint.windows_per_epoch
+    );
+    let trained = trained_vars(&run.store, run.grounding.as_ref());
+    let model = Trained {
+        store: &run.store,
+        grounding: run.grounding.as_ref(),
+        vars: &trained,
+    };
+    let bar = progress_bar(cfg.steps, start, quiet);
     let schedule = LrSchedule::new(cfg);
-    let mut interval = Sums::default();
-    let mut interval_start = Instant::now();
-    let mut last = None;
-    let mut newest_checkpoint = resume_from.clone();
+    let mut interval = Interval::default();
+    let (mut last, mut checkpoint) = (None, None);
     for step in start..end {
         let step_started = Instant::now();
-        let lr = schedule.at(step);
-        let tau = cfg.tau_at(step);
-        let sums = optimiser_step(cfg, &model, &mut optimizer, &mut batcher, step, lr, tau)?;
+        let (lr, tau) = (schedule.at(step), cfg.tau_at(step));
+        let sums = optimiser_step(cfg, &model, &mut run.optimizer, batcher, step, lr, tau)?;
         let done = step + 1;
-
-        let step_metrics = sums.metrics(
-            done,
-            lr,
-            tau,
-            use_ava,
-            1.0 / step_started.elapsed().as_secs_f64(),
-        );
+        let rate = 1.0 / step_started.elapsed().as_secs_f64();
+        let step_metrics = sums.metrics(done, lr, tau, run.store.config().use_ava, rate);
         if let Some(cb) = on_step.as_mut() {
             cb(&step_metrics);
         }
         bar.set_position(done as u64);
         bar.set_message(progress_message(&step_metrics));
-        interval.add(&sums);
+        interval.sums.add(&sums);
         if done.is_multiple_of(cfg.log_every) || done == end {
-            let rate = interval.n as f64 / interval_start.elapsed().as_secs_f64();
-            let m = interval.metrics(done, lr, tau, use_ava, rate);
-            let line = serde_json::to_string(&m).expect("metrics serialise");
-            writeln!(metrics_file, "{line}").map_err(|e| TrainError::io(&metrics_path, e))?;
-            history.push(m);
-            interval = Sums::default();
-            interval_start = Instant::now();
+            log.append(interval.take(&step_metrics))?;
         }
         last = Some(step_metrics);
-
         let periodic = cfg.checkpoint_every > 0 && done.is_multiple_of(cfg.checkpoint_every);
         if periodic || done == end {
-            let state = TrainerState {
-                format: STATE_FORMAT,
-                step: done,
-                total_steps: cfg.steps,
-                config_hash: cfg.config_hash(),
-                config: cfg.resume_identity(),
-                seed: cfg.seed,
-                micro_batches: (done * cfg.grad_accum) as u64,
-                dataset: fingerprint.clone(),
-                unnorm_key: unnorm_key.clone(),
-            };
-            let snapshot = Snapshot {
-                store: &store,
-                optimizer: &optimizer,
-                state: &state,
-                stats: &stats,
-                grounding: grounding.as_ref(),
-            };
-            let dir = checkpoint::save(out_dir, &snapshot, cfg.keep_last)?;
-            tracing::info!("checkpoint {}", dir.display());
-            newest_checkpoint = Some(dir);
+            checkpoint = Some(record.save_checkpoint(&model, &run.optimizer, &run.stats, done)?);
         }
     }
     bar.finish_and_clear();
+    Ok(Steps {
+        last,
+        log,
+        checkpoint,
+    })
+}
 
-    let final_dir = if end == cfg.steps {
-        Some(checkpoint::write_final(out_dir, &store, &stats)?)
-    } else {
-        None
-    };
-    let curves_path = out_dir.join(CURVES_FILE);
-    let curves = match plot::training_curves(&history, &store.config().name, &curves_path) {
-        Ok(()) => Some(curves_path),
-        Err(e) => {
-            tracing::warn!("could not draw {}: {e}", curves_path.display());
-            None
+/// Creates the output folder and removes partial writes of a killed run; returns the
+/// checkpoint to resume from (none for a fresh start; a fresh start into a folder that
+/// already holds checkpoints is an error).
+fn prepare_out_dir(out_dir: &Path, resume: bool) -> Result<Option<PathBuf>> {
+    std::fs::create_dir_all(out_dir).map_err(|e| TrainError::io(out_dir, e))?;
+    checkpoint::remove_partial_writes(out_dir)?;
+    if !resume {
+        if checkpoint::has_checkpoints(out_dir)? {
+            return Err(TrainError::checkpoint(
+                out_dir.join(checkpoint::CHECKPOINTS_DIR),
+                "already holds checkpoints: resume the run or use a new output folder",
+            ));
         }
-    };
-    let (final_loss, final_l1) = match (&last, history.last()) {
-        (Some(m), _) | (None, Some(m)) => (m.loss, m.l1),
-        (None, None) => (f64::NAN, f64::NAN),
-    };
-    let summary = TrainSummary {
-        final_loss,
-        final_l1,
-        steps: end,
-        steps_run: end - start,
-        wall_time: started.elapsed(),
-        checkpoint: newest_checkpoint.ok_or_else(|| {
-            TrainError::checkpoint(out_dir, "no step was run and no checkpoint exists")
-        })?,
-        final_dir,
-        metrics: metrics_path,
-        curves,
-        trained_parameters,
-        total_parameters,
-    };
-    if !opts.quiet {
-        println!(
-            "trained {} for {} steps ({} this run) in {:.1}s: loss {:.4}, L1 {:.4} -> {}",
-            store.config().name,
-            summary.steps,
-            summary.steps_run,
-            summary.wall_time.as_secs_f64(),
-            summary.final_loss,
-            summary.final_l1,
-            summary
-                .final_dir
-                .as_ref()
-                .unwrap_or(&summary.checkpoint)
-                .display()
+        return Ok(None);
+    }
+    let found = checkpoint::latest(out_dir)?;
+    if found.is_none() {
+        tracing::warn!(
+            "no checkpoint in {}: starting from scratch",
+            out_dir.display()
         );
     }
-    Ok(summary)
+    Ok(found)
+}
+
+/// The key of the run's statistics: the config's, or the dataset folder's name.
+fn unnorm_key(cfg: &TrainConfig, dataset: &Dataset) -> String {
+    cfg.data.unnorm_key.clone().unwrap_or_else(|| {
+        dataset.root.file_name().map_or_else(
+            || "dataset".to_string(),
+            |n| n.to_string_lossy().to_string(),
+        )
+    })
+}
+
+/// The sums of the steps since the last metrics line.
+struct Interval {
+    sums: Sums,
+    started: Instant,
+}
+
+impl Default for Interval {
+    fn default() -> Self {
+        Interval {
+            sums: Sums::default(),
+            started: Instant::now(),
+        }
+    }
+}
+
+impl Interval {
+    /// The interval's mean metrics (step, lr and tau of its last step `now`), and a new
+    /// interval.
+    fn take(&mut self, now: &Metrics) -> Metrics {
+        let rate = self.sums.n as f64 / self.started.elapsed().as_secs_f64();
+        let ava = now.l_omega.is_some();
+        let m = self.sums.metrics(now.step, now.lr, now.tau, ava, rate);
+        *self = Interval::default();
+        m
+    }
+}
+
+/// What a run's checkpoints record besides the parameters and the optimiser.
+struct RunRecord<'a> {
+    cfg: &'a TrainConfig,
+    out_dir: &'a Path,
+    fingerprint: DatasetFingerprint,
+    unnorm_key: String,
+}
+
+impl RunRecord<'_> {
+    /// A resumed run must train on the dataset its checkpoint was trained on.
+    fn check_same_dataset(&self, dir: &Path, saved: &TrainerState) -> Result<()> {
+        if saved.dataset == self.fingerprint && saved.unnorm_key == self.unnorm_key {
+            return Ok(());
+        }
+        Err(TrainError::checkpoint(
+            dir,
+            format!(
+                "trained on another dataset ({:?}, unnorm_key {:?}); this one is {:?}, {:?}",
+                saved.dataset, saved.unnorm_key, self.fingerprint, self.unnorm_key
+            ),
+        ))
+    }
+
+    /// Writes the training checkpoint after `done` steps; returns its folder.
+    fn save_checkpoint(
+        &self,
+        model: &Trained,
+        optimizer: &Optimizer,
+        stats: &DatasetStatistics,
+        done: usize,
+    ) -> Result<PathBuf> {
+        let cfg = self.cfg;
+        let state = TrainerState {
+            format: STATE_FORMAT,
+            step: done,
+            total_steps: cfg.steps,
+            config_hash: cfg.config_hash(),
+            config: cfg.resume_identity(),
+            seed: cfg.seed,
+            micro_batches: (done * cfg.grad_accum) as u64,
+            dataset: self.fingerprint.clone(),
+            unnorm_key: self.unnorm_key.clone(),
+        };
+        let snapshot = Snapshot {
+            store: model.store,
+            optimizer,
+            state: &state,
+            stats,
+            grounding: model.grounding,
+        };
+        let dir = checkpoint::save(self.out_dir, &snapshot, cfg.keep_last)?;
+        tracing::info!("checkpoint {}", dir.display());
+        Ok(dir)
+    }
+}
+
+/// Draws `OUT/training_curves.png`; a failure is a warning, not an error.
+fn draw_curves(history: &[Metrics], title: &str, out_dir: &Path) -> Option<PathBuf> {
+    let path = out_dir.join(CURVES_FILE);
+    match plot::training_curves(history, title, &path) {
+        Ok(()) => Some(path),
+        Err(e) => {
+            tracing::warn!("could not draw {}: {e}", path.display());
+            None
+        }
+    }
+}
+
+fn print_summary(name: &str, summary: &TrainSummary) {
+    println!(
+        "trained {} for {} steps ({} this run) in {:.1}s: loss {:.4}, L1 {:.4} -> {}",
+        name,
+        summary.steps,
+        summary.steps_run,
+        summary.wall_time.as_secs_f64(),
+        summary.final_loss,
+        summary.final_l1,
+        summary
+            .final_dir
+            .as_ref()
+            .unwrap_or(&summary.checkpoint)
+            .display()
+    );
 }
 
 /// Where a run starts: fresh parameters and statistics, or a checkpoint's.
@@ -502,10 +515,7 @@ fn optimiser_step(
     };
     let vla = model.store.build_vla()?;
     let mut grads = BTreeMap::new();
-    let mut sums = Sums {
-        n: 1,
-        ..Sums::default()
-    };
+    let mut sums = Sums::one_step();
     let accum = cfg.grad_accum as f64;
     for k in 0..cfg.grad_accum {
         let index = (step * cfg.grad_accum + k) as u64;
@@ -520,25 +530,11 @@ fn optimiser_step(
             let g = (total / accum)?.backward()?;
             accumulate(&mut grads, model.vars, &g)
         })?;
-        add_window(&mut sums, &values, accum);
+        sums.add_window(&values, accum);
     }
     sums.grad_norm = clip_grad_norm(&mut grads, cfg.max_grad_norm)?;
     optimizer.step(model.vars, &grads, lr)?;
     Ok(sums)
-}
-
-/// Adds one window's step values (a micro-batch) to the step's sums, each micro-batch
-/// weighted 1 / grad_accum.
-fn add_window(sums: &mut Sums, values: &[StepValues], accum: f64) {
-    let t = values.len().max(1) as f64;
-    sums.loss += values.iter().map(|v| v.total).sum::<f64>() / accum;
-    sums.l1 += values.iter().map(|v| v.l1).sum::<f64>() / t / accum;
-    sums.l_omega += values.iter().filter_map(|v| v.l_omega).sum::<f64>() / t / accum;
-    sums.omega_mean += values.iter().filter_map(|v| v.omega_mean).sum::<f64>() / t / accum;
-    if values.iter().any(|v| v.grounding.is_some()) {
-        let g = values.iter().filter_map(|v| v.grounding).sum::<f64>() / t / accum;
-        sums.grounding = Some(sums.grounding.unwrap_or(0.0) + g);
-    }
 }
 
 /// Adds the gradients of the trained parameters in `g` to `grads`.
@@ -592,32 +588,6 @@ fn check_resumable(cfg: &TrainConfig, state: &TrainerState, dir: &Path) -> Resul
     ))
 }
 
-/// The records of a metrics file (none when it does not exist).
-pub fn read_metrics(path: &Path) -> Result<Vec<Metrics>> {
-    if !path.exists() {
-        return Ok(Vec::new());
-    }
-    let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
-    text.lines()
-        .filter(|l| !l.trim().is_empty())
-        .map(|l| {
-            serde_json::from_str(l).map_err(|source| TrainError::Json {
-                path: path.to_path_buf(),
-                source,
-            })
-        })
-        .collect()
-}
-
-fn rewrite_metrics(path: &Path, records: &[Metrics]) -> Result<()> {
-    let mut text = String::new();
-    for m in records {
-        text.push_str(&serde_json::to_string(m).expect("metrics serialise"));
-        text.push('\n');
-    }
-    std::fs::write(path, text).map_err(|e| TrainError::io(path, e))
-}
-
 fn progress_bar(total: usize, start: usize, quiet: bool) -> ProgressBar {
     if quiet {
         return ProgressBar::hidden();
@@ -631,16 +601,4 @@ fn progress_bar(total: usize, start: usize, quiet: bool) -> ProgressBar {
     );
     bar.set_position(start as u64);
     bar
-}
-
-fn progress_message(m: &Metrics) -> String {
-    let mut s = format!("loss {:.4} | L1 {:.4}", m.loss, m.l1);
-    if let (Some(lo), Some(om)) = (m.l_omega, m.omega_mean) {
-        s.push_str(&format!(" | Lω {lo:.4} | ω̄ {om:.3}"));
-    }
-    s.push_str(&format!(
-        " | lr {:.2e} | {:.2} steps/s",
-        m.lr, m.steps_per_s
-    ));
-    s
 }

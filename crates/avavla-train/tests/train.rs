@@ -260,7 +260,7 @@ fn tiny_overfits_a_few_episodes() {
     let summary =
         train_dataset(&cfg, &ds, &tmp.path().join("out"), &quiet(), Some(&mut cb)).unwrap();
     let first = first.unwrap();
-    let records = avavla_train::trainer::read_metrics(&summary.metrics).unwrap();
+    let records = avavla_train::metrics::read_metrics(&summary.metrics).unwrap();
     let last = records.last().unwrap();
     eprintln!(
         "overfit: first loss {first:.4}, last logged {:.4} (L1 {:.4}), {:.1}s",
@@ -353,8 +353,8 @@ fn resumed_runs_end_bit_identical_to_uninterrupted_ones() {
         assert_eq!(latest.trim(), "step-000006");
         // The metrics of the two runs line up step for step (the resumed run dropped
         // nothing and duplicated nothing).
-        let m1 = avavla_train::trainer::read_metrics(&straight.join("metrics.jsonl")).unwrap();
-        let m2 = avavla_train::trainer::read_metrics(&resumed.join("metrics.jsonl")).unwrap();
+        let m1 = avavla_train::metrics::read_metrics(&straight.join("metrics.jsonl")).unwrap();
+        let m2 = avavla_train::metrics::read_metrics(&resumed.join("metrics.jsonl")).unwrap();
         let steps: Vec<usize> = m2.iter().map(|m| m.step).collect();
         assert_eq!(steps, [1, 2, 3, 4, 5, 6]);
         assert!(m2.iter().all(|m| m.grounding.is_some() != lora), "{m2:?}");
@@ -510,8 +510,8 @@ fn lora_trains_only_adapters_and_full_groups_and_merge_reproduces_it() {
             d_act < 1e-5 && d_omega < 1e-5,
             "actions {d_act}, omega {d_omega}"
         );
-        r_lora = a.next_state.unwrap();
-        r_merged = b.next_state.unwrap();
+        r_lora = a.r.unwrap();
+        r_merged = b.r.unwrap();
         assert!(max_diff(&r_lora, &r_merged) < 1e-5);
     }
     // OUT/final is that same merged checkpoint.
@@ -572,9 +572,14 @@ fn dataset_errors_name_the_file_and_mismatches_name_both_sides() {
     let tmp = tempfile::tempdir().unwrap();
     let cfg = tiny_config(1, 1);
     let out = tmp.path().join("out");
-    let err = train(&cfg, &tmp.path().join("nowhere"), &out, false)
-        .unwrap_err()
-        .to_string();
+    let err = train(
+        &cfg,
+        &tmp.path().join("nowhere"),
+        &out,
+        &TrainOptions::default(),
+    )
+    .unwrap_err()
+    .to_string();
     eprintln!("{err}");
     assert!(
         err.contains("nowhere") && err.contains("info.json"),
@@ -583,19 +588,25 @@ fn dataset_errors_name_the_file_and_mismatches_name_both_sides() {
 
     let ds_dir = sim_dataset(&tmp.path().join("ds"), 1, 33, 32);
     std::fs::remove_file(ds_dir.join("meta/tasks.parquet")).unwrap();
-    let err = train(&cfg, &ds_dir, &out, false).unwrap_err().to_string();
+    let err = train(&cfg, &ds_dir, &out, &TrainOptions::default())
+        .unwrap_err()
+        .to_string();
     eprintln!("{err}");
     assert!(err.contains("tasks.parquet"), "{err}");
 
     // 64 px images for the 32 px tiny model.
     let big = sim_dataset(&tmp.path().join("big"), 1, 33, 64);
-    let err = train(&cfg, &big, &out, false).unwrap_err().to_string();
+    let err = train(&cfg, &big, &out, &TrainOptions::default())
+        .unwrap_err()
+        .to_string();
     eprintln!("{err}");
     assert!(err.contains("64x64") && err.contains("32x32"), "{err}");
 
     // Episodes too short for a window of T = 4.
     let short = sim_dataset(&tmp.path().join("short"), 1, 20, 32);
-    let err = train(&cfg, &short, &out, false).unwrap_err().to_string();
+    let err = train(&cfg, &short, &out, &TrainOptions::default())
+        .unwrap_err()
+        .to_string();
     eprintln!("{err}");
     assert!(err.contains("25 frames"), "{err}");
 }

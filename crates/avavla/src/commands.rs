@@ -7,6 +7,7 @@ use std::path::PathBuf;
 use anyhow::Context;
 use avavla_model::bench::{self, BenchOptions, BenchRow};
 use avavla_model::checkpoint::{init_model, parameter_shapes, save_checkpoint, varmap_tensors};
+use avavla_model::vla::{AVA_PREFIX, STATE_MLP_PREFIX};
 use avavla_model::{PromptTokenizer, VlaConfig};
 use candle_core::Device;
 use clap::Args;
@@ -15,6 +16,11 @@ use clap::Args;
 /// instruction vocabulary plus the prompt template.
 pub fn default_tokenizer() -> anyhow::Result<PromptTokenizer> {
     Ok(PromptTokenizer::word_level(avavla_sim::vocabulary())?)
+}
+
+/// The device every command computes on: the CPU (a CUDA build chooses its device here).
+fn device() -> Device {
+    Device::Cpu
 }
 
 #[derive(Args)]
@@ -61,7 +67,7 @@ pub fn init(args: InitArgs) -> anyhow::Result<()> {
     let total: usize = groups.values().sum();
     let ava: usize = groups
         .iter()
-        .filter(|(g, _)| g.as_str() == "ava" || g.as_str() == "recurrent_state_mlp")
+        .filter(|(g, _)| [AVA_PREFIX, STATE_MLP_PREFIX].contains(&g.as_str()))
         .map(|(_, n)| n)
         .sum();
     println!("preset {}: {} parameters ({total})", cfg.name, human(total));
@@ -78,7 +84,7 @@ pub fn init(args: InitArgs) -> anyhow::Result<()> {
     }
     let out = args.out.expect("clap requires --out without --dry-run");
     let tokenizer = default_tokenizer()?;
-    let (_, varmap) = init_model(&cfg, &tokenizer, args.seed, &Device::Cpu)?;
+    let (_, varmap) = init_model(&cfg, &tokenizer, args.seed, &device())?;
     save_checkpoint(&out, &cfg, &varmap_tensors(&varmap), &tokenizer)
         .with_context(|| format!("writing {}", out.display()))?;
     println!("wrote {}", out.display());
@@ -211,7 +217,7 @@ pub struct EvalArgs {
 }
 
 pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
-    let model = avavla_model::VlaModel::load(&args.checkpoint, &Device::Cpu)?;
+    let model = avavla_model::VlaModel::load(&args.checkpoint, &device())?;
     let stats =
         avavla_eval::checkpoint_statistics_for(&args.checkpoint, args.unnorm_key.as_deref())?;
     let suites = parse_suites(&args.suite)?;
@@ -257,7 +263,7 @@ pub struct QuickstartArgs {
 }
 
 pub fn quickstart(args: QuickstartArgs) -> anyhow::Result<()> {
-    let report = avavla_eval::quickstart::run(&args.out, args.quick)?;
+    let report = avavla_eval::quickstart::run(&args.out, args.quick, &device())?;
     println!("{}", avavla_eval::report::markdown(&report));
     for path in avavla_eval::quickstart::outputs(&args.out) {
         println!("wrote {}", path.display());
@@ -283,7 +289,12 @@ pub struct TrainArgs {
 
 pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     let cfg = avavla_train::TrainConfig::load(&args.config)?;
-    avavla_train::train(&cfg, &args.data, &args.out, args.resume)?;
+    let opts = avavla_train::TrainOptions {
+        resume: args.resume,
+        device: device(),
+        ..Default::default()
+    };
+    avavla_train::train(&cfg, &args.data, &args.out, &opts)?;
     Ok(())
 }
 
@@ -318,7 +329,14 @@ pub struct PretrainArgs {
 }
 
 pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
-    let row = avavla_eval::pretrain::pretrain(&args.out, args.steps, args.batch, args.seed, false)?;
+    let row = avavla_eval::pretrain::pretrain(
+        &args.out,
+        args.steps,
+        args.batch,
+        args.seed,
+        false,
+        &device(),
+    )?;
     println!(
         "pretrained the quickstart base on reaching scenes: {} steps x batch {}, L1 {:.4} -> {:.4} \
          (constant {:.4}, final/constant {:.2}) in {:.0} s; wrote {}",
@@ -337,7 +355,7 @@ pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
 #[derive(Args)]
 pub struct ProbeArgs {
     /// Model preset to probe.
-    #[arg(long, default_value = avavla_eval::quickstart::PRESET)]
+    #[arg(long, default_value = avavla_eval::ablation::PRESET)]
     preset: String,
     /// Ablation variant of the preset (the quickstart's names: oft, state_init, ava, full).
     #[arg(long, default_value = "oft")]
@@ -388,33 +406,11 @@ pub struct ProbeArgs {
 }
 
 pub fn probe(args: ProbeArgs) -> anyhow::Result<()> {
-    use avavla_train::optim::OptimizerKind;
-    use avavla_train::probe::{self, ProbeOptions, Readout};
+    use avavla_train::probe::{self, ProbeOptions};
     let mut cfg = VlaConfig::preset(&args.preset)?;
-    let Some(&(_, use_ava, state_init)) = avavla_eval::quickstart::VARIANTS
-        .iter()
-        .find(|(name, _, _)| *name == args.variant)
-    else {
-        anyhow::bail!(
-            "unknown --variant {:?} (expected oft, state_init, ava or full)",
-            args.variant
-        );
-    };
-    cfg.use_ava = use_ava;
-    cfg.state_init = state_init;
-    let readouts = args
-        .readouts
-        .iter()
-        .map(|r| {
-            Readout::ALL
-                .into_iter()
-                .find(|k| k.name() == r.trim())
-                .with_context(|| {
-                    format!("unknown read-out {r:?} (expected policy, square_token or all_tokens)")
-                })
-        })
-        .collect::<anyhow::Result<Vec<_>>>()?;
-    let optimizer = OptimizerKind::ALL
+    (cfg.use_ava, cfg.state_init) = variant_flags(&args.variant)?;
+    let readouts = parse_readouts(&args.readouts)?;
+    let optimizer = avavla_train::optim::OptimizerKind::ALL
         .into_iter()
         .find(|k| k.name() == args.optimizer)
         .with_context(|| {
@@ -423,19 +419,7 @@ pub fn probe(args: ProbeArgs) -> anyhow::Result<()> {
                 args.optimizer
             )
         })?;
-    use avavla_eval::probe_scene::SimScenes;
-    let mut scene: Box<dyn probe::Scene> = match args.scene.as_str() {
-        "squares" => Box::new(probe::Squares::new(&cfg, args.square)?),
-        name => match SimScenes::ALL
-            .into_iter()
-            .find(|s| probe::Scene::name(s) == name)
-        {
-            Some(s) => Box::new(s),
-            None => anyhow::bail!(
-                "unknown --scene {name:?} (expected squares, sim, sim-target-only or reach)"
-            ),
-        },
-    };
+    let mut scene = probe_scene(&args.scene, &cfg, args.square)?;
     let opts = ProbeOptions {
         steps: args.steps,
         batch: args.batch,
@@ -446,6 +430,7 @@ pub fn probe(args: ProbeArgs) -> anyhow::Result<()> {
         grounding: args.grounding,
         save: args.save.clone(),
         quiet: args.json,
+        device: device(),
     };
     if !args.json {
         println!(
@@ -483,4 +468,51 @@ pub fn probe(args: ProbeArgs) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+/// (use_ava, state_init) of an ablation variant's name.
+fn variant_flags(variant: &str) -> anyhow::Result<(bool, bool)> {
+    match avavla_eval::ablation::VARIANTS
+        .iter()
+        .find(|(name, _, _)| *name == variant)
+    {
+        Some(&(_, use_ava, state_init)) => Ok((use_ava, state_init)),
+        None => {
+            anyhow::bail!("unknown --variant {variant:?} (expected oft, state_init, ava or full)")
+        }
+    }
+}
+
+fn parse_readouts(names: &[String]) -> anyhow::Result<Vec<avavla_train::probe::Readout>> {
+    use avavla_train::probe::Readout;
+    names
+        .iter()
+        .map(|r| {
+            Readout::ALL
+                .into_iter()
+                .find(|k| k.name() == r.trim())
+                .with_context(|| {
+                    format!("unknown read-out {r:?} (expected policy, square_token or all_tokens)")
+                })
+        })
+        .collect()
+}
+
+/// The probe's scene of a `--scene` name.
+fn probe_scene(
+    name: &str,
+    cfg: &VlaConfig,
+    square: usize,
+) -> anyhow::Result<Box<dyn avavla_train::probe::Scene>> {
+    use avavla_eval::probe_scene::SimScenes;
+    use avavla_train::probe::{Scene, Squares};
+    if name == "squares" {
+        return Ok(Box::new(Squares::new(cfg, square)?));
+    }
+    match SimScenes::ALL.into_iter().find(|s| Scene::name(s) == name) {
+        Some(s) => Ok(Box::new(s)),
+        None => anyhow::bail!(
+            "unknown --scene {name:?} (expected squares, sim, sim-target-only or reach)"
+        ),
+    }
 }

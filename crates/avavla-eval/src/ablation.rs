@@ -1,0 +1,117 @@
+//! What the quickstart's ablation compares and how: the four variants, the preset they
+//! share, the training recipe every variant fine-tunes with (the same for all four, so the
+//! comparison stays fair) and the sizes of a run.
+
+use std::path::Path;
+
+use avavla_train::grounding::GroundingConfig;
+use avavla_train::optim::OptimizerKind;
+use avavla_train::TrainConfig;
+use serde::Serialize;
+
+/// The model preset every variant starts from.
+pub const PRESET: &str = "quickstart";
+pub const PRUNE_RATIOS: [f64; 4] = [0.0, 0.5, 0.7, 0.9];
+
+/// The four ablation variants: (name, use_ava, state_init).
+pub const VARIANTS: [(&str, bool, bool); 4] = [
+    ("oft", false, false),
+    ("state_init", false, true),
+    ("ava", true, false),
+    ("full", true, true),
+];
+
+/// Sizes of one quickstart run.
+#[derive(Debug, Clone, Copy, Serialize)]
+pub struct Plan {
+    pub demo_episodes: usize,
+    pub train_steps: usize,
+    pub batch_size: usize,
+    pub eval_episodes_per_task: usize,
+    pub prune_episodes_per_task: usize,
+}
+
+impl Plan {
+    pub fn new(quick: bool) -> Self {
+        if quick {
+            Plan {
+                demo_episodes: 14,
+                train_steps: 4,
+                batch_size: 2,
+                eval_episodes_per_task: 2,
+                prune_episodes_per_task: 1,
+            }
+        } else {
+            // Sized for the budget on 2 cores: two variants train side by side at about
+            // 2.0 (full) to 2.8 (OFT) steps per second each under Muon. 4,000 episodes
+            // (about 100,000 frames, written in 10 s): fine-tuned from an experimental
+            // base (pretrained on the mdp tasks' own scenes) on 700 episodes the OFT
+            // variant reached mdp 16.7 %, on 4,000 31.7 % (one run each; README).
+            Plan {
+                demo_episodes: 4000,
+                train_steps: 800,
+                batch_size: 4,
+                eval_episodes_per_task: 20,
+                prune_episodes_per_task: 10,
+            }
+        }
+    }
+}
+
+/// The training recipe every variant shares: a fine-tune of the pretrained base `base`
+/// (see [`crate::pretrain`]; the AVA module and the state MLP start fresh from the run's
+/// seed) with Muon, as from scratch, and the grounding loss. Windows start at frame 0 of
+/// each episode and span `WINDOW` policy steps (past-the-end steps masked), so that every
+/// window holds a memory task's cue and the state is trained the way the policy runs,
+/// from r^{-1} = 0 at the episode start; `WINDOW` covers the longest expert episode (44
+/// frames).
+pub fn train_config(
+    plan: &Plan,
+    base: &Path,
+    use_ava: bool,
+    state_init: bool,
+) -> anyhow::Result<TrainConfig> {
+    let mut cfg = TrainConfig::for_preset(PRESET, plan.train_steps, plan.batch_size);
+    cfg.model.preset = None;
+    cfg.model.init_checkpoint = Some(base.to_path_buf());
+    cfg.optimizer = Some(OptimizerKind::Muon);
+    cfg.model.use_ava = Some(use_ava);
+    cfg.model.state_init = Some(state_init);
+    cfg.window = WINDOW;
+    cfg.lr = LR;
+    cfg.data.start_stride = usize::MAX;
+    cfg.data.allow_partial = true;
+    cfg.checkpoint_every = 0;
+    cfg.keep_last = 1;
+    cfg.log_every = (plan.train_steps / 50).max(1);
+    cfg.grounding = Some(sim_grounding());
+    Ok(cfg)
+}
+
+/// The grounding loss over the simulator's named colours (see
+/// `avavla_train::grounding`): the same for every variant.
+pub fn sim_grounding() -> GroundingConfig {
+    GroundingConfig {
+        weight: GROUNDING_WEIGHT,
+        colours: sim_colours()
+            .into_iter()
+            .map(|(w, c)| (w.to_string(), c))
+            .collect(),
+    }
+}
+
+/// The simulator's colour words and their sRGB bytes.
+pub fn sim_colours() -> Vec<(&'static str, [u8; 3])> {
+    avavla_sim::tasks::PALETTE
+        .iter()
+        .map(|(word, rgb)| (*word, rgb.map(|v| (v * 255.0).round() as u8)))
+        .collect()
+}
+
+/// Weight of the grounding loss next to the action L1.
+pub const GROUNDING_WEIGHT: f64 = 1.0;
+
+/// Policy steps per training window (see [`train_config`]).
+pub const WINDOW: usize = 6;
+/// Peak learning rate of the shared recipe (3e-3 trained slower in a side-by-side run).
+pub const LR: f64 = 1e-3;
