@@ -8,6 +8,12 @@
 //! float rounding; `std` is the population standard deviation (numpy's `ddof = 0`).
 //! `mask[d] = false` leaves dimension `d` untouched in both directions (OpenVLA keeps the
 //! gripper action, already in [-1, 1], that way). Files are saved atomically.
+//!
+//! The statistics a LeRobot dataset records about itself (`meta/stats.json` and the
+//! per-episode `stats/...` columns of `meta/episodes`, written by the dataset writer) are
+//! computed in the crate-private submodule `stats::meta`.
+
+pub(crate) mod meta;
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -16,6 +22,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{DataError, Result};
 use crate::fsutil::write_atomic;
+use crate::lerobot::missing_or_io;
 use crate::lerobot::reader::Dataset;
 
 /// The `1e-8` OpenVLA adds to `q99 - q01` so that constant dimensions do not divide by 0.
@@ -259,16 +266,8 @@ impl DatasetStatistics {
     /// Reads a `dataset_statistics.json` (OpenVLA's or ours) and checks its lengths.
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();
-        let text = std::fs::read_to_string(path).map_err(|e| {
-            if e.kind() == std::io::ErrorKind::NotFound {
-                DataError::MissingFile {
-                    path: path.to_path_buf(),
-                    what: "dataset statistics".into(),
-                }
-            } else {
-                DataError::io(path, e)
-            }
-        })?;
+        let text =
+            std::fs::read_to_string(path).map_err(missing_or_io(path, "dataset statistics"))?;
         let mut stats: DatasetStatistics =
             serde_json::from_str(&text).map_err(|source| DataError::Json {
                 path: path.to_path_buf(),

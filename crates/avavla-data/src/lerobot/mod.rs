@@ -2,8 +2,9 @@
 //!
 //! This module owns the parsed `meta/info.json` ([`Info`], [`Feature`]), the path templates
 //! and fixed file names of the layout, the [`FeatureMap`] that says which features feed the
-//! model (cameras in model order, proprio state, action), and a pyarrow-style rendering of
-//! Arrow types for error messages. The layout itself (one directory):
+//! model (cameras in model order, proprio state, action), a pyarrow-style rendering of
+//! Arrow types for error messages, and the mappings of I/O, parquet and Arrow failures to
+//! [`DataError`]s that name the file. The layout itself (one directory):
 //!
 //! ```text
 //! meta/info.json                              codebase_version "v3.0", fps, features, templates, totals
@@ -13,6 +14,7 @@
 //! data/chunk-XXX/file-XXX.parquet             one row per frame, many episodes per file
 //! ```
 
+mod columns;
 pub mod reader;
 pub mod writer;
 
@@ -20,6 +22,8 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use arrow::datatypes::DataType;
+use arrow::error::ArrowError;
+use parquet::errors::ParquetError;
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
@@ -114,6 +118,21 @@ pub struct Info {
 }
 
 impl Info {
+    /// The keys of `info.json` that [`Info`] interprets; the others go to `extra`.
+    const KNOWN_KEYS: [&'static str; 11] = [
+        "codebase_version",
+        "fps",
+        "features",
+        "data_path",
+        "video_path",
+        "robot_type",
+        "chunks_size",
+        "total_episodes",
+        "total_frames",
+        "total_tasks",
+        "splits",
+    ];
+
     /// Reads and validates `path` (a `meta/info.json`).
     pub fn load(path: &Path) -> Result<Info> {
         if !path.is_file() {
@@ -135,105 +154,30 @@ impl Info {
         let obj = value
             .as_object()
             .ok_or_else(|| DataError::invalid(path, "(document)", "a JSON object", kind(value)))?;
-        let get = |key: &str| {
-            obj.get(key).ok_or_else(|| DataError::MissingKey {
-                path: path.to_path_buf(),
-                key: key.to_string(),
-            })
-        };
-        let version = get("codebase_version")?;
-        let version = version.as_str().ok_or_else(|| {
-            DataError::invalid(path, "codebase_version", "a string", kind(version))
-        })?;
+        let doc = JsonObject::new(path, obj, "");
+        let version = doc.required_str("codebase_version")?;
         if version != CODEBASE_VERSION {
             return Err(DataError::UnsupportedVersion {
                 path: path.to_path_buf(),
                 found: version.to_string(),
             });
         }
-        let fps_v = get("fps")?;
+        let fps_v = doc.required("fps")?;
         let fps = fps_v.as_f64().filter(|f| *f > 0.0).ok_or_else(|| {
             DataError::invalid(path, "fps", "a positive number", fps_v.to_string())
         })?;
-        let features_v = get("features")?;
-        let features_obj = features_v
-            .as_object()
-            .ok_or_else(|| DataError::invalid(path, "features", "an object", kind(features_v)))?;
-        let mut features = BTreeMap::new();
-        for (name, fv) in features_obj {
-            features.insert(name.clone(), parse_feature(path, name, fv)?);
-        }
-        let data_path_v = get("data_path")?;
-        let data_path = data_path_v
-            .as_str()
-            .ok_or_else(|| DataError::invalid(path, "data_path", "a string", kind(data_path_v)))?
-            .to_string();
-        let video_path = match obj.get("video_path") {
-            None | Some(Value::Null) => None,
-            Some(Value::String(s)) => Some(s.clone()),
-            Some(v) => {
-                return Err(DataError::invalid(
-                    path,
-                    "video_path",
-                    "a string or null",
-                    kind(v),
-                ))
-            }
+        let features = parse_features(path, doc.required("features")?)?;
+        let data_path = doc.required_str("data_path")?.to_string();
+        let video_path = doc.optional_str("video_path")?;
+        let robot_type = doc.optional_str("robot_type")?;
+        let chunks_size = doc.uint_or("chunks_size", DEFAULT_CHUNKS_SIZE)?;
+        let total_episodes = doc.uint_or("total_episodes", 0)?;
+        let total_frames = doc.uint_or("total_frames", 0)?;
+        let total_tasks = doc.uint_or("total_tasks", 0)?;
+        let splits = match obj.get("splits") {
+            Some(sv) => parse_splits(path, sv)?,
+            None => BTreeMap::new(),
         };
-        let robot_type = match obj.get("robot_type") {
-            None | Some(Value::Null) => None,
-            Some(Value::String(s)) => Some(s.clone()),
-            Some(v) => {
-                return Err(DataError::invalid(
-                    path,
-                    "robot_type",
-                    "a string or null",
-                    kind(v),
-                ))
-            }
-        };
-        let uint = |key: &str, default: u64| -> Result<u64> {
-            match obj.get(key) {
-                None => Ok(default),
-                Some(v) => v.as_u64().ok_or_else(|| {
-                    DataError::invalid(path, key, "a non-negative integer", v.to_string())
-                }),
-            }
-        };
-        let chunks_size = uint("chunks_size", DEFAULT_CHUNKS_SIZE)?;
-        let total_episodes = uint("total_episodes", 0)?;
-        let total_frames = uint("total_frames", 0)?;
-        let total_tasks = uint("total_tasks", 0)?;
-        let mut splits = BTreeMap::new();
-        if let Some(sv) = obj.get("splits") {
-            let so = sv
-                .as_object()
-                .ok_or_else(|| DataError::invalid(path, "splits", "an object", kind(sv)))?;
-            for (k, v) in so {
-                let s = v.as_str().ok_or_else(|| {
-                    DataError::invalid(path, format!("splits.{k}"), "a string \"a:b\"", kind(v))
-                })?;
-                splits.insert(k.clone(), s.to_string());
-            }
-        }
-        const KNOWN: [&str; 11] = [
-            "codebase_version",
-            "fps",
-            "features",
-            "data_path",
-            "video_path",
-            "robot_type",
-            "chunks_size",
-            "total_episodes",
-            "total_frames",
-            "total_tasks",
-            "splits",
-        ];
-        let extra = obj
-            .iter()
-            .filter(|(k, _)| !KNOWN.contains(&k.as_str()))
-            .map(|(k, v)| (k.clone(), v.clone()))
-            .collect();
         Ok(Info {
             codebase_version: version.to_string(),
             robot_type,
@@ -246,7 +190,7 @@ impl Info {
             total_frames,
             total_tasks,
             splits,
-            extra,
+            extra: doc.other_keys(&Info::KNOWN_KEYS),
         })
     }
 
@@ -307,8 +251,18 @@ impl Info {
     }
 }
 
+/// `info.json`'s `features` object, feature by feature.
+fn parse_features(path: &Path, value: &Value) -> Result<BTreeMap<String, Feature>> {
+    let obj = value
+        .as_object()
+        .ok_or_else(|| DataError::invalid(path, "features", "an object", kind(value)))?;
+    obj.iter()
+        .map(|(name, fv)| Ok((name.clone(), parse_feature(path, name, fv)?)))
+        .collect()
+}
+
+/// The entry `name` of `features`.
 fn parse_feature(path: &Path, name: &str, value: &Value) -> Result<Feature> {
-    let field = |k: &str| format!("features.\"{name}\".{k}");
     let obj = value.as_object().ok_or_else(|| {
         DataError::invalid(
             path,
@@ -317,17 +271,10 @@ fn parse_feature(path: &Path, name: &str, value: &Value) -> Result<Feature> {
             kind(value),
         )
     })?;
-    let dtype_v = obj.get("dtype").ok_or_else(|| DataError::MissingKey {
-        path: path.to_path_buf(),
-        key: field("dtype"),
-    })?;
-    let dtype = dtype_v
-        .as_str()
-        .ok_or_else(|| DataError::invalid(path, field("dtype"), "a string", kind(dtype_v)))?;
-    let shape_v = obj.get("shape").ok_or_else(|| DataError::MissingKey {
-        path: path.to_path_buf(),
-        key: field("shape"),
-    })?;
+    let prefix = format!("features.\"{name}\".");
+    let doc = JsonObject::new(path, obj, &prefix);
+    let dtype = doc.required_str("dtype")?;
+    let shape_v = doc.required("shape")?;
     let shape = shape_v
         .as_array()
         .and_then(|a| {
@@ -338,23 +285,102 @@ fn parse_feature(path: &Path, name: &str, value: &Value) -> Result<Feature> {
         .ok_or_else(|| {
             DataError::invalid(
                 path,
-                field("shape"),
+                doc.field("shape"),
                 "a list of non-negative integers",
                 shape_v.to_string(),
             )
         })?;
-    let names = obj.get("names").cloned().unwrap_or(Value::Null);
-    let extra = obj
-        .iter()
-        .filter(|(k, _)| !matches!(k.as_str(), "dtype" | "shape" | "names"))
-        .map(|(k, v)| (k.clone(), v.clone()))
-        .collect();
     Ok(Feature {
         dtype: dtype.to_string(),
         shape,
-        names,
-        extra,
+        names: obj.get("names").cloned().unwrap_or(Value::Null),
+        extra: doc.other_keys(&["dtype", "shape", "names"]),
     })
+}
+
+/// `info.json`'s `splits`: split name to an episode range `"a:b"`.
+fn parse_splits(path: &Path, value: &Value) -> Result<BTreeMap<String, String>> {
+    let obj = value
+        .as_object()
+        .ok_or_else(|| DataError::invalid(path, "splits", "an object", kind(value)))?;
+    obj.iter()
+        .map(|(k, v)| {
+            let s = v.as_str().ok_or_else(|| {
+                DataError::invalid(path, format!("splits.{k}"), "a string \"a:b\"", kind(v))
+            })?;
+            Ok((k.clone(), s.to_string()))
+        })
+        .collect()
+}
+
+/// One JSON object of the file `path`, read key by key; errors name each key as
+/// `prefix` + key (`features."action".shape`).
+struct JsonObject<'a> {
+    path: &'a Path,
+    obj: &'a Map<String, Value>,
+    prefix: &'a str,
+}
+
+impl<'a> JsonObject<'a> {
+    fn new(path: &'a Path, obj: &'a Map<String, Value>, prefix: &'a str) -> Self {
+        JsonObject { path, obj, prefix }
+    }
+
+    /// How errors name `key`.
+    fn field(&self, key: &str) -> String {
+        format!("{}{key}", self.prefix)
+    }
+
+    fn required(&self, key: &str) -> Result<&'a Value> {
+        self.obj.get(key).ok_or_else(|| DataError::MissingKey {
+            path: self.path.to_path_buf(),
+            key: self.field(key),
+        })
+    }
+
+    fn required_str(&self, key: &str) -> Result<&'a str> {
+        let v = self.required(key)?;
+        v.as_str()
+            .ok_or_else(|| DataError::invalid(self.path, self.field(key), "a string", kind(v)))
+    }
+
+    /// A string that may be absent or null (`None` then).
+    fn optional_str(&self, key: &str) -> Result<Option<String>> {
+        match self.obj.get(key) {
+            None | Some(Value::Null) => Ok(None),
+            Some(Value::String(s)) => Ok(Some(s.clone())),
+            Some(v) => Err(DataError::invalid(
+                self.path,
+                self.field(key),
+                "a string or null",
+                kind(v),
+            )),
+        }
+    }
+
+    /// A non-negative integer, `default` when absent.
+    fn uint_or(&self, key: &str, default: u64) -> Result<u64> {
+        match self.obj.get(key) {
+            None => Ok(default),
+            Some(v) => v.as_u64().ok_or_else(|| {
+                DataError::invalid(
+                    self.path,
+                    self.field(key),
+                    "a non-negative integer",
+                    v.to_string(),
+                )
+            }),
+        }
+    }
+
+    /// The entries whose key is not in `known`, kept verbatim.
+    fn other_keys(&self, known: &[&str]) -> Map<String, Value> {
+        self.obj
+            .iter()
+            .filter(|(k, _)| !known.contains(&k.as_str()))
+            .map(|(k, v)| (k.clone(), v.clone()))
+            .collect()
+    }
 }
 
 /// Expands Python-style `{chunk_index:03d}` / `{file_index:03d}` placeholders. On failure
@@ -465,6 +491,40 @@ pub(crate) fn kind(v: &Value) -> String {
         Value::String(s) => format!("the string \"{s}\""),
         Value::Array(_) => "a list".into(),
         Value::Object(_) => "an object".into(),
+    }
+}
+
+/// Maps a failure to open or read `path`: a missing file becomes [`DataError::MissingFile`]
+/// saying `what` it is, anything else [`DataError::Io`].
+pub(crate) fn missing_or_io<'a>(
+    path: &'a Path,
+    what: &'a str,
+) -> impl FnOnce(std::io::Error) -> DataError + 'a {
+    move |e| {
+        if e.kind() == std::io::ErrorKind::NotFound {
+            DataError::MissingFile {
+                path: path.to_path_buf(),
+                what: what.into(),
+            }
+        } else {
+            DataError::io(path, e)
+        }
+    }
+}
+
+/// Maps a parquet failure on `path` to [`DataError::Parquet`].
+pub(crate) fn parquet_error(path: &Path) -> impl Fn(ParquetError) -> DataError + '_ {
+    |source| DataError::Parquet {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Maps an Arrow failure on `path` to [`DataError::Arrow`].
+pub(crate) fn arrow_error(path: &Path) -> impl Fn(ArrowError) -> DataError + '_ {
+    |source| DataError::Arrow {
+        path: path.to_path_buf(),
+        source,
     }
 }
 

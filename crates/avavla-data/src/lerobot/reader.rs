@@ -12,20 +12,18 @@
 //!
 //! Not supported yet (each a clear error): codebase versions other than v3.0, `video`
 //! (MP4) features among the mapped cameras, images stored by `path` instead of bytes.
+//!
+//! This module assembles episodes from the tables; decoding the Arrow columns of the
+//! parquet files is the job of the private `columns` module beside it.
 
 use std::collections::{BTreeMap, BTreeSet, HashMap};
-use std::fs::File;
 use std::io::Cursor;
 use std::path::{Path, PathBuf};
 
-use arrow::array::{Array, ArrayRef, AsArray, RecordBatch};
-use arrow::datatypes::{
-    DataType, Float32Type, Float64Type, Int32Type, Int64Type, SchemaRef, UInt32Type, UInt64Type,
-};
-use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
-use parquet::arrow::ProjectionMask;
+use arrow::datatypes::DataType;
 
-use super::{arrow_type_name, FeatureMap, Info, EPISODES_DIR, INFO_PATH, TASKS_PATH};
+use super::columns::{check_vector_type, is_string, open_parquet, read_parquet, Batch};
+use super::{arrow_type_name, Feature, FeatureMap, Info, EPISODES_DIR, INFO_PATH, TASKS_PATH};
 use crate::error::{DataError, Result};
 
 /// What [`Dataset::open_with`] loads.
@@ -175,6 +173,7 @@ struct EpisodeMeta {
     data_file: i64,
 }
 
+/// The rows of one episode, gathered from its data file in file order.
 #[derive(Default)]
 struct EpisodeBuilder {
     frame_index: Vec<i64>,
@@ -183,6 +182,15 @@ struct EpisodeBuilder {
     states: Vec<f32>,
     actions: Vec<f32>,
     images: Vec<Vec<Vec<u8>>>,
+}
+
+/// What is read of every episode: the feature map, the cameras whose images are loaded and
+/// the sizes of the mapped features.
+struct Layout<'a> {
+    map: &'a FeatureMap,
+    /// The mapped cameras, or none when images are not loaded.
+    cameras: &'a [String],
+    shapes: MappedShapes,
 }
 
 impl Dataset {
@@ -200,84 +208,26 @@ impl Dataset {
         let root = root.as_ref().to_path_buf();
         let info_path = root.join(INFO_PATH);
         let info = Info::load(&info_path)?;
+        let layout = Layout {
+            map,
+            cameras: if options.images { &map.cameras } else { &[] },
+            shapes: check_feature_map(&info_path, &info, map)?,
+        };
+        let tasks = read_tasks(&root.join(TASKS_PATH))?;
+        let metas = read_episode_metas(&root)?;
+        let (builders, files) = read_data_files(&root, &info_path, &info, &metas, &layout)?;
+        let episodes = metas
+            .iter()
+            .zip(builders)
+            .zip(files)
+            .map(|((meta, b), data_file)| finish_episode(meta, b, data_file, &tasks, &layout))
+            .collect::<Result<Vec<_>>>()?;
+        check_totals(&info_path, &info, &episodes)?;
         let MappedShapes {
             state_dim,
             action_dim,
             images: image_shapes,
-        } = check_feature_map(&info_path, &info, map)?;
-        let tasks = read_tasks(&root.join(TASKS_PATH))?;
-        let metas = read_episode_metas(&root)?;
-
-        let mut by_file: BTreeMap<(i64, i64), Vec<usize>> = BTreeMap::new();
-        for (i, m) in metas.iter().enumerate() {
-            by_file
-                .entry((m.data_chunk, m.data_file))
-                .or_default()
-                .push(i);
-        }
-        let cameras: &[String] = if options.images { &map.cameras } else { &[] };
-        let mut builders: Vec<EpisodeBuilder> = (0..metas.len())
-            .map(|_| EpisodeBuilder::default())
-            .collect();
-        let mut files: Vec<PathBuf> = vec![PathBuf::new(); metas.len()];
-        for ((chunk, file), eps) in &by_file {
-            let rel = info
-                .data_file(*chunk as u64, *file as u64)
-                .map_err(|found| {
-                    DataError::invalid(
-                        &info_path,
-                        "data_path",
-                        "a template with {chunk_index:03d} and {file_index:03d}",
-                        found,
-                    )
-                })?;
-            let path = root.join(rel);
-            for &e in eps {
-                files[e] = path.clone();
-            }
-            let slots: HashMap<i64, usize> = eps.iter().map(|&e| (metas[e].index, e)).collect();
-            read_data_file(
-                &path,
-                map,
-                cameras,
-                state_dim,
-                action_dim,
-                &slots,
-                &mut builders,
-            )?;
-        }
-
-        let mut episodes = Vec::with_capacity(metas.len());
-        for ((meta, b), data_file) in metas.iter().zip(builders).zip(files) {
-            episodes.push(finish_episode(
-                meta,
-                b,
-                data_file,
-                map,
-                cameras,
-                &tasks,
-                state_dim,
-                action_dim,
-                &image_shapes,
-            )?);
-        }
-        let total_frames: u64 = episodes.iter().map(|e| e.frames as u64).sum();
-        if info.total_episodes != 0 && info.total_episodes != episodes.len() as u64 {
-            return Err(DataError::invalid(
-                &info_path,
-                "total_episodes",
-                format!("{} (rows of {EPISODES_DIR})", episodes.len()),
-                info.total_episodes.to_string(),
-            ));
-        }
-        if info.total_frames != 0 && info.total_frames != total_frames {
-            return Err(DataError::invalid(
-                &info_path,
-                "total_frames",
-                format!("{total_frames} (frames found in the data files)"),
-                info.total_frames.to_string(),
-            ));
-        }
+        } = layout.shapes;
         Ok(Dataset {
             root,
             info,
@@ -298,6 +248,28 @@ impl Dataset {
     pub fn num_cameras(&self) -> usize {
         self.feature_map.cameras.len()
     }
+}
+
+/// Checks `info.json`'s totals, where it gives them, against the episodes read.
+fn check_totals(info_path: &Path, info: &Info, episodes: &[EpisodeData]) -> Result<()> {
+    let total_frames: u64 = episodes.iter().map(|e| e.frames as u64).sum();
+    if info.total_episodes != 0 && info.total_episodes != episodes.len() as u64 {
+        return Err(DataError::invalid(
+            info_path,
+            "total_episodes",
+            format!("{} (rows of {EPISODES_DIR})", episodes.len()),
+            info.total_episodes.to_string(),
+        ));
+    }
+    if info.total_frames != 0 && info.total_frames != total_frames {
+        return Err(DataError::invalid(
+            info_path,
+            "total_frames",
+            format!("{total_frames} (frames found in the data files)"),
+            info.total_frames.to_string(),
+        ));
+    }
+    Ok(())
 }
 
 /// The sizes of the mapped features, from `info.json`.
@@ -321,402 +293,88 @@ fn check_feature_map(info_path: &Path, info: &Info, map: &FeatureMap) -> Result<
                 available: available(),
             })
     };
-    let mut shapes = Vec::new();
+    let mut images = Vec::new();
     for (i, key) in map.cameras.iter().enumerate() {
         let f = lookup(&format!("camera {i}"), key)?;
-        if f.dtype == "video" {
-            return Err(DataError::Unsupported {
-                path: info_path.to_path_buf(),
-                feature: key.clone(),
-                what: "dtype \"video\" (MP4-encoded frames; re-encode the dataset with image features)".into(),
-            });
-        }
-        if f.dtype != "image" {
-            return Err(DataError::invalid(
-                info_path,
-                format!("features.\"{key}\".dtype"),
-                "\"image\"",
-                format!("\"{}\"", f.dtype),
-            ));
-        }
-        let hw = f.image_hw().ok_or_else(|| {
-            DataError::invalid(
-                info_path,
-                format!("features.\"{key}\".shape"),
-                "[height, width, 3]",
-                format!("{:?}", f.shape),
-            )
-        })?;
-        shapes.push(hw);
+        images.push(image_shape(info_path, key, f)?);
     }
-    let vector = |role: &str, key: &str| -> Result<usize> {
-        let f = lookup(role, key)?;
-        if f.dtype != "float32" {
-            return Err(DataError::invalid(
-                info_path,
-                format!("features.\"{key}\".dtype"),
-                "\"float32\"",
-                format!("\"{}\"", f.dtype),
-            ));
-        }
-        match f.shape.as_slice() {
-            [n] if *n > 0 => Ok(*n),
-            other => Err(DataError::invalid(
-                info_path,
-                format!("features.\"{key}\".shape"),
-                "[N] with N > 0",
-                format!("{other:?}"),
-            )),
-        }
-    };
-    let state_dim = vector("state", &map.state)?;
-    let action_dim = vector("action", &map.action)?;
+    let state_dim = vector_dim(info_path, &map.state, lookup("state", &map.state)?)?;
+    let action_dim = vector_dim(info_path, &map.action, lookup("action", &map.action)?)?;
     Ok(MappedShapes {
         state_dim,
         action_dim,
-        images: shapes,
+        images,
     })
 }
 
-/// Opens a parquet file and reads the root columns `required` (all must exist) and those
-/// of `optional` that exist. `check` sees the file's Arrow schema before anything is
-/// decoded, so a wrong column type is reported without reading a whole file of images.
-fn read_parquet(
-    path: &Path,
-    required: &[&str],
-    optional: &[&str],
-    check: impl FnOnce(&SchemaRef) -> Result<()>,
-) -> Result<(SchemaRef, Vec<RecordBatch>)> {
-    let file = File::open(path).map_err(|e| {
-        if e.kind() == std::io::ErrorKind::NotFound {
-            DataError::MissingFile {
-                path: path.to_path_buf(),
-                what: "a parquet file the dataset refers to".into(),
-            }
-        } else {
-            DataError::io(path, e)
-        }
-    })?;
-    let builder =
-        ParquetRecordBatchReaderBuilder::try_new(file).map_err(|source| DataError::Parquet {
-            path: path.to_path_buf(),
-            source,
-        })?;
-    let schema = builder.schema().clone();
-    let mut roots = Vec::with_capacity(required.len() + optional.len());
-    roots.extend(
-        optional
-            .iter()
-            .filter_map(|name| schema.index_of(name).ok()),
-    );
-    for name in required {
-        match schema.index_of(name) {
-            Ok(i) => roots.push(i),
-            Err(_) => {
-                return Err(DataError::MissingColumn {
-                    path: path.to_path_buf(),
-                    column: name.to_string(),
-                    present: schema
-                        .fields()
-                        .iter()
-                        .map(|f| f.name().as_str())
-                        .collect::<Vec<_>>()
-                        .join(", "),
-                })
-            }
-        }
+/// `(H, W)` of the camera feature `key`, which must be an image (not a video).
+fn image_shape(info_path: &Path, key: &str, f: &Feature) -> Result<(usize, usize)> {
+    if f.dtype == "video" {
+        return Err(DataError::Unsupported {
+            path: info_path.to_path_buf(),
+            feature: key.to_string(),
+            what: "dtype \"video\" (MP4-encoded frames; re-encode the dataset with image features)"
+                .into(),
+        });
     }
-    check(&schema)?;
-    // Feature names contain dots, so dotted leaf paths would be ambiguous: select by root index.
-    let mask = ProjectionMask::roots(builder.parquet_schema(), roots);
-    let reader = builder
-        .with_projection(mask)
-        .with_batch_size(1024)
-        .build()
-        .map_err(|source| DataError::Parquet {
-            path: path.to_path_buf(),
-            source,
-        })?;
-    let mut batches = Vec::new();
-    for batch in reader {
-        batches.push(batch.map_err(|source| DataError::Arrow {
-            path: path.to_path_buf(),
-            source,
-        })?);
-    }
-    Ok((schema, batches))
-}
-
-fn column<'a>(path: &Path, batch: &'a RecordBatch, name: &str) -> Result<&'a ArrayRef> {
-    batch
-        .column_by_name(name)
-        .ok_or_else(|| DataError::MissingColumn {
-            path: path.to_path_buf(),
-            column: name.to_string(),
-            present: batch
-                .schema()
-                .fields()
-                .iter()
-                .map(|f| f.name().as_str())
-                .collect::<Vec<_>>()
-                .join(", "),
-        })
-}
-
-fn no_nulls(path: &Path, name: &str, arr: &dyn Array) -> Result<()> {
-    if arr.null_count() > 0 {
+    if f.dtype != "image" {
         return Err(DataError::invalid(
-            path,
-            format!("column \"{name}\""),
-            "no null values",
-            format!("{} nulls", arr.null_count()),
+            info_path,
+            format!("features.\"{key}\".dtype"),
+            "\"image\"",
+            format!("\"{}\"", f.dtype),
         ));
     }
-    Ok(())
-}
-
-fn type_error(path: &Path, name: &str, expected: impl Into<String>, found: &DataType) -> DataError {
-    DataError::ColumnType {
-        path: path.to_path_buf(),
-        column: name.to_string(),
-        expected: expected.into(),
-        found: arrow_type_name(found),
-    }
-}
-
-/// An integer column as `i64` (LeRobot writes int64; int32/uint are accepted too).
-fn ints(path: &Path, name: &str, arr: &ArrayRef) -> Result<Vec<i64>> {
-    no_nulls(path, name, arr)?;
-    Ok(match arr.data_type() {
-        DataType::Int64 => arr.as_primitive::<Int64Type>().values().to_vec(),
-        DataType::Int32 => arr
-            .as_primitive::<Int32Type>()
-            .values()
-            .iter()
-            .map(|&v| v as i64)
-            .collect(),
-        DataType::UInt32 => arr
-            .as_primitive::<UInt32Type>()
-            .values()
-            .iter()
-            .map(|&v| v as i64)
-            .collect(),
-        DataType::UInt64 => arr
-            .as_primitive::<UInt64Type>()
-            .values()
-            .iter()
-            .map(|&v| {
-                i64::try_from(v).map_err(|_| {
-                    DataError::invalid(
-                        path,
-                        format!("column \"{name}\""),
-                        "values below 2^63",
-                        v.to_string(),
-                    )
-                })
-            })
-            .collect::<Result<_>>()?,
-        other => return Err(type_error(path, name, "int64", other)),
-    })
-}
-
-/// A float scalar column as `f32` (float; double accepted for timestamps).
-fn floats(path: &Path, name: &str, arr: &ArrayRef) -> Result<Vec<f32>> {
-    no_nulls(path, name, arr)?;
-    Ok(match arr.data_type() {
-        DataType::Float32 => arr.as_primitive::<Float32Type>().values().to_vec(),
-        DataType::Float64 => arr
-            .as_primitive::<Float64Type>()
-            .values()
-            .iter()
-            .map(|&v| v as f32)
-            .collect(),
-        other => return Err(type_error(path, name, "float", other)),
-    })
-}
-
-/// Checks a vector feature's column type: `fixed_size_list<float>[dim]` or `list<float>`.
-fn check_vector_type(path: &Path, name: &str, dt: &DataType, dim: usize) -> Result<()> {
-    let ok = match dt {
-        DataType::FixedSizeList(f, n) => *f.data_type() == DataType::Float32 && *n as usize == dim,
-        DataType::List(f) | DataType::LargeList(f) => *f.data_type() == DataType::Float32,
-        _ => false,
-    };
-    if ok {
-        Ok(())
-    } else {
-        Err(type_error(
-            path,
-            name,
-            format!("fixed_size_list<float>[{dim}] (or list<float>)"),
-            dt,
-        ))
-    }
-}
-
-/// Appends a vector feature column's rows (each `dim` floats) to `out`.
-fn vectors(path: &Path, name: &str, arr: &ArrayRef, dim: usize, out: &mut Vec<f32>) -> Result<()> {
-    check_vector_type(path, name, arr.data_type(), dim)?;
-    no_nulls(path, name, arr)?;
-    let row_err = |row: usize, len: usize| {
+    f.image_hw().ok_or_else(|| {
         DataError::invalid(
-            path,
-            format!("column \"{name}\" row {row}"),
-            format!("{dim} values"),
-            format!("{len}"),
+            info_path,
+            format!("features.\"{key}\".shape"),
+            "[height, width, 3]",
+            format!("{:?}", f.shape),
         )
-    };
-    match arr.data_type() {
-        DataType::FixedSizeList(..) => {
-            let list = arr.as_fixed_size_list();
-            no_nulls(path, name, list.values())?;
-            let values = list.values().as_primitive::<Float32Type>().values();
-            for i in 0..list.len() {
-                let start = list.value_offset_at(i);
-                out.extend_from_slice(&values[start..start + dim]);
-            }
-        }
-        DataType::List(_) => {
-            let list = arr.as_list::<i32>();
-            no_nulls(path, name, list.values())?;
-            let values = list.values().as_primitive::<Float32Type>().values();
-            for (i, w) in list.value_offsets().windows(2).enumerate() {
-                let (s, e) = (w[0] as usize, w[1] as usize);
-                if e - s != dim {
-                    return Err(row_err(i, e - s));
-                }
-                out.extend_from_slice(&values[s..e]);
-            }
-        }
-        DataType::LargeList(_) => {
-            let list = arr.as_list::<i64>();
-            no_nulls(path, name, list.values())?;
-            let values = list.values().as_primitive::<Float32Type>().values();
-            for (i, w) in list.value_offsets().windows(2).enumerate() {
-                let (s, e) = (w[0] as usize, w[1] as usize);
-                if e - s != dim {
-                    return Err(row_err(i, e - s));
-                }
-                out.extend_from_slice(&values[s..e]);
-            }
-        }
-        _ => unreachable!("checked by check_vector_type"),
+    })
+}
+
+/// The length of the vector feature `key`, which must be `float32` of shape `[N]`, `N > 0`.
+fn vector_dim(info_path: &Path, key: &str, f: &Feature) -> Result<usize> {
+    if f.dtype != "float32" {
+        return Err(DataError::invalid(
+            info_path,
+            format!("features.\"{key}\".dtype"),
+            "\"float32\"",
+            format!("\"{}\"", f.dtype),
+        ));
     }
-    Ok(())
-}
-
-const IMAGE_TYPE: &str = "struct<bytes: binary, path: string>";
-
-/// The `bytes` child of an image struct column, per row (`None` where null).
-fn image_bytes(path: &Path, name: &str, arr: &ArrayRef) -> Result<Vec<Option<Vec<u8>>>> {
-    let Some(st) = arr.as_struct_opt() else {
-        return Err(type_error(path, name, IMAGE_TYPE, arr.data_type()));
-    };
-    let Some(bytes) = st.column_by_name("bytes") else {
-        return Err(type_error(path, name, IMAGE_TYPE, arr.data_type()));
-    };
-    let n = st.len();
-    let valid = |i: usize| st.is_valid(i) && bytes.is_valid(i);
-    Ok(match bytes.data_type() {
-        DataType::Binary => {
-            let b = bytes.as_binary::<i32>();
-            (0..n)
-                .map(|i| valid(i).then(|| b.value(i).to_vec()))
-                .collect()
-        }
-        DataType::LargeBinary => {
-            let b = bytes.as_binary::<i64>();
-            (0..n)
-                .map(|i| valid(i).then(|| b.value(i).to_vec()))
-                .collect()
-        }
-        DataType::BinaryView => {
-            let b = bytes.as_binary_view();
-            (0..n)
-                .map(|i| valid(i).then(|| b.value(i).to_vec()))
-                .collect()
-        }
-        _ => return Err(type_error(path, name, IMAGE_TYPE, arr.data_type())),
-    })
-}
-
-/// A string column (string, large_string or string_view).
-fn strings(path: &Path, name: &str, arr: &ArrayRef) -> Result<Vec<String>> {
-    no_nulls(path, name, arr)?;
-    Ok(match arr.data_type() {
-        DataType::Utf8 => arr
-            .as_string::<i32>()
-            .iter()
-            .map(|s| s.unwrap_or_default().to_string())
-            .collect(),
-        DataType::LargeUtf8 => arr
-            .as_string::<i64>()
-            .iter()
-            .map(|s| s.unwrap_or_default().to_string())
-            .collect(),
-        DataType::Utf8View => arr
-            .as_string_view()
-            .iter()
-            .map(|s| s.unwrap_or_default().to_string())
-            .collect(),
-        other => return Err(type_error(path, name, "string", other)),
-    })
-}
-
-fn is_string(dt: &DataType) -> bool {
-    matches!(
-        dt,
-        DataType::Utf8 | DataType::LargeUtf8 | DataType::Utf8View
-    )
-}
-
-/// A `list<string>` column, per row.
-fn string_lists(path: &Path, name: &str, arr: &ArrayRef) -> Result<Vec<Vec<String>>> {
-    no_nulls(path, name, arr)?;
-    let (values, offsets): (&ArrayRef, Vec<usize>) = match arr.data_type() {
-        DataType::List(f) if is_string(f.data_type()) => {
-            let l = arr.as_list::<i32>();
-            (
-                l.values(),
-                l.value_offsets().iter().map(|&o| o as usize).collect(),
-            )
-        }
-        DataType::LargeList(f) if is_string(f.data_type()) => {
-            let l = arr.as_list::<i64>();
-            (
-                l.values(),
-                l.value_offsets().iter().map(|&o| o as usize).collect(),
-            )
-        }
-        other => return Err(type_error(path, name, "list<string>", other)),
-    };
-    let flat = strings(path, name, values)?;
-    Ok(offsets
-        .windows(2)
-        .map(|w| flat[w[0]..w[1]].to_vec())
-        .collect())
+    match f.shape.as_slice() {
+        [n] if *n > 0 => Ok(*n),
+        other => Err(DataError::invalid(
+            info_path,
+            format!("features.\"{key}\".shape"),
+            "[N] with N > 0",
+            format!("{other:?}"),
+        )),
+    }
 }
 
 /// `meta/tasks.parquet`: `task_index` plus the task string, either as a `task` column
 /// (lerobot 0.6) or as the pandas index (`__index_level_0__`, older writers).
 fn read_tasks(path: &Path) -> Result<Vec<String>> {
-    let file = File::open(path).map_err(|e| {
-        if e.kind() == std::io::ErrorKind::NotFound {
-            DataError::MissingFile {
-                path: path.to_path_buf(),
-                what: "the task table".into(),
-            }
-        } else {
-            DataError::io(path, e)
-        }
-    })?;
-    let schema = ParquetRecordBatchReaderBuilder::try_new(file)
-        .map_err(|source| DataError::Parquet {
-            path: path.to_path_buf(),
-            source,
-        })?
-        .schema()
-        .clone();
+    let task_col = task_column(path)?;
+    let (_, batches) = read_parquet(path, &["task_index", &task_col], &[], |_| Ok(()))?;
+    let mut pairs = Vec::new();
+    for b in &batches {
+        let b = Batch::new(path, b);
+        let idx = b.ints("task_index")?;
+        let names = b.strings(&task_col)?;
+        pairs.extend(idx.into_iter().zip(names));
+    }
+    tasks_by_index(path, pairs)
+}
+
+/// The column of the task table that holds the task strings: `task`, else
+/// `__index_level_0__`, else the only string column there is.
+fn task_column(path: &Path) -> Result<String> {
+    let schema = open_parquet(path, "the task table")?.schema().clone();
     let string_cols: Vec<&str> = schema
         .fields()
         .iter()
@@ -740,15 +398,13 @@ fn read_tasks(path: &Path) -> Result<Vec<String>> {
                 .map(|f| format!("{}: {}", f.name(), arrow_type_name(f.data_type())))
                 .collect::<Vec<_>>()
                 .join(", "),
-        })?
-        .to_string();
-    let (_, batches) = read_parquet(path, &["task_index", &task_col], &[], |_| Ok(()))?;
-    let mut pairs = Vec::new();
-    for b in &batches {
-        let idx = ints(path, "task_index", column(path, b, "task_index")?)?;
-        let names = strings(path, &task_col, column(path, b, &task_col)?)?;
-        pairs.extend(idx.into_iter().zip(names));
-    }
+        })?;
+    Ok(task_col.to_string())
+}
+
+/// The task strings in `task_index` order, from `(task_index, task)` rows whose indices
+/// must be `0..n`, each once.
+fn tasks_by_index(path: &Path, pairs: Vec<(i64, String)>) -> Result<Vec<String>> {
     let mut tasks = vec![None; pairs.len()];
     for (i, name) in pairs {
         let slot = usize::try_from(i)
@@ -787,81 +443,7 @@ fn read_episode_metas(root: &Path) -> Result<Vec<EpisodeMeta>> {
     }
     let mut metas = Vec::new();
     for path in files {
-        let (schema, batches) = read_parquet(
-            &path,
-            &[
-                "episode_index",
-                "length",
-                "data/chunk_index",
-                "data/file_index",
-            ],
-            &["tasks", "dataset_from_index", "dataset_to_index"],
-            |_| Ok(()),
-        )?;
-        let has = |c: &str| schema.index_of(c).is_ok();
-        let has_tasks = has("tasks");
-        let has_range = has("dataset_from_index") && has("dataset_to_index");
-        for b in &batches {
-            let idx = ints(&path, "episode_index", column(&path, b, "episode_index")?)?;
-            let length = ints(&path, "length", column(&path, b, "length")?)?;
-            let chunk = ints(
-                &path,
-                "data/chunk_index",
-                column(&path, b, "data/chunk_index")?,
-            )?;
-            let file = ints(
-                &path,
-                "data/file_index",
-                column(&path, b, "data/file_index")?,
-            )?;
-            let tasks = if has_tasks {
-                string_lists(&path, "tasks", column(&path, b, "tasks")?)?
-            } else {
-                vec![Vec::new(); idx.len()]
-            };
-            if has_range {
-                let from = ints(
-                    &path,
-                    "dataset_from_index",
-                    column(&path, b, "dataset_from_index")?,
-                )?;
-                let to = ints(
-                    &path,
-                    "dataset_to_index",
-                    column(&path, b, "dataset_to_index")?,
-                )?;
-                for r in 0..idx.len() {
-                    if to[r] - from[r] != length[r] {
-                        return Err(DataError::invalid(
-                            &path,
-                            format!("episode {}: dataset_to_index - dataset_from_index", idx[r]),
-                            format!("length = {}", length[r]),
-                            format!("{} - {} = {}", to[r], from[r], to[r] - from[r]),
-                        ));
-                    }
-                }
-            }
-            for r in 0..idx.len() {
-                if idx[r] < 0 || length[r] < 0 || chunk[r] < 0 || file[r] < 0 {
-                    return Err(DataError::invalid(
-                        &path,
-                        format!("episode row {r}"),
-                        "non-negative indices and length",
-                        format!(
-                            "episode_index {}, length {}, data/chunk_index {}, data/file_index {}",
-                            idx[r], length[r], chunk[r], file[r]
-                        ),
-                    ));
-                }
-                metas.push(EpisodeMeta {
-                    index: idx[r],
-                    tasks: tasks[r].clone(),
-                    length: length[r],
-                    data_chunk: chunk[r],
-                    data_file: file[r],
-                });
-            }
-        }
+        metas.extend(read_episode_file(&path)?);
     }
     metas.sort_by_key(|m| m.index);
     let mut seen = BTreeSet::new();
@@ -876,6 +458,85 @@ fn read_episode_metas(root: &Path) -> Result<Vec<EpisodeMeta>> {
         }
     }
     Ok(metas)
+}
+
+/// The rows of one file of the episode table.
+fn read_episode_file(path: &Path) -> Result<Vec<EpisodeMeta>> {
+    let (schema, batches) = read_parquet(
+        path,
+        &[
+            "episode_index",
+            "length",
+            "data/chunk_index",
+            "data/file_index",
+        ],
+        &["tasks", "dataset_from_index", "dataset_to_index"],
+        |_| Ok(()),
+    )?;
+    let has = |c: &str| schema.index_of(c).is_ok();
+    let has_tasks = has("tasks");
+    let has_range = has("dataset_from_index") && has("dataset_to_index");
+    let mut metas = Vec::new();
+    for b in &batches {
+        metas.extend(episode_rows(Batch::new(path, b), has_tasks, has_range)?);
+    }
+    Ok(metas)
+}
+
+/// The episode rows of one batch, checked: non-negative indices and length, and where the
+/// table has the range columns, `dataset_to_index - dataset_from_index = length`.
+fn episode_rows(b: Batch, has_tasks: bool, has_range: bool) -> Result<Vec<EpisodeMeta>> {
+    let idx = b.ints("episode_index")?;
+    let length = b.ints("length")?;
+    let chunk = b.ints("data/chunk_index")?;
+    let file = b.ints("data/file_index")?;
+    let tasks = if has_tasks {
+        b.string_lists("tasks")?
+    } else {
+        vec![Vec::new(); idx.len()]
+    };
+    if has_range {
+        check_episode_ranges(b, &idx, &length)?;
+    }
+    let mut metas = Vec::with_capacity(idx.len());
+    for (r, row_tasks) in tasks.into_iter().enumerate() {
+        if idx[r] < 0 || length[r] < 0 || chunk[r] < 0 || file[r] < 0 {
+            return Err(DataError::invalid(
+                b.path(),
+                format!("episode row {r}"),
+                "non-negative indices and length",
+                format!(
+                    "episode_index {}, length {}, data/chunk_index {}, data/file_index {}",
+                    idx[r], length[r], chunk[r], file[r]
+                ),
+            ));
+        }
+        metas.push(EpisodeMeta {
+            index: idx[r],
+            tasks: row_tasks,
+            length: length[r],
+            data_chunk: chunk[r],
+            data_file: file[r],
+        });
+    }
+    Ok(metas)
+}
+
+/// Checks `dataset_to_index - dataset_from_index` against each row's `length`.
+fn check_episode_ranges(b: Batch, idx: &[i64], length: &[i64]) -> Result<()> {
+    let from = b.ints("dataset_from_index")?;
+    let to = b.ints("dataset_to_index")?;
+    for r in 0..idx.len() {
+        if to[r] - from[r] != length[r] {
+            return Err(DataError::invalid(
+                b.path(),
+                format!("episode {}: dataset_to_index - dataset_from_index", idx[r]),
+                format!("length = {}", length[r]),
+                format!("{} - {} = {}", to[r], from[r], to[r] - from[r]),
+            ));
+        }
+    }
+    Ok(())
 }
 
 /// `dir/chunk-*/file-*.parquet`, sorted.
@@ -911,16 +572,56 @@ fn chunk_files(dir: &Path) -> Result<Vec<PathBuf>> {
     Ok(out)
 }
 
-/// Reads one data file and appends each row to the builder of its episode.
+/// Reads every data file that `metas` point to, each once, into one builder per episode;
+/// returns the builders and each episode's data file, both in `metas` order.
+fn read_data_files(
+    root: &Path,
+    info_path: &Path,
+    info: &Info,
+    metas: &[EpisodeMeta],
+    layout: &Layout,
+) -> Result<(Vec<EpisodeBuilder>, Vec<PathBuf>)> {
+    let mut by_file: BTreeMap<(i64, i64), Vec<usize>> = BTreeMap::new();
+    for (i, m) in metas.iter().enumerate() {
+        by_file
+            .entry((m.data_chunk, m.data_file))
+            .or_default()
+            .push(i);
+    }
+    let mut builders: Vec<EpisodeBuilder> = (0..metas.len())
+        .map(|_| EpisodeBuilder::default())
+        .collect();
+    let mut files: Vec<PathBuf> = vec![PathBuf::new(); metas.len()];
+    for ((chunk, file), eps) in &by_file {
+        let rel = info
+            .data_file(*chunk as u64, *file as u64)
+            .map_err(|found| {
+                DataError::invalid(
+                    info_path,
+                    "data_path",
+                    "a template with {chunk_index:03d} and {file_index:03d}",
+                    found,
+                )
+            })?;
+        let path = root.join(rel);
+        for &e in eps {
+            files[e] = path.clone();
+        }
+        let slots: HashMap<i64, usize> = eps.iter().map(|&e| (metas[e].index, e)).collect();
+        read_data_file(&path, layout, &slots, &mut builders)?;
+    }
+    Ok((builders, files))
+}
+
+/// Reads one data file and appends each row to the builder of its episode (`slots` maps
+/// an `episode_index` to its builder).
 fn read_data_file(
     path: &Path,
-    map: &FeatureMap,
-    cameras: &[String],
-    state_dim: usize,
-    action_dim: usize,
+    layout: &Layout,
     slots: &HashMap<i64, usize>,
     builders: &mut [EpisodeBuilder],
 ) -> Result<()> {
+    let (map, shapes) = (layout.map, &layout.shapes);
     let mut wanted: Vec<&str> = vec![
         "episode_index",
         "frame_index",
@@ -929,95 +630,139 @@ fn read_data_file(
         &map.state,
         &map.action,
     ];
-    wanted.extend(cameras.iter().map(String::as_str));
-    let field_type = |schema: &SchemaRef, name: &str| {
-        schema
-            .field_with_name(name)
-            .map(|f| f.data_type().clone())
-            .unwrap_or(DataType::Null)
-    };
+    wanted.extend(layout.cameras.iter().map(String::as_str));
     let (_, batches) = read_parquet(path, &wanted, &[], |schema| {
-        check_vector_type(path, &map.state, &field_type(schema, &map.state), state_dim)?;
-        check_vector_type(
-            path,
-            &map.action,
-            &field_type(schema, &map.action),
-            action_dim,
-        )
+        let check = |name: &str, dim: usize| {
+            let dt = schema
+                .field_with_name(name)
+                .map(|f| f.data_type().clone())
+                .unwrap_or(DataType::Null);
+            check_vector_type(path, name, &dt, dim)
+        };
+        check(&map.state, shapes.state_dim)?;
+        check(&map.action, shapes.action_dim)
     })?;
     for b in &batches {
-        let ep = ints(path, "episode_index", column(path, b, "episode_index")?)?;
-        let frame = ints(path, "frame_index", column(path, b, "frame_index")?)?;
-        let task = ints(path, "task_index", column(path, b, "task_index")?)?;
-        let ts = floats(path, "timestamp", column(path, b, "timestamp")?)?;
-        let mut states = Vec::with_capacity(b.num_rows() * state_dim);
-        vectors(
-            path,
-            &map.state,
-            column(path, b, &map.state)?,
-            state_dim,
-            &mut states,
-        )?;
-        let mut actions = Vec::with_capacity(b.num_rows() * action_dim);
-        vectors(
-            path,
-            &map.action,
-            column(path, b, &map.action)?,
-            action_dim,
-            &mut actions,
-        )?;
-        let mut images = Vec::with_capacity(cameras.len());
-        for cam in cameras {
-            images.push(image_bytes(path, cam, column(path, b, cam)?)?);
-        }
-        for r in 0..b.num_rows() {
-            let slot = *slots.get(&ep[r]).ok_or_else(|| {
+        let mut rows = FrameRows::decode(Batch::new(path, b), layout)?;
+        for r in 0..rows.episode.len() {
+            let slot = *slots.get(&rows.episode[r]).ok_or_else(|| {
                 DataError::invalid(
                     path,
                     format!("column \"episode_index\" row {r}"),
                     "an episode that meta/episodes places in this file",
-                    ep[r].to_string(),
+                    rows.episode[r].to_string(),
                 )
             })?;
-            let bld = &mut builders[slot];
-            bld.frame_index.push(frame[r]);
-            bld.task_index.push(task[r]);
-            bld.timestamps.push(ts[r]);
-            bld.states
-                .extend_from_slice(&states[r * state_dim..(r + 1) * state_dim]);
-            bld.actions
-                .extend_from_slice(&actions[r * action_dim..(r + 1) * action_dim]);
-            if bld.images.len() < cameras.len() {
-                bld.images.resize_with(cameras.len(), Vec::new);
-            }
-            for (c, col) in images.iter_mut().enumerate() {
-                let bytes = col[r].take().ok_or_else(|| DataError::Image {
-                    path: path.to_path_buf(),
-                    column: cameras[c].clone(),
-                    episode: ep[r] as u64,
-                    frame: frame[r].max(0) as usize,
-                    message: "image bytes are null (images stored as separate files by `path` are not supported yet)".into(),
-                })?;
-                bld.images[c].push(bytes);
-            }
+            rows.move_row(r, path, layout, &mut builders[slot])?;
         }
     }
     Ok(())
 }
 
+/// The decoded columns of one batch of a data file.
+struct FrameRows {
+    episode: Vec<i64>,
+    frame: Vec<i64>,
+    task: Vec<i64>,
+    timestamp: Vec<f32>,
+    /// `rows * state_dim` values, frame-major.
+    states: Vec<f32>,
+    /// `rows * action_dim` values, frame-major.
+    actions: Vec<f32>,
+    /// `images[camera][row]`: PNG bytes (`None` where null), for the loaded cameras.
+    images: Vec<Vec<Option<Vec<u8>>>>,
+}
+
+impl FrameRows {
+    fn decode(b: Batch, layout: &Layout) -> Result<FrameRows> {
+        let (map, shapes) = (layout.map, &layout.shapes);
+        Ok(FrameRows {
+            episode: b.ints("episode_index")?,
+            frame: b.ints("frame_index")?,
+            task: b.ints("task_index")?,
+            timestamp: b.floats("timestamp")?,
+            states: b.vectors(&map.state, shapes.state_dim)?,
+            actions: b.vectors(&map.action, shapes.action_dim)?,
+            images: layout
+                .cameras
+                .iter()
+                .map(|cam| b.image_bytes(cam))
+                .collect::<Result<_>>()?,
+        })
+    }
+
+    /// Appends row `r` to `bld`, moving its image bytes out.
+    fn move_row(
+        &mut self,
+        r: usize,
+        path: &Path,
+        layout: &Layout,
+        bld: &mut EpisodeBuilder,
+    ) -> Result<()> {
+        let (sd, ad) = (layout.shapes.state_dim, layout.shapes.action_dim);
+        let cameras = layout.cameras;
+        bld.frame_index.push(self.frame[r]);
+        bld.task_index.push(self.task[r]);
+        bld.timestamps.push(self.timestamp[r]);
+        bld.states
+            .extend_from_slice(&self.states[r * sd..(r + 1) * sd]);
+        bld.actions
+            .extend_from_slice(&self.actions[r * ad..(r + 1) * ad]);
+        if bld.images.len() < cameras.len() {
+            bld.images.resize_with(cameras.len(), Vec::new);
+        }
+        let (episode, frame) = (self.episode[r], self.frame[r]);
+        for (c, col) in self.images.iter_mut().enumerate() {
+            let bytes = col[r].take().ok_or_else(|| DataError::Image {
+                path: path.to_path_buf(),
+                column: cameras[c].clone(),
+                episode: episode as u64,
+                frame: frame.max(0) as usize,
+                message: "image bytes are null (images stored as separate files by `path` are not supported yet)".into(),
+            })?;
+            bld.images[c].push(bytes);
+        }
+        Ok(())
+    }
+}
+
+impl EpisodeBuilder {
+    /// Puts the rows in `frame_index` order (rows read out of order, e.g. after a rewrite).
+    fn sort_by_frame(&mut self, state_dim: usize, action_dim: usize) {
+        if self.frame_index.windows(2).all(|w| w[0] <= w[1]) {
+            return;
+        }
+        let mut order: Vec<usize> = (0..self.frame_index.len()).collect();
+        order.sort_by_key(|&i| self.frame_index[i]);
+        let permute_rows = |v: &[f32], d: usize| -> Vec<f32> {
+            order
+                .iter()
+                .flat_map(|&i| v[i * d..(i + 1) * d].iter().copied())
+                .collect()
+        };
+        self.states = permute_rows(&self.states, state_dim);
+        self.actions = permute_rows(&self.actions, action_dim);
+        self.timestamps = permute_rows(&self.timestamps, 1);
+        self.task_index = order.iter().map(|&i| self.task_index[i]).collect();
+        for cam in &mut self.images {
+            let mut taken: Vec<Option<Vec<u8>>> = cam.drain(..).map(Some).collect();
+            *cam = order
+                .iter()
+                .map(|&i| taken[i].take().unwrap_or_default())
+                .collect();
+        }
+        self.frame_index = order.iter().map(|&i| self.frame_index[i]).collect();
+    }
+}
+
 /// Orders an episode's rows by `frame_index`, checks them against its `meta/episodes` row
 /// and checks every PNG header.
-#[allow(clippy::too_many_arguments)]
 fn finish_episode(
     meta: &EpisodeMeta,
     mut b: EpisodeBuilder,
     data_file: PathBuf,
-    map: &FeatureMap,
-    cameras: &[String],
     tasks: &[String],
-    state_dim: usize,
-    action_dim: usize,
-    image_shapes: &[(usize, usize)],
+    layout: &Layout,
 ) -> Result<EpisodeData> {
     let n = b.frame_index.len();
     if n as i64 != meta.length {
@@ -1028,56 +773,10 @@ fn finish_episode(
             n.to_string(),
         ));
     }
-    if !b.frame_index.windows(2).all(|w| w[0] <= w[1]) {
-        let mut order: Vec<usize> = (0..n).collect();
-        order.sort_by_key(|&i| b.frame_index[i]);
-        let permute_rows = |v: &[f32], d: usize| -> Vec<f32> {
-            order
-                .iter()
-                .flat_map(|&i| v[i * d..(i + 1) * d].iter().copied())
-                .collect()
-        };
-        b.states = permute_rows(&b.states, state_dim);
-        b.actions = permute_rows(&b.actions, action_dim);
-        b.timestamps = permute_rows(&b.timestamps, 1);
-        b.task_index = order.iter().map(|&i| b.task_index[i]).collect();
-        for cam in &mut b.images {
-            let mut taken: Vec<Option<Vec<u8>>> = cam.drain(..).map(Some).collect();
-            *cam = order
-                .iter()
-                .map(|&i| taken[i].take().unwrap_or_default())
-                .collect();
-        }
-        b.frame_index = order.iter().map(|&i| b.frame_index[i]).collect();
-    }
-    if let Some((k, &f)) = b
-        .frame_index
-        .iter()
-        .enumerate()
-        .find(|(k, &f)| f != *k as i64)
-    {
-        return Err(DataError::invalid(
-            &data_file,
-            format!("episode {}: column \"frame_index\"", meta.index),
-            format!("frames 0..{} each once (frame {k})", n),
-            format!("frame_index {f}"),
-        ));
-    }
-    let mut task_indices = Vec::with_capacity(n);
-    for (k, &t) in b.task_index.iter().enumerate() {
-        let t = usize::try_from(t)
-            .ok()
-            .filter(|&t| t < tasks.len())
-            .ok_or_else(|| {
-                DataError::invalid(
-                    &data_file,
-                    format!("episode {} frame {k}: column \"task_index\"", meta.index),
-                    format!("a task index below {}", tasks.len()),
-                    t.to_string(),
-                )
-            })?;
-        task_indices.push(t);
-    }
+    let shapes = &layout.shapes;
+    b.sort_by_frame(shapes.state_dim, shapes.action_dim);
+    check_frame_indices(&data_file, meta, &b.frame_index)?;
+    let task_indices = check_task_indices(&data_file, meta, &b.task_index, tasks)?;
     let task = match meta.tasks.first() {
         Some(t) => t.clone(),
         None => task_indices
@@ -1085,36 +784,92 @@ fn finish_episode(
             .map(|&t| tasks[t].clone())
             .unwrap_or_default(),
     };
-    for (c, cam) in b.images.iter().enumerate() {
-        for (frame, bytes) in cam.iter().enumerate() {
-            check_png_header(bytes, image_shapes[c]).map_err(|message| DataError::Image {
-                path: data_file.clone(),
-                column: cameras[c].clone(),
-                episode: meta.index as u64,
-                frame,
-                message,
-            })?;
-        }
-    }
+    check_png_headers(&data_file, meta, &b.images, layout)?;
     // An episode without rows never got its per-camera lists; give it empty ones so that
     // `images[camera]` exists whenever images were loaded.
     let mut images = b.images;
-    images.resize_with(cameras.len(), Vec::new);
+    images.resize_with(layout.cameras.len(), Vec::new);
     Ok(EpisodeData {
         index: meta.index as u64,
         task,
         frames: n,
         task_indices,
         timestamps: b.timestamps,
-        state_dim,
-        action_dim,
+        state_dim: shapes.state_dim,
+        action_dim: shapes.action_dim,
         states: b.states,
         actions: b.actions,
         images,
         data_file,
-        camera_keys: map.cameras.clone(),
-        image_shapes: image_shapes.to_vec(),
+        camera_keys: layout.map.cameras.clone(),
+        image_shapes: shapes.images.clone(),
     })
+}
+
+/// Checks that the sorted `frame_index` of an episode is `0..n`, each frame once.
+fn check_frame_indices(data_file: &Path, meta: &EpisodeMeta, frame_index: &[i64]) -> Result<()> {
+    if let Some((k, &f)) = frame_index
+        .iter()
+        .enumerate()
+        .find(|(k, &f)| f != *k as i64)
+    {
+        return Err(DataError::invalid(
+            data_file,
+            format!("episode {}: column \"frame_index\"", meta.index),
+            format!("frames 0..{} each once (frame {k})", frame_index.len()),
+            format!("frame_index {f}"),
+        ));
+    }
+    Ok(())
+}
+
+/// Each frame's `task_index` as an index into `tasks`, which it must be.
+fn check_task_indices(
+    data_file: &Path,
+    meta: &EpisodeMeta,
+    task_index: &[i64],
+    tasks: &[String],
+) -> Result<Vec<usize>> {
+    task_index
+        .iter()
+        .enumerate()
+        .map(|(k, &t)| {
+            usize::try_from(t)
+                .ok()
+                .filter(|&t| t < tasks.len())
+                .ok_or_else(|| {
+                    DataError::invalid(
+                        data_file,
+                        format!("episode {} frame {k}: column \"task_index\"", meta.index),
+                        format!("a task index below {}", tasks.len()),
+                        t.to_string(),
+                    )
+                })
+        })
+        .collect()
+}
+
+/// Checks the PNG header of every image of an episode against its camera's size.
+fn check_png_headers(
+    data_file: &Path,
+    meta: &EpisodeMeta,
+    images: &[Vec<Vec<u8>>],
+    layout: &Layout,
+) -> Result<()> {
+    for (c, cam) in images.iter().enumerate() {
+        for (frame, bytes) in cam.iter().enumerate() {
+            check_png_header(bytes, layout.shapes.images[c]).map_err(|message| {
+                DataError::Image {
+                    path: data_file.to_path_buf(),
+                    column: layout.cameras[c].clone(),
+                    episode: meta.index as u64,
+                    frame,
+                    message,
+                }
+            })?;
+        }
+    }
+    Ok(())
 }
 
 /// Reads only the PNG signature and header: cheap enough for every frame at open time.

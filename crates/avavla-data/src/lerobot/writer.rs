@@ -19,10 +19,12 @@ use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
 use arrow::array::{
-    Array, ArrayRef, BinaryArray, FixedSizeListArray, Float32Array, Float64Builder, Int64Array,
-    Int64Builder, ListBuilder, RecordBatch, StringArray, StringBuilder, StructArray,
+    ArrayRef, BinaryArray, FixedSizeListArray, Float32Array, Int64Array, ListBuilder,
+    PrimitiveBuilder, RecordBatch, StringArray, StringBuilder, StructArray,
 };
-use arrow::datatypes::{DataType, Field, Fields, Schema};
+use arrow::datatypes::{
+    ArrowPrimitiveType, DataType, Field, Fields, Float64Type, Int64Type, Schema,
+};
 use image::ImageEncoder;
 use parquet::arrow::ArrowWriter;
 use parquet::basic::Compression;
@@ -30,12 +32,13 @@ use parquet::file::properties::WriterProperties;
 use serde_json::{json, Map, Value};
 
 use super::{
-    format_template, Feature, Info, CODEBASE_VERSION, DEFAULT_CHUNKS_SIZE, DEFAULT_DATA_PATH,
-    DEFAULT_EPISODES_PATH, INFO_PATH, STATS_PATH, TASKS_PATH,
+    arrow_error, format_template, parquet_error, Feature, Info, CODEBASE_VERSION,
+    DEFAULT_CHUNKS_SIZE, DEFAULT_DATA_PATH, DEFAULT_EPISODES_PATH, INDEX_COLUMNS, INFO_PATH,
+    STATS_PATH, TASKS_PATH,
 };
 use crate::error::{DataError, Result};
 use crate::fsutil::{create_parent, rename, temp_path, write_atomic};
-use crate::stats::quantile_sorted;
+use crate::stats::meta::{PixelStats, VectorStats};
 
 /// One camera of the dataset: its feature key and image size.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -102,6 +105,123 @@ impl WriterConfig {
             chunks_size: DEFAULT_CHUNKS_SIZE,
         }
     }
+
+    /// Checks that the config can work: positive sizes, distinct usable feature keys,
+    /// dimension names that match the dimensions. `ctx` leads the error message.
+    fn check(&self, ctx: &str) -> Result<()> {
+        if !(self.fps > 0.0 && self.fps.is_finite()) {
+            return Err(DataError::input(
+                ctx,
+                format!("fps must be positive, got {}", self.fps),
+            ));
+        }
+        if self.state_dim == 0 || self.action_dim == 0 {
+            return Err(DataError::input(
+                ctx,
+                "state_dim and action_dim must be positive",
+            ));
+        }
+        if self.episodes_per_file == 0 || self.chunks_size == 0 {
+            return Err(DataError::input(
+                ctx,
+                "episodes_per_file and chunks_size must be positive",
+            ));
+        }
+        self.check_keys(ctx)?;
+        self.check_names_and_cameras(ctx)
+    }
+
+    /// Every feature key (cameras, state, action, the index columns) once, none empty or
+    /// with a '/' (the episode table's `stats/<feature>/...` columns split on it).
+    fn check_keys(&self, ctx: &str) -> Result<()> {
+        let mut keys: Vec<&str> = self.cameras.iter().map(|c| c.key.as_str()).collect();
+        keys.extend([self.state_key.as_str(), self.action_key.as_str()]);
+        keys.extend(INDEX_COLUMNS);
+        let mut sorted = keys.clone();
+        sorted.sort_unstable();
+        if let Some(w) = sorted.windows(2).find(|w| w[0] == w[1]) {
+            return Err(DataError::input(
+                ctx,
+                format!("feature key \"{}\" used twice", w[0]),
+            ));
+        }
+        if let Some(k) = keys.iter().find(|k| k.contains('/') || k.is_empty()) {
+            return Err(DataError::input(
+                ctx,
+                format!("feature key \"{k}\" is empty or contains '/'"),
+            ));
+        }
+        Ok(())
+    }
+
+    /// One name per dimension where names are given, and no camera of size zero.
+    fn check_names_and_cameras(&self, ctx: &str) -> Result<()> {
+        for (names, dim, what) in [
+            (&self.state_names, self.state_dim, "state_names"),
+            (&self.action_names, self.action_dim, "action_names"),
+        ] {
+            if let Some(n) = names {
+                if n.len() != dim {
+                    return Err(DataError::input(
+                        ctx,
+                        format!("{what} has {} entries, expected {dim}", n.len()),
+                    ));
+                }
+            }
+        }
+        if let Some(c) = self.cameras.iter().find(|c| c.height == 0 || c.width == 0) {
+            return Err(DataError::input(
+                ctx,
+                format!(
+                    "camera \"{}\" has an empty size {}x{}",
+                    c.key, c.height, c.width
+                ),
+            ));
+        }
+        Ok(())
+    }
+
+    /// Checks frame `k` of an episode against the config: one image of the right size per
+    /// camera, and a state and an action of the right lengths.
+    fn check_frame(&self, ctx: &str, k: usize, f: &FrameRecord) -> Result<()> {
+        if f.images.len() != self.cameras.len() {
+            return Err(DataError::input(
+                ctx,
+                format!(
+                    "frame {k}: {} images, expected {} (one per camera)",
+                    f.images.len(),
+                    self.cameras.len()
+                ),
+            ));
+        }
+        for (img, cam) in f.images.iter().zip(&self.cameras) {
+            if img.len() != cam.height * cam.width * 3 {
+                return Err(DataError::input(
+                    ctx,
+                    format!(
+                        "frame {k}: image \"{}\" has {} bytes, expected {}x{}x3 = {}",
+                        cam.key,
+                        img.len(),
+                        cam.height,
+                        cam.width,
+                        cam.height * cam.width * 3
+                    ),
+                ));
+            }
+        }
+        for (what, len, dim) in [
+            ("state", f.state.len(), self.state_dim),
+            ("action", f.action.len(), self.action_dim),
+        ] {
+            if len != dim {
+                return Err(DataError::input(
+                    ctx,
+                    format!("frame {k}: {what} has {len} values, expected {dim}"),
+                ));
+            }
+        }
+        Ok(())
+    }
 }
 
 /// Per-episode bookkeeping for `meta/episodes`.
@@ -130,143 +250,15 @@ struct PendingFile {
     task_index: Vec<i64>,
 }
 
-/// Per-channel pixel statistics of one camera; u8 values make exact quantiles cheap
-/// through a 256-bin histogram.
-#[derive(Clone)]
-struct PixelStats {
-    hist: [[u64; 256]; 3],
-    sum: [f64; 3],
-    sum_sq: [f64; 3],
-}
-
-impl Default for PixelStats {
-    fn default() -> Self {
-        PixelStats {
-            hist: [[0; 256]; 3],
-            sum: [0.0; 3],
-            sum_sq: [0.0; 3],
+impl PendingFile {
+    /// Appends an episode's PNGs (`pngs[camera][frame]`) to the image columns.
+    fn add_images(&mut self, pngs: Vec<Vec<Vec<u8>>>) {
+        if self.images.len() < pngs.len() {
+            self.images.resize_with(pngs.len(), Vec::new);
         }
-    }
-}
-
-impl PixelStats {
-    fn add(&mut self, hwc: &[u8]) {
-        for px in hwc.chunks_exact(3) {
-            for (c, &v) in px.iter().enumerate() {
-                self.hist[c][v as usize] += 1;
-                let f = v as f64 / 255.0;
-                self.sum[c] += f;
-                self.sum_sq[c] += f * f;
-            }
+        for (c, cam) in pngs.into_iter().enumerate() {
+            self.images[c].extend(cam);
         }
-    }
-
-    /// The k-th smallest value (0-based) of channel `c`, scaled to [0, 1].
-    fn order_stat(&self, c: usize, k: u64) -> f64 {
-        let mut seen = 0;
-        for (v, &n) in self.hist[c].iter().enumerate() {
-            seen += n;
-            if seen > k {
-                return v as f64 / 255.0;
-            }
-        }
-        1.0
-    }
-
-    fn quantile(&self, c: usize, q: f64) -> f64 {
-        let n: u64 = self.hist[c].iter().sum();
-        if n == 0 {
-            return f64::NAN;
-        }
-        let h = (n - 1) as f64 * q;
-        let lo = h.floor() as u64;
-        let (a, b) = (
-            self.order_stat(c, lo),
-            self.order_stat(c, (lo + 1).min(n - 1)),
-        );
-        a + (b - a) * (h - lo as f64)
-    }
-
-    /// lerobot's image stats layout: each statistic has shape (3, 1, 1), values in [0, 1].
-    fn to_json(&self) -> Value {
-        let n: u64 = self.hist[0].iter().sum();
-        let per_channel = |f: &dyn Fn(usize) -> f64| {
-            Value::from((0..3).map(|c| json!([[f(c)]])).collect::<Vec<_>>())
-        };
-        let nf = n.max(1) as f64;
-        let mut obj = Map::new();
-        obj.insert("min".into(), per_channel(&|c| self.quantile(c, 0.0)));
-        obj.insert("max".into(), per_channel(&|c| self.quantile(c, 1.0)));
-        obj.insert("mean".into(), per_channel(&|c| self.sum[c] / nf));
-        obj.insert(
-            "std".into(),
-            per_channel(&|c| {
-                let m = self.sum[c] / nf;
-                (self.sum_sq[c] / nf - m * m).max(0.0).sqrt()
-            }),
-        );
-        obj.insert("count".into(), json!([n]));
-        for (name, q) in QUANTILES {
-            obj.insert(name.into(), per_channel(&|c| self.quantile(c, q)));
-        }
-        Value::Object(obj)
-    }
-}
-
-/// The quantiles lerobot 0.6 records per feature.
-const QUANTILES: [(&str, f64); 5] = [
-    ("q01", 0.01),
-    ("q10", 0.10),
-    ("q50", 0.50),
-    ("q90", 0.90),
-    ("q99", 0.99),
-];
-
-/// min/max/mean/std/count/quantiles of a vector feature, per dimension.
-#[derive(Clone)]
-struct VectorStats {
-    count: u64,
-    stats: Vec<(&'static str, Vec<f64>)>,
-}
-
-impl VectorStats {
-    fn compute(values: &[f64], dim: usize) -> VectorStats {
-        let rows = values.len().checked_div(dim).unwrap_or(0);
-        let mut out: Vec<(&'static str, Vec<f64>)> = ["min", "max", "mean", "std"]
-            .iter()
-            .map(|n| (*n, Vec::new()))
-            .collect();
-        out.extend(QUANTILES.iter().map(|(n, _)| (*n, Vec::new())));
-        let mut col = Vec::with_capacity(rows);
-        for d in 0..dim {
-            col.clear();
-            col.extend(values.iter().skip(d).step_by(dim).copied());
-            let n = col.len().max(1) as f64;
-            let mean = col.iter().sum::<f64>() / n;
-            let std = (col.iter().map(|v| (v - mean) * (v - mean)).sum::<f64>() / n).sqrt();
-            col.sort_by(f64::total_cmp);
-            out[0].1.push(col.first().copied().unwrap_or(f64::NAN));
-            out[1].1.push(col.last().copied().unwrap_or(f64::NAN));
-            out[2].1.push(mean);
-            out[3].1.push(std);
-            for (i, (_, q)) in QUANTILES.iter().enumerate() {
-                out[4 + i].1.push(quantile_sorted(&col, *q));
-            }
-        }
-        VectorStats {
-            count: rows as u64,
-            stats: out,
-        }
-    }
-
-    fn to_json(&self) -> Value {
-        let mut obj: Map<String, Value> = self
-            .stats
-            .iter()
-            .map(|(n, v)| (n.to_string(), json!(v)))
-            .collect();
-        obj.insert("count".into(), json!([self.count]));
-        Value::Object(obj)
     }
 }
 
@@ -310,67 +302,7 @@ impl LeRobotWriter {
     pub fn create_with(dir: impl AsRef<Path>, config: WriterConfig) -> Result<Self> {
         let root = dir.as_ref().to_path_buf();
         let ctx = format!("{}: create dataset", root.display());
-        if !(config.fps > 0.0 && config.fps.is_finite()) {
-            return Err(DataError::input(
-                ctx,
-                format!("fps must be positive, got {}", config.fps),
-            ));
-        }
-        if config.state_dim == 0 || config.action_dim == 0 {
-            return Err(DataError::input(
-                ctx,
-                "state_dim and action_dim must be positive",
-            ));
-        }
-        if config.episodes_per_file == 0 || config.chunks_size == 0 {
-            return Err(DataError::input(
-                ctx,
-                "episodes_per_file and chunks_size must be positive",
-            ));
-        }
-        let mut keys: Vec<&str> = config.cameras.iter().map(|c| c.key.as_str()).collect();
-        keys.extend([config.state_key.as_str(), config.action_key.as_str()]);
-        keys.extend(super::INDEX_COLUMNS);
-        let mut sorted = keys.clone();
-        sorted.sort_unstable();
-        if let Some(w) = sorted.windows(2).find(|w| w[0] == w[1]) {
-            return Err(DataError::input(
-                ctx,
-                format!("feature key \"{}\" used twice", w[0]),
-            ));
-        }
-        if let Some(k) = keys.iter().find(|k| k.contains('/') || k.is_empty()) {
-            return Err(DataError::input(
-                ctx,
-                format!("feature key \"{k}\" is empty or contains '/'"),
-            ));
-        }
-        for (names, dim, what) in [
-            (&config.state_names, config.state_dim, "state_names"),
-            (&config.action_names, config.action_dim, "action_names"),
-        ] {
-            if let Some(n) = names {
-                if n.len() != dim {
-                    return Err(DataError::input(
-                        ctx,
-                        format!("{what} has {} entries, expected {dim}", n.len()),
-                    ));
-                }
-            }
-        }
-        if let Some(c) = config
-            .cameras
-            .iter()
-            .find(|c| c.height == 0 || c.width == 0)
-        {
-            return Err(DataError::input(
-                ctx,
-                format!(
-                    "camera \"{}\" has an empty size {}x{}",
-                    c.key, c.height, c.width
-                ),
-            ));
-        }
+        config.check(&ctx)?;
         for existing in [INFO_PATH, "data", "meta/episodes"] {
             if root.join(existing).exists() {
                 return Err(DataError::input(
@@ -415,79 +347,38 @@ impl LeRobotWriter {
         if frames.is_empty() {
             return Err(DataError::input(ctx, "an episode needs at least one frame"));
         }
-        let cfg = &self.config;
         for (k, f) in frames.iter().enumerate() {
-            if f.images.len() != cfg.cameras.len() {
-                return Err(DataError::input(
-                    &ctx,
-                    format!(
-                        "frame {k}: {} images, expected {} (one per camera)",
-                        f.images.len(),
-                        cfg.cameras.len()
-                    ),
-                ));
-            }
-            for (img, cam) in f.images.iter().zip(&cfg.cameras) {
-                if img.len() != cam.height * cam.width * 3 {
-                    return Err(DataError::input(
-                        &ctx,
-                        format!(
-                            "frame {k}: image \"{}\" has {} bytes, expected {}x{}x3 = {}",
-                            cam.key,
-                            img.len(),
-                            cam.height,
-                            cam.width,
-                            cam.height * cam.width * 3
-                        ),
-                    ));
-                }
-            }
-            if f.state.len() != cfg.state_dim {
-                return Err(DataError::input(
-                    &ctx,
-                    format!(
-                        "frame {k}: state has {} values, expected {}",
-                        f.state.len(),
-                        cfg.state_dim
-                    ),
-                ));
-            }
-            if f.action.len() != cfg.action_dim {
-                return Err(DataError::input(
-                    &ctx,
-                    format!(
-                        "frame {k}: action has {} values, expected {}",
-                        f.action.len(),
-                        cfg.action_dim
-                    ),
-                ));
-            }
+            self.config.check_frame(&ctx, k, f)?;
         }
-        let mut pngs: Vec<Vec<Vec<u8>>> = vec![Vec::with_capacity(frames.len()); cfg.cameras.len()];
-        for (k, f) in frames.iter().enumerate() {
-            for (c, (img, cam)) in f.images.iter().zip(&cfg.cameras).enumerate() {
-                let mut buf = Vec::new();
-                image::codecs::png::PngEncoder::new(&mut buf)
-                    .write_image(
-                        img,
-                        cam.width as u32,
-                        cam.height as u32,
-                        image::ExtendedColorType::Rgb8,
-                    )
-                    .map_err(|e| {
-                        DataError::input(
-                            &ctx,
-                            format!("frame {k}: PNG encoding of \"{}\" failed: {e}", cam.key),
-                        )
-                    })?;
-                pngs[c].push(buf);
-            }
-        }
+        let pngs = encode_pngs(&ctx, &self.config.cameras, frames)?;
 
         if self.pending.episodes >= self.config.episodes_per_file {
             self.flush_data_file()?;
         }
-        let task_index = match self.task_ids.get(task) {
+        let task_index = self.task_index(task);
+        self.pending.add_images(pngs);
+        let from = self.total_frames;
+        let (ep_states, ep_actions) = self.buffer_frames(ep, from, task_index, frames);
+        self.pending.episodes += 1;
+        self.total_frames += frames.len() as i64;
+        self.episodes.push(EpisodeRow {
+            index: ep,
+            task: task.to_string(),
+            length: frames.len() as i64,
+            chunk: self.chunk as i64,
+            file: self.file as i64,
+            from,
+            state_stats: VectorStats::compute(&ep_states, self.config.state_dim),
+            action_stats: VectorStats::compute(&ep_actions, self.config.action_dim),
+        });
+        self.all_states.extend(ep_states);
+        self.all_actions.extend(ep_actions);
+        Ok(())
+    }
+
+    /// The `task_index` of `task`, a new one if the task is new.
+    fn task_index(&mut self, task: &str) -> i64 {
+        match self.task_ids.get(task) {
             Some(&i) => i,
             None => {
                 let i = self.tasks.len() as i64;
@@ -495,16 +386,21 @@ impl LeRobotWriter {
                 self.task_ids.insert(task.to_string(), i);
                 i
             }
-        };
+        }
+    }
+
+    /// Buffers the rows of episode `ep`, whose first frame has the dataset-wide `index`
+    /// `from` (all but the images), and adds its frames to the dataset-wide statistics;
+    /// returns the episode's states and actions as `f64`.
+    fn buffer_frames(
+        &mut self,
+        ep: i64,
+        from: i64,
+        task_index: i64,
+        frames: &[FrameRecord],
+    ) -> (Vec<f64>, Vec<f64>) {
         let fps = self.config.fps;
         let p = &mut self.pending;
-        if p.images.len() < pngs.len() {
-            p.images.resize_with(pngs.len(), Vec::new);
-        }
-        for (c, cam) in pngs.into_iter().enumerate() {
-            p.images[c].extend(cam);
-        }
-        let from = self.total_frames;
         let (mut ep_states, mut ep_actions) = (Vec::new(), Vec::new());
         for (k, f) in frames.iter().enumerate() {
             let ts = (k as f64 / fps) as f32;
@@ -528,21 +424,7 @@ impl LeRobotWriter {
                 self.pixels[c].add(img);
             }
         }
-        p.episodes += 1;
-        self.total_frames += frames.len() as i64;
-        self.episodes.push(EpisodeRow {
-            index: ep,
-            task: task.to_string(),
-            length: frames.len() as i64,
-            chunk: self.chunk as i64,
-            file: self.file as i64,
-            from,
-            state_stats: VectorStats::compute(&ep_states, self.config.state_dim),
-            action_stats: VectorStats::compute(&ep_actions, self.config.action_dim),
-        });
-        self.all_states.extend(ep_states);
-        self.all_actions.extend(ep_actions);
-        Ok(())
+        (ep_states, ep_actions)
     }
 
     /// Writes the buffered rows as the current data file and moves to the next file index.
@@ -555,66 +437,26 @@ impl LeRobotWriter {
             .map_err(|t| DataError::input("data_path", t))?;
         let path = self.root.join(rel);
         let cfg = &self.config;
-        let mut fields = Vec::new();
-        let mut columns: Vec<ArrayRef> = Vec::new();
-        let image_fields = Fields::from(vec![
-            Field::new("bytes", DataType::Binary, true),
-            Field::new("path", DataType::Utf8, true),
-        ]);
+        let mut cols = Columns::default();
         for (cam, pngs) in cfg.cameras.iter().zip(p.images) {
-            let n = pngs.len();
-            let bytes = BinaryArray::from_iter_values(pngs.iter());
-            let paths = StringArray::new_null(n);
-            let st = StructArray::try_new(
-                image_fields.clone(),
-                vec![Arc::new(bytes), Arc::new(paths)],
-                None,
-            )
-            .map_err(|source| DataError::Arrow {
-                path: path.clone(),
-                source,
-            })?;
-            fields.push(Field::new(
-                &cam.key,
-                DataType::Struct(image_fields.clone()),
-                true,
-            ));
-            columns.push(Arc::new(st));
+            cols.push(&cam.key, image_column(&path, &pngs)?);
         }
         for (key, dim, values) in [
             (&cfg.state_key, cfg.state_dim, p.states),
             (&cfg.action_key, cfg.action_dim, p.actions),
         ] {
-            let item = Arc::new(Field::new("item", DataType::Float32, true));
-            let list = FixedSizeListArray::try_new(
-                item.clone(),
-                dim as i32,
-                Arc::new(Float32Array::from(values)),
-                None,
-            )
-            .map_err(|source| DataError::Arrow {
-                path: path.clone(),
-                source,
-            })?;
-            fields.push(Field::new(
-                key,
-                DataType::FixedSizeList(item, dim as i32),
-                true,
-            ));
-            columns.push(Arc::new(list));
+            cols.push(key, vector_column(&path, dim, values)?);
         }
-        fields.push(Field::new("timestamp", DataType::Float32, true));
-        columns.push(Arc::new(Float32Array::from(p.timestamps)));
+        cols.push("timestamp", Arc::new(Float32Array::from(p.timestamps)));
         for (name, values) in [
             ("frame_index", p.frame_index),
             ("episode_index", p.episode_index),
             ("index", p.index),
             ("task_index", p.task_index),
         ] {
-            fields.push(Field::new(name, DataType::Int64, true));
-            columns.push(Arc::new(Int64Array::from(values)));
+            cols.push_i64(name, values);
         }
-        write_parquet(&path, Schema::new(fields), columns)?;
+        cols.write(&path)?;
         if self.file + 1 == self.config.chunks_size {
             self.chunk += 1;
             self.file = 0;
@@ -637,12 +479,7 @@ impl LeRobotWriter {
         self.write_episodes()?;
         self.write_stats()?;
         let info = self.info();
-        let text =
-            serde_json::to_string_pretty(&info.to_json()).map_err(|source| DataError::Json {
-                path: self.root.join(INFO_PATH),
-                source,
-            })?;
-        write_atomic(&self.root.join(INFO_PATH), text.as_bytes())?;
+        write_json(&self.root.join(INFO_PATH), &info.to_json())?;
         Ok(info)
     }
 
@@ -695,15 +532,15 @@ impl LeRobotWriter {
     }
 
     fn write_tasks(&self) -> Result<()> {
-        let path = self.root.join(TASKS_PATH);
-        let fields = vec![
-            Field::new("task_index", DataType::Int64, true),
-            Field::new("task", DataType::Utf8, true),
-        ];
-        let columns: Vec<ArrayRef> = vec![
+        let mut cols = Columns::default();
+        cols.push(
+            "task_index",
             Arc::new(Int64Array::from_iter_values(0..self.tasks.len() as i64)),
+        );
+        cols.push(
+            "task",
             Arc::new(StringArray::from_iter_values(self.tasks.iter())),
-        ];
+        );
         // lerobot reads this table with pandas and looks tasks up by the DataFrame index
         // (`tasks.loc[task]`, `tasks.iloc[i].name`); this metadata is what makes pandas
         // restore the `task` column as that index, as lerobot's own files do.
@@ -717,113 +554,50 @@ impl LeRobotWriter {
             "creator": {"library": "avavla-data", "version": env!("CARGO_PKG_VERSION")},
             "pandas_version": "2.2.3"
         });
-        let schema = Schema::new(fields)
-            .with_metadata(HashMap::from([("pandas".to_string(), pandas.to_string())]));
-        write_parquet(&path, schema, columns)
+        cols.metadata
+            .insert("pandas".to_string(), pandas.to_string());
+        cols.write(&self.root.join(TASKS_PATH))
     }
 
     fn write_episodes(&self) -> Result<()> {
         let rel = format_template(DEFAULT_EPISODES_PATH, 0, 0)
             .map_err(|t| DataError::input("episodes path", t))?;
-        let path = self.root.join(rel);
         let eps = &self.episodes;
-        let mut fields = Vec::new();
-        let mut columns: Vec<ArrayRef> = Vec::new();
-        let push_i64 =
-            |name: &str, values: Vec<i64>, fields: &mut Vec<Field>, columns: &mut Vec<ArrayRef>| {
-                fields.push(Field::new(name, DataType::Int64, true));
-                columns.push(Arc::new(Int64Array::from(values)));
-            };
-        push_i64(
-            "episode_index",
-            eps.iter().map(|e| e.index).collect(),
-            &mut fields,
-            &mut columns,
-        );
+        let mut cols = Columns::default();
+        cols.push_i64("episode_index", eps.iter().map(|e| e.index).collect());
         let mut tasks = ListBuilder::new(StringBuilder::new());
         for e in eps {
             tasks.values().append_value(&e.task);
             tasks.append(true);
         }
-        let tasks = tasks.finish();
-        fields.push(Field::new("tasks", tasks.data_type().clone(), true));
-        columns.push(Arc::new(tasks));
-        push_i64(
-            "length",
-            eps.iter().map(|e| e.length).collect(),
-            &mut fields,
-            &mut columns,
-        );
-        push_i64(
-            "data/chunk_index",
-            eps.iter().map(|e| e.chunk).collect(),
-            &mut fields,
-            &mut columns,
-        );
-        push_i64(
-            "data/file_index",
-            eps.iter().map(|e| e.file).collect(),
-            &mut fields,
-            &mut columns,
-        );
-        push_i64(
-            "dataset_from_index",
-            eps.iter().map(|e| e.from).collect(),
-            &mut fields,
-            &mut columns,
-        );
-        push_i64(
+        cols.push("tasks", Arc::new(tasks.finish()));
+        cols.push_i64("length", eps.iter().map(|e| e.length).collect());
+        cols.push_i64("data/chunk_index", eps.iter().map(|e| e.chunk).collect());
+        cols.push_i64("data/file_index", eps.iter().map(|e| e.file).collect());
+        cols.push_i64("dataset_from_index", eps.iter().map(|e| e.from).collect());
+        cols.push_i64(
             "dataset_to_index",
             eps.iter().map(|e| e.from + e.length).collect(),
-            &mut fields,
-            &mut columns,
         );
         let by_feature: [(&String, PickStats); 2] = [
             (&self.config.state_key, |e| &e.state_stats),
             (&self.config.action_key, |e| &e.action_stats),
         ];
         for (key, stat) in by_feature {
-            let names: Vec<&'static str> = stat(&eps[0]).stats.iter().map(|(n, _)| *n).collect();
-            for (s, name) in names.iter().enumerate() {
-                let mut b = ListBuilder::new(Float64Builder::new());
-                for e in eps {
-                    b.values().append_slice(&stat(e).stats[s].1);
-                    b.append(true);
-                }
-                let arr = b.finish();
-                fields.push(Field::new(
+            for (s, (name, _)) in stat(&eps[0]).stats.iter().enumerate() {
+                cols.push_lists::<Float64Type, _>(
                     format!("stats/{key}/{name}"),
-                    arr.data_type().clone(),
-                    true,
-                ));
-                columns.push(Arc::new(arr));
+                    eps.iter().map(|e| &stat(e).stats[s].1),
+                );
             }
-            let mut b = ListBuilder::new(Int64Builder::new());
-            for e in eps {
-                b.values().append_value(stat(e).count as i64);
-                b.append(true);
-            }
-            let arr = b.finish();
-            fields.push(Field::new(
+            cols.push_lists::<Int64Type, _>(
                 format!("stats/{key}/count"),
-                arr.data_type().clone(),
-                true,
-            ));
-            columns.push(Arc::new(arr));
+                eps.iter().map(|e| [stat(e).count as i64]),
+            );
         }
-        push_i64(
-            "meta/episodes/chunk_index",
-            vec![0; eps.len()],
-            &mut fields,
-            &mut columns,
-        );
-        push_i64(
-            "meta/episodes/file_index",
-            vec![0; eps.len()],
-            &mut fields,
-            &mut columns,
-        );
-        write_parquet(&path, Schema::new(fields), columns)
+        cols.push_i64("meta/episodes/chunk_index", vec![0; eps.len()]);
+        cols.push_i64("meta/episodes/file_index", vec![0; eps.len()]);
+        cols.write(&self.root.join(rel))
     }
 
     fn write_stats(&self) -> Result<()> {
@@ -840,34 +614,122 @@ impl LeRobotWriter {
             cfg.action_key.clone(),
             VectorStats::compute(&self.all_actions, cfg.action_dim).to_json(),
         );
-        for (i, name) in super::INDEX_COLUMNS.iter().enumerate() {
+        for (i, name) in INDEX_COLUMNS.iter().enumerate() {
             let col: Vec<f64> = self.all_index.iter().map(|r| r[i]).collect();
             obj.insert(name.to_string(), VectorStats::compute(&col, 1).to_json());
         }
-        let path = self.root.join(STATS_PATH);
-        let text = serde_json::to_string_pretty(&Value::Object(obj)).map_err(|source| {
-            DataError::Json {
-                path: path.clone(),
-                source,
-            }
-        })?;
-        write_atomic(&path, text.as_bytes())
+        write_json(&self.root.join(STATS_PATH), &Value::Object(obj))
     }
+}
+
+/// Encodes every frame's images to PNG, `[camera][frame]`; `ctx` leads the error message.
+fn encode_pngs(
+    ctx: &str,
+    cameras: &[CameraSpec],
+    frames: &[FrameRecord],
+) -> Result<Vec<Vec<Vec<u8>>>> {
+    let mut pngs: Vec<Vec<Vec<u8>>> = vec![Vec::with_capacity(frames.len()); cameras.len()];
+    for (k, f) in frames.iter().enumerate() {
+        for (c, (img, cam)) in f.images.iter().zip(cameras).enumerate() {
+            let mut buf = Vec::new();
+            image::codecs::png::PngEncoder::new(&mut buf)
+                .write_image(
+                    img,
+                    cam.width as u32,
+                    cam.height as u32,
+                    image::ExtendedColorType::Rgb8,
+                )
+                .map_err(|e| {
+                    DataError::input(
+                        ctx,
+                        format!("frame {k}: PNG encoding of \"{}\" failed: {e}", cam.key),
+                    )
+                })?;
+            pngs[c].push(buf);
+        }
+    }
+    Ok(pngs)
+}
+
+/// An image column as lerobot writes it: `struct<bytes: binary, path: string>` holding
+/// the PNG bytes, with null paths.
+fn image_column(path: &Path, pngs: &[Vec<u8>]) -> Result<ArrayRef> {
+    let fields = Fields::from(vec![
+        Field::new("bytes", DataType::Binary, true),
+        Field::new("path", DataType::Utf8, true),
+    ]);
+    let bytes = BinaryArray::from_iter_values(pngs.iter());
+    let paths = StringArray::new_null(pngs.len());
+    let st = StructArray::try_new(fields, vec![Arc::new(bytes), Arc::new(paths)], None)
+        .map_err(arrow_error(path))?;
+    Ok(Arc::new(st))
+}
+
+/// A vector feature column, `fixed_size_list<float>[dim]`, from frame-major `values`.
+fn vector_column(path: &Path, dim: usize, values: Vec<f32>) -> Result<ArrayRef> {
+    let item = Arc::new(Field::new("item", DataType::Float32, true));
+    let list =
+        FixedSizeListArray::try_new(item, dim as i32, Arc::new(Float32Array::from(values)), None)
+            .map_err(arrow_error(path))?;
+    Ok(Arc::new(list))
+}
+
+/// The columns of one parquet file being assembled, every one nullable as in lerobot's
+/// files, and the schema's key-value metadata.
+#[derive(Default)]
+struct Columns {
+    fields: Vec<Field>,
+    arrays: Vec<ArrayRef>,
+    metadata: HashMap<String, String>,
+}
+
+impl Columns {
+    fn push(&mut self, name: impl Into<String>, array: ArrayRef) {
+        self.fields
+            .push(Field::new(name, array.data_type().clone(), true));
+        self.arrays.push(array);
+    }
+
+    fn push_i64(&mut self, name: &str, values: Vec<i64>) {
+        self.push(name, Arc::new(Int64Array::from(values)));
+    }
+
+    /// A `list<T>` column with one list per item of `rows`.
+    fn push_lists<T: ArrowPrimitiveType, R: AsRef<[T::Native]>>(
+        &mut self,
+        name: String,
+        rows: impl IntoIterator<Item = R>,
+    ) {
+        let mut b = ListBuilder::new(PrimitiveBuilder::<T>::new());
+        for row in rows {
+            b.values().append_slice(row.as_ref());
+            b.append(true);
+        }
+        self.push(name, Arc::new(b.finish()));
+    }
+
+    /// Writes the columns as one record batch; see [`write_parquet`].
+    fn write(self, path: &Path) -> Result<()> {
+        let schema = Schema::new(self.fields).with_metadata(self.metadata);
+        write_parquet(path, schema, self.arrays)
+    }
+}
+
+/// Writes `value` as pretty-printed JSON, through a temporary sibling and a rename.
+fn write_json(path: &Path, value: &Value) -> Result<()> {
+    let text = serde_json::to_string_pretty(value).map_err(|source| DataError::Json {
+        path: path.to_path_buf(),
+        source,
+    })?;
+    write_atomic(path, text.as_bytes())
 }
 
 /// Writes one record batch as a snappy-compressed parquet file, through a temporary
 /// sibling and a rename.
 fn write_parquet(path: &Path, schema: Schema, columns: Vec<ArrayRef>) -> Result<()> {
     create_parent(path)?;
-    let arrow_err = |source| DataError::Arrow {
-        path: path.to_path_buf(),
-        source,
-    };
-    let parquet_err = |source| DataError::Parquet {
-        path: path.to_path_buf(),
-        source,
-    };
-    let batch = RecordBatch::try_new(Arc::new(schema), columns).map_err(arrow_err)?;
+    let parquet_err = parquet_error(path);
+    let batch = RecordBatch::try_new(Arc::new(schema), columns).map_err(arrow_error(path))?;
     let tmp = temp_path(path);
     let file = File::create(&tmp).map_err(|e| DataError::io(&tmp, e))?;
     // Row groups of 100 rows like Hugging Face `datasets` for image data, so a reader can
@@ -877,9 +739,9 @@ fn write_parquet(path: &Path, schema: Schema, columns: Vec<ArrayRef>) -> Result<
         .set_max_row_group_row_count(Some(100))
         .build();
     let mut writer =
-        ArrowWriter::try_new(file, batch.schema(), Some(props)).map_err(parquet_err)?;
-    writer.write(&batch).map_err(parquet_err)?;
-    let file = writer.into_inner().map_err(parquet_err)?;
+        ArrowWriter::try_new(file, batch.schema(), Some(props)).map_err(&parquet_err)?;
+    writer.write(&batch).map_err(&parquet_err)?;
+    let file = writer.into_inner().map_err(&parquet_err)?;
     file.sync_all().map_err(|e| DataError::io(&tmp, e))?;
     rename(&tmp, path)
 }

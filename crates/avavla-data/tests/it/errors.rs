@@ -16,17 +16,19 @@ use crate::common::*;
 
 const DATA: &str = "data/chunk-000/file-000.parquet";
 
-fn open_err(dir: &Path) -> String {
-    Dataset::open(dir, &FeatureMap::default())
-        .unwrap_err()
-        .to_string()
-}
-
 fn assert_has(msg: &str, parts: &[&str]) {
     eprintln!("error message: {msg}");
     for p in parts {
         assert!(msg.contains(p), "expected {p:?} in: {msg}");
     }
+}
+
+/// Opening `dir` with the default feature map fails, with every one of `parts` in the message.
+fn assert_open_fails(dir: &Path, parts: &[&str]) {
+    let msg = Dataset::open(dir, &FeatureMap::default())
+        .unwrap_err()
+        .to_string();
+    assert_has(&msg, parts);
 }
 
 fn edit_info(dir: &Path, f: impl FnOnce(&mut serde_json::Value)) {
@@ -73,11 +75,18 @@ fn fresh() -> tempfile::TempDir {
     dir
 }
 
+/// A fresh dataset whose data file has column `name` replaced by `f(column)`.
+fn fresh_with_data_column(name: &str, f: impl FnOnce(&ArrayRef) -> ArrayRef) -> tempfile::TempDir {
+    let dir = fresh();
+    rewrite_column(&dir.path().join(DATA), name, f);
+    dir
+}
+
 /// Purpose: a folder without meta/info.json says so, naming the file.
 #[test]
 fn missing_info_json() {
     let dir = tempfile::tempdir().unwrap();
-    assert_has(&open_err(dir.path()), &["meta/info.json", "missing"]);
+    assert_open_fails(dir.path(), &["meta/info.json", "missing"]);
 }
 
 /// Purpose: a data file that the episode table points to but that is gone is named, and
@@ -86,16 +95,16 @@ fn missing_info_json() {
 fn missing_data_file_and_tables() {
     let dir = fresh();
     std::fs::remove_file(dir.path().join(DATA)).unwrap();
-    assert_has(&open_err(dir.path()), &[DATA, "missing"]);
+    assert_open_fails(dir.path(), &[DATA, "missing"]);
 
     let dir = fresh();
     std::fs::remove_file(dir.path().join("meta/tasks.parquet")).unwrap();
-    assert_has(&open_err(dir.path()), &["meta/tasks.parquet", "missing"]);
+    assert_open_fails(dir.path(), &["meta/tasks.parquet", "missing"]);
 
     let dir = fresh();
     std::fs::remove_dir_all(dir.path().join("meta/episodes")).unwrap();
-    assert_has(
-        &open_err(dir.path()),
+    assert_open_fails(
+        dir.path(),
         &["meta/episodes/chunk-000/file-000.parquet", "missing"],
     );
 }
@@ -108,10 +117,7 @@ fn corrupt_parquet_files() {
     let path = dir.path().join(DATA);
     let bytes = std::fs::read(&path).unwrap();
     std::fs::write(&path, &bytes[..bytes.len() / 2]).unwrap();
-    assert_has(
-        &open_err(dir.path()),
-        &[DATA, "not a parquet file or corrupt"],
-    );
+    assert_open_fails(dir.path(), &[DATA, "not a parquet file or corrupt"]);
 
     let dir = fresh();
     std::fs::write(
@@ -119,8 +125,8 @@ fn corrupt_parquet_files() {
         b"PAR1 this is not parquet at all, just text PAR1",
     )
     .unwrap();
-    assert_has(
-        &open_err(dir.path()),
+    assert_open_fails(
+        dir.path(),
         &["meta/tasks.parquet", "not a parquet file or corrupt"],
     );
 }
@@ -133,8 +139,8 @@ fn feature_shape_differs_from_info() {
     edit_info(dir.path(), |v| {
         v["features"]["observation.state"]["shape"] = serde_json::json!([9])
     });
-    assert_has(
-        &open_err(dir.path()),
+    assert_open_fails(
+        dir.path(),
         &[
             DATA,
             "column \"observation.state\"",
@@ -147,8 +153,8 @@ fn feature_shape_differs_from_info() {
     edit_info(dir.path(), |v| {
         v["features"][CAM_WRIST]["shape"] = serde_json::json!([24, 32, 3])
     });
-    assert_has(
-        &open_err(dir.path()),
+    assert_open_fails(
+        dir.path(),
         &[
             DATA,
             CAM_WRIST,
@@ -163,8 +169,7 @@ fn feature_shape_differs_from_info() {
 /// list<double>" with the file name.
 #[test]
 fn wrong_column_type() {
-    let dir = fresh();
-    rewrite_column(&dir.path().join(DATA), "observation.state", |col| {
+    let dir = fresh_with_data_column("observation.state", |col| {
         let l = col.as_fixed_size_list();
         let vals = l.values().as_primitive::<Float32Type>();
         let mut b = ListBuilder::new(Float64Builder::new());
@@ -176,14 +181,13 @@ fn wrong_column_type() {
         }
         Arc::new(b.finish())
     });
-    assert_has(&open_err(dir.path()), &[DATA, "column \"observation.state\": expected fixed_size_list<float>[8] (or list<float>), found list<double>"]);
+    assert_open_fails(dir.path(), &[DATA, "column \"observation.state\": expected fixed_size_list<float>[8] (or list<float>), found list<double>"]);
 }
 
 /// Purpose: an image cell that is not a PNG names the file, column, episode and frame.
 #[test]
 fn undecodable_png() {
-    let dir = fresh();
-    rewrite_column(&dir.path().join(DATA), CAM_MAIN, |col| {
+    let dir = fresh_with_data_column(CAM_MAIN, |col| {
         let st = col.as_struct();
         let old = st.column_by_name("bytes").unwrap().as_binary::<i32>();
         let mut cells: Vec<Vec<u8>> = (0..old.len()).map(|i| old.value(i).to_vec()).collect();
@@ -195,8 +199,8 @@ fn undecodable_png() {
             None,
         ))
     });
-    assert_has(
-        &open_err(dir.path()),
+    assert_open_fails(
+        dir.path(),
         &[DATA, CAM_MAIN, "episode 1 frame 2", "not a PNG"],
     );
 }
@@ -208,15 +212,12 @@ fn info_json_missing_key_and_old_version() {
     edit_info(dir.path(), |v| {
         v.as_object_mut().unwrap().remove("features");
     });
-    assert_has(
-        &open_err(dir.path()),
-        &["meta/info.json: missing key \"features\""],
-    );
+    assert_open_fails(dir.path(), &["meta/info.json: missing key \"features\""]);
 
     let dir = fresh();
     edit_info(dir.path(), |v| v["codebase_version"] = "v2.1".into());
-    assert_has(
-        &open_err(dir.path()),
+    assert_open_fails(
+        dir.path(),
         &[
             "meta/info.json",
             "codebase_version",
@@ -227,7 +228,7 @@ fn info_json_missing_key_and_old_version() {
 
     let dir = fresh();
     std::fs::write(dir.path().join("meta/info.json"), "{ not json").unwrap();
-    assert_has(&open_err(dir.path()), &["meta/info.json", "invalid JSON"]);
+    assert_open_fails(dir.path(), &["meta/info.json", "invalid JSON"]);
 }
 
 /// Purpose: a mapped camera stored as MP4 video is refused, naming the feature.
@@ -237,8 +238,8 @@ fn video_feature_is_not_supported_yet() {
     edit_info(dir.path(), |v| {
         v["features"][CAM_WRIST]["dtype"] = "video".into()
     });
-    assert_has(
-        &open_err(dir.path()),
+    assert_open_fails(
+        dir.path(),
         &[
             "meta/info.json",
             &format!("feature \"{CAM_WRIST}\""),
@@ -278,14 +279,13 @@ fn feature_map_errors() {
 /// names the file and the episode.
 #[test]
 fn episode_length_mismatch() {
-    let dir = fresh();
-    rewrite_column(&dir.path().join(DATA), "episode_index", |col| {
+    let dir = fresh_with_data_column("episode_index", |col| {
         let mut v: Vec<i64> = col.as_primitive::<Int64Type>().values().to_vec();
         v[4] = 1; // last frame of episode 0 now claims episode 1
         Arc::new(arrow::array::Int64Array::from(v))
     });
-    assert_has(
-        &open_err(dir.path()),
+    assert_open_fails(
+        dir.path(),
         &[DATA, "episode 0", "(its length in meta/episodes)"],
     );
 }
@@ -319,8 +319,5 @@ fn rows_are_ordered_by_frame_index() {
         v[i] = 2;
         Arc::new(arrow::array::Int64Array::from(v))
     });
-    assert_has(
-        &open_err(dir.path()),
-        &[DATA, "column \"frame_index\"", "each once"],
-    );
+    assert_open_fails(dir.path(), &[DATA, "column \"frame_index\"", "each once"]);
 }

@@ -1,10 +1,8 @@
 //! Training windows: policy steps L_c apart, chunk targets padded with the last action and
 //! masked, and a shuffle that is a pure function of (seed, epoch).
 
-use std::path::Path;
-
 use avavla_data::{
-    CameraSpec, Dataset, FeatureMap, FrameRecord, LeRobotWriter, WindowConfig, WindowRef,
+    CameraSpec, Dataset, FeatureMap, FrameRecord, LeRobotWriter, Window, WindowConfig, WindowRef,
     WindowSampler,
 };
 
@@ -13,10 +11,12 @@ fn action(e: usize, f: usize) -> Vec<f32> {
     vec![e as f32 * 1000.0 + f as f32, -(f as f32)]
 }
 
-/// Episodes of 30 and 20 frames, one 4x4 camera whose pixel (0, 0) red holds the frame.
-fn write_windows_dataset(dir: &Path) -> Dataset {
+/// Episodes of 30 and 20 frames, one 4x4 camera whose pixel (0, 0) red holds the frame,
+/// written to a new temporary folder (deleted when the returned guard drops).
+fn windows_dataset() -> (tempfile::TempDir, Dataset) {
+    let dir = tempfile::tempdir().unwrap();
     let cams = [CameraSpec::new("observation.images.image", 4, 4)];
-    let mut w = LeRobotWriter::create(dir, 10.0, &cams, 3, 2).unwrap();
+    let mut w = LeRobotWriter::create(dir.path(), 10.0, &cams, 3, 2).unwrap();
     for (e, (len, task)) in [(30usize, "stack the cups"), (20, "wipe the table")]
         .into_iter()
         .enumerate()
@@ -39,7 +39,13 @@ fn write_windows_dataset(dir: &Path) -> Dataset {
         cameras: vec!["observation.images.image".into()],
         ..FeatureMap::default()
     };
-    Dataset::open(dir, &map).unwrap()
+    let ds = Dataset::open(dir.path(), &map).unwrap();
+    (dir, ds)
+}
+
+/// The window of episode position `episode` starting at frame `start`.
+fn load(s: &WindowSampler, episode: usize, start: usize) -> Window {
+    s.load(WindowRef { episode, start }).unwrap()
 }
 
 /// Purpose: with full windows only, starts are exactly those where all T steps exist;
@@ -47,8 +53,7 @@ fn write_windows_dataset(dir: &Path) -> Dataset {
 /// repeating the last action with mask false.
 #[test]
 fn full_windows_have_spaced_steps_and_padded_masked_targets() {
-    let dir = tempfile::tempdir().unwrap();
-    let ds = write_windows_dataset(dir.path());
+    let (_dir, ds) = windows_dataset();
     let s = WindowSampler::new(&ds, WindowConfig::default()).unwrap();
     // Episode 0: 30 frames, span (4 - 1) * 8 = 24 -> starts 0..=5; episode 1 (20) too short.
     let expect: Vec<WindowRef> = (0..=5)
@@ -56,12 +61,7 @@ fn full_windows_have_spaced_steps_and_padded_masked_targets() {
         .collect();
     assert_eq!(s.windows(), expect.as_slice());
 
-    let w = s
-        .load(WindowRef {
-            episode: 0,
-            start: 5,
-        })
-        .unwrap();
+    let w = load(&s, 0, 5);
     assert_eq!(w.episode_index, 0);
     let frames: Vec<usize> = w.steps.iter().map(|st| st.frame).collect();
     assert_eq!(frames, vec![5, 13, 21, 29]);
@@ -93,12 +93,7 @@ fn full_windows_have_spaced_steps_and_padded_masked_targets() {
         assert_eq!(&st.actions[j * 2..j * 2 + 2], action(0, 29).as_slice());
     }
     // Step at frame 13 of the window starting at 0 is 8 frames after the first.
-    let w0 = s
-        .load(WindowRef {
-            episode: 0,
-            start: 0,
-        })
-        .unwrap();
+    let w0 = load(&s, 0, 0);
     assert_eq!(
         w0.steps.iter().map(|st| st.frame).collect::<Vec<_>>(),
         vec![0, 8, 16, 24]
@@ -114,20 +109,14 @@ fn full_windows_have_spaced_steps_and_padded_masked_targets() {
 /// marked invalid with an all-false mask but keep the tensor shapes.
 #[test]
 fn partial_windows_mask_steps_past_the_end() {
-    let dir = tempfile::tempdir().unwrap();
-    let ds = write_windows_dataset(dir.path());
+    let (_dir, ds) = windows_dataset();
     let cfg = WindowConfig {
         allow_partial: true,
         ..WindowConfig::default()
     };
     let s = WindowSampler::new(&ds, cfg).unwrap();
     assert_eq!(s.len(), 30 + 20);
-    let w = s
-        .load(WindowRef {
-            episode: 1,
-            start: 10,
-        })
-        .unwrap();
+    let w = load(&s, 1, 10);
     assert_eq!(w.episode_index, 1);
     assert_eq!(
         w.steps.iter().map(|st| st.valid).collect::<Vec<_>>(),
@@ -150,8 +139,7 @@ fn partial_windows_mask_steps_past_the_end() {
 /// episode, and composes with the stride.
 #[test]
 fn max_start_caps_where_windows_start() {
-    let dir = tempfile::tempdir().unwrap();
-    let ds = write_windows_dataset(dir.path());
+    let (_dir, ds) = windows_dataset();
     let cfg = |start_stride| WindowConfig {
         allow_partial: true,
         start_stride,
@@ -178,8 +166,7 @@ fn max_start_caps_where_windows_start() {
 /// epoch), and changes with the epoch and the seed; batches cover it in order.
 #[test]
 fn shuffle_is_deterministic_per_seed_and_epoch() {
-    let dir = tempfile::tempdir().unwrap();
-    let ds = write_windows_dataset(dir.path());
+    let (_dir, ds) = windows_dataset();
     let cfg = |seed| WindowConfig {
         allow_partial: true,
         seed,
