@@ -218,18 +218,13 @@ fn step_group(
     }
 }
 
+/// Where a job's result goes, and when the job was enqueued.
+type Waiting = (Reply, Instant);
+
+/// Steps a gathered batch and answers its jobs; if the batch fails, its episodes are
+/// retried one by one.
 fn run_batch(model: &VlaModel, batch: Vec<Job>, opts: &StepOptions, metrics: &Metrics) {
-    let mut obs = Vec::with_capacity(batch.len());
-    let mut states = Vec::with_capacity(batch.len());
-    let mut replies = Vec::with_capacity(batch.len());
-    for job in batch {
-        if job.reply.is_closed() {
-            continue;
-        }
-        obs.push(job.obs);
-        states.push(job.state);
-        replies.push((job.reply, job.enqueued));
-    }
+    let (obs, states, mut replies) = live_jobs(batch);
     if obs.is_empty() {
         return;
     }
@@ -258,30 +253,59 @@ fn run_batch(model: &VlaModel, batch: Vec<Job>, opts: &StepOptions, metrics: &Me
         }
         Err(e) => {
             tracing::warn!(batch = n, error = %e, "batched step failed; retrying its episodes one by one");
-            for ((o, mut state), (reply, enqueued)) in obs.into_iter().zip(states).zip(replies) {
-                let t = Instant::now();
-                let res = step_group(
-                    model,
-                    std::slice::from_ref(&o),
-                    std::slice::from_mut(&mut state),
-                    opts,
-                );
-                let secs = t.elapsed().as_secs_f64();
-                let msg = match res {
-                    Ok(mut out) => {
-                        metrics.batch(1, secs);
-                        Ok(StepResult {
-                            actions: out.remove(0).actions,
-                            state,
-                            infer_ms: secs * 1e3,
-                            queue_ms: t.saturating_duration_since(enqueued).as_secs_f64() * 1e3,
-                            batch_size: 1,
-                        })
-                    }
-                    Err(e) => Err(RequestError::Model(e)),
-                };
-                let _ = reply.send(msg);
-            }
+            retry_one_by_one(model, obs, states, replies, opts, metrics);
         }
+    }
+}
+
+/// The jobs whose client is still waiting, split into the model's inputs and the replies.
+fn live_jobs(batch: Vec<Job>) -> (Vec<Observation>, Vec<EpisodeState>, Vec<Waiting>) {
+    let mut obs = Vec::with_capacity(batch.len());
+    let mut states = Vec::with_capacity(batch.len());
+    let mut replies = Vec::with_capacity(batch.len());
+    for job in batch {
+        if job.reply.is_closed() {
+            continue;
+        }
+        obs.push(job.obs);
+        states.push(job.state);
+        replies.push((job.reply, job.enqueued));
+    }
+    (obs, states, replies)
+}
+
+/// Steps each episode of a failed batch on its own, so that only a bad observation
+/// fails its request.
+fn retry_one_by_one(
+    model: &VlaModel,
+    obs: Vec<Observation>,
+    states: Vec<EpisodeState>,
+    replies: Vec<Waiting>,
+    opts: &StepOptions,
+    metrics: &Metrics,
+) {
+    for ((o, mut state), (reply, enqueued)) in obs.into_iter().zip(states).zip(replies) {
+        let t = Instant::now();
+        let res = step_group(
+            model,
+            std::slice::from_ref(&o),
+            std::slice::from_mut(&mut state),
+            opts,
+        );
+        let secs = t.elapsed().as_secs_f64();
+        let msg = match res {
+            Ok(mut out) => {
+                metrics.batch(1, secs);
+                Ok(StepResult {
+                    actions: out.remove(0).actions,
+                    state,
+                    infer_ms: secs * 1e3,
+                    queue_ms: t.saturating_duration_since(enqueued).as_secs_f64() * 1e3,
+                    batch_size: 1,
+                })
+            }
+            Err(e) => Err(RequestError::Model(e)),
+        };
+        let _ = reply.send(msg);
     }
 }

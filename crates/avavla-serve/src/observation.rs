@@ -334,27 +334,54 @@ pub fn prepare_image(
     size: usize,
     rotate_180: bool,
 ) -> Result<CameraImage, RequestError> {
+    let (chw, h, w) = image_layout(key, arr)?;
+    let bytes = to_u8(key, arr)?;
+    let mut hwc = if chw {
+        chw_to_hwc(&bytes, h * w)
+    } else {
+        bytes
+    };
+    let (mut w, mut h) = (w, h);
+    if w != size || h != size {
+        hwc = resize(key, arr, hwc, (w, h), size)?;
+        (w, h) = (size, size);
+    }
+    if rotate_180 {
+        rotate_half_turn(&mut hwc);
+    }
+    Ok(CameraImage {
+        width: w,
+        height: h,
+        channels: 3,
+        pixels: hwc,
+    })
+}
+
+/// The error for an array that is not an RGB image.
+fn bad_image_shape(key: &str, arr: &NdArray) -> RequestError {
+    obs_err(
+        key,
+        format!(
+            "expected an RGB image of shape (H, W, 3) or (3, H, W), found shape {}",
+            shape_str(arr.shape())
+        ),
+    )
+}
+
+/// Whether `arr` is channels-first, and its height and width.
+fn image_layout(key: &str, arr: &NdArray) -> Result<(bool, usize, usize), RequestError> {
     let mut shape = arr.shape().to_vec();
     // A leading batch axis of one, (1, H, W, 3), is what some clients send for one frame.
     while shape.len() > 3 && shape[0] == 1 {
         shape.remove(0);
     }
-    let bad_shape = || {
-        obs_err(
-            key,
-            format!(
-                "expected an RGB image of shape (H, W, 3) or (3, H, W), found shape {}",
-                shape_str(arr.shape())
-            ),
-        )
-    };
     if shape.len() != 3 {
-        return Err(bad_shape());
+        return Err(bad_image_shape(key, arr));
     }
     let chw = match (shape[0], shape[2]) {
         (_, 3) => false,
         (3, _) => true,
-        _ => return Err(bad_shape()),
+        _ => return Err(bad_image_shape(key, arr)),
     };
     let (h, w) = if chw {
         (shape[1], shape[2])
@@ -367,46 +394,46 @@ pub fn prepare_image(
             format!("empty image of shape {}", shape_str(arr.shape())),
         ));
     }
-    let bytes = to_u8(key, arr)?;
-    let mut hwc = if chw {
-        let plane = h * w;
-        let mut out = vec![0u8; plane * 3];
-        for c in 0..3 {
-            for (i, &p) in bytes[c * plane..(c + 1) * plane].iter().enumerate() {
-                out[i * 3 + c] = p;
-            }
+    Ok((chw, h, w))
+}
+
+/// Interleaves three channel planes of `plane` pixels each into RGB triples.
+fn chw_to_hwc(bytes: &[u8], plane: usize) -> Vec<u8> {
+    let mut out = vec![0u8; plane * 3];
+    for c in 0..3 {
+        for (i, &p) in bytes[c * plane..(c + 1) * plane].iter().enumerate() {
+            out[i * 3 + c] = p;
         }
-        out
-    } else {
-        bytes
+    }
+    out
+}
+
+/// Resizes a `w` x `h` HWC image to `size` x `size` with a triangle filter.
+fn resize(
+    key: &str,
+    arr: &NdArray,
+    hwc: Vec<u8>,
+    (w, h): (usize, usize),
+    size: usize,
+) -> Result<Vec<u8>, RequestError> {
+    let (Ok(w32), Ok(h32), Ok(s32)) = (u32::try_from(w), u32::try_from(h), u32::try_from(size))
+    else {
+        return Err(obs_err(key, "image dimensions out of range".into()));
     };
-    let (mut w, mut h) = (w, h);
-    if w != size || h != size {
-        let (Ok(w32), Ok(h32), Ok(s32)) = (u32::try_from(w), u32::try_from(h), u32::try_from(size))
-        else {
-            return Err(obs_err(key, "image dimensions out of range".into()));
-        };
-        let img = image::RgbImage::from_raw(w32, h32, hwc).ok_or_else(bad_shape)?;
-        hwc = image::imageops::resize(&img, s32, s32, image::imageops::FilterType::Triangle)
-            .into_raw();
-        (w, h) = (size, size);
-    }
-    if rotate_180 {
-        // 180 degrees = reversing the pixel order; each RGB triple stays intact.
-        let n = hwc.len() / 3;
-        for i in 0..n / 2 {
-            let j = n - 1 - i;
-            for c in 0..3 {
-                hwc.swap(i * 3 + c, j * 3 + c);
-            }
+    let img = image::RgbImage::from_raw(w32, h32, hwc).ok_or_else(|| bad_image_shape(key, arr))?;
+    Ok(image::imageops::resize(&img, s32, s32, image::imageops::FilterType::Triangle).into_raw())
+}
+
+/// Rotates an HWC RGB image by 180 degrees in place: reversing the pixel order, each RGB
+/// triple stays intact.
+fn rotate_half_turn(hwc: &mut [u8]) {
+    let n = hwc.len() / 3;
+    for i in 0..n / 2 {
+        let j = n - 1 - i;
+        for c in 0..3 {
+            hwc.swap(i * 3 + c, j * 3 + c);
         }
     }
-    Ok(CameraImage {
-        width: w,
-        height: h,
-        channels: 3,
-        pixels: hwc,
-    })
 }
 
 /// uint8 as is; other integers must be in 0..=255; floats in [0, 1] (scaled by 255).

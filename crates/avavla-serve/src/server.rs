@@ -310,6 +310,21 @@ impl Drop for SessionGuard {
     }
 }
 
+/// What [`WebSocket::recv`] yields: `None` once the stream has ended.
+type Received = Option<Result<Message, axum::Error>>;
+
+/// What one websocket message asks of the session.
+enum Incoming {
+    /// A request, served or failed: reply to it.
+    Request(Result<Vec<u8>, RequestError>),
+    /// Nothing to answer (ping, pong).
+    Ignore,
+    /// The client closed the connection or went away.
+    End,
+}
+
+/// One websocket connection: the metadata frame, then one reply per observation until
+/// the client leaves, a request fails or the server shuts down.
 async fn session(state: Arc<AppState>, mut socket: WebSocket, permit: OwnedSemaphorePermit) {
     let _permit = permit;
     state.metrics.session_opened();
@@ -325,66 +340,106 @@ async fn session(state: Arc<AppState>, mut socket: WebSocket, permit: OwnedSemap
     let mut shutdown = state.shutdown.clone();
     let mut episode = ConnectionEpisode::default();
     let mut prev_total_ms = None;
-    loop {
-        let msg = tokio::select! {
-            // A frame that has already arrived is served before the shutdown is noticed.
-            biased;
-            m = socket.recv() => m,
-            _ = async {
-                // A dropped sender is not a shutdown request; wait forever then.
-                if shutdown.wait_for(|stop| *stop).await.is_err() {
-                    std::future::pending::<()>().await;
-                }
-            } => {
-                tracing::info!("closing the session: server shutting down");
-                close(&mut socket, close_code::AWAY, "server shutting down", false).await;
-                break;
-            }
-        };
+    while let Some(msg) = recv_unless_shutdown(&mut socket, &mut shutdown).await {
         let t0 = Instant::now();
         let read_broken = matches!(msg, Some(Err(_)));
-        let result = match msg {
-            None => break,
-            Some(Ok(Message::Binary(data))) => {
-                handle_frame(&state, &data, &mut episode, prev_total_ms, t0).await
-            }
-            Some(Ok(Message::Text(_))) => Err(RequestError::TextFrame),
-            Some(Ok(Message::Ping(_) | Message::Pong(_))) => continue,
-            Some(Ok(Message::Close(_))) => break,
-            Some(Err(e)) => {
-                let msg = e.to_string();
-                if client_gone(&msg) {
-                    tracing::debug!(error = %msg, "client went away");
-                    break;
-                }
-                Err(transport_error(&msg, state.config.max_frame_bytes))
-            }
+        let result = match incoming(&state, msg, &mut episode, prev_total_ms, t0).await {
+            Incoming::Request(result) => result,
+            Incoming::Ignore => continue,
+            Incoming::End => break,
         };
-        match result {
-            Ok(reply) => {
-                // Counted before the send: a client that reads /metrics right after its
-                // reply must already see this request (the HELP text promises the time
-                // "to having its reply", not to delivering it).
-                let secs = t0.elapsed().as_secs_f64();
-                state.metrics.request("ws", "ok", secs);
-                prev_total_ms = Some(secs * 1e3);
-                if socket.send(Message::Binary(reply.into())).await.is_err() {
-                    break;
-                }
-            }
-            Err(e) => {
-                state.metrics.error(e.kind());
-                state
-                    .metrics
-                    .request("ws", "error", t0.elapsed().as_secs_f64());
-                tracing::warn!(error = %e, step = episode.steps, "request failed; closing the session");
-                let _ = socket.send(Message::Text(e.to_string().into())).await;
-                close(&mut socket, close_code::ERROR, &e.to_string(), read_broken).await;
-                break;
-            }
+        let served = reply(&state, &mut socket, result, t0, read_broken, episode.steps).await;
+        match served {
+            Some(total_ms) => prev_total_ms = Some(total_ms),
+            None => break,
         }
     }
     tracing::info!(episodes = episode.episodes, "websocket session closed");
+}
+
+/// What the socket yields next, or `None` after closing the session with 1001 because
+/// the server is shutting down.
+async fn recv_unless_shutdown(
+    socket: &mut WebSocket,
+    shutdown: &mut watch::Receiver<bool>,
+) -> Option<Received> {
+    tokio::select! {
+        // A frame that has already arrived is served before the shutdown is noticed.
+        biased;
+        m = socket.recv() => Some(m),
+        _ = async {
+            // A dropped sender is not a shutdown request; wait forever then.
+            if shutdown.wait_for(|stop| *stop).await.is_err() {
+                std::future::pending::<()>().await;
+            }
+        } => {
+            tracing::info!("closing the session: server shutting down");
+            close(socket, close_code::AWAY, "server shutting down", false).await;
+            None
+        }
+    }
+}
+
+/// Serves a binary frame; classifies everything else the socket can yield.
+async fn incoming(
+    state: &AppState,
+    msg: Received,
+    episode: &mut ConnectionEpisode,
+    prev_total_ms: Option<f64>,
+    t0: Instant,
+) -> Incoming {
+    match msg {
+        None => Incoming::End,
+        Some(Ok(Message::Binary(data))) => {
+            Incoming::Request(handle_frame(state, &data, episode, prev_total_ms, t0).await)
+        }
+        Some(Ok(Message::Text(_))) => Incoming::Request(Err(RequestError::TextFrame)),
+        Some(Ok(Message::Ping(_) | Message::Pong(_))) => Incoming::Ignore,
+        Some(Ok(Message::Close(_))) => Incoming::End,
+        Some(Err(e)) => {
+            let msg = e.to_string();
+            if client_gone(&msg) {
+                tracing::debug!(error = %msg, "client went away");
+                return Incoming::End;
+            }
+            Incoming::Request(Err(transport_error(&msg, state.config.max_frame_bytes)))
+        }
+    }
+}
+
+/// Sends the reply to a served request and returns the request's total time in ms, or,
+/// for a failed one, sends the error as a text frame, closes the session with 1011 and
+/// returns `None` (also when the reply cannot be sent). `step` is the episode's step,
+/// for the log.
+async fn reply(
+    state: &AppState,
+    socket: &mut WebSocket,
+    result: Result<Vec<u8>, RequestError>,
+    t0: Instant,
+    read_broken: bool,
+    step: u64,
+) -> Option<f64> {
+    match result {
+        Ok(reply) => {
+            // Counted before the send: a client that reads /metrics right after its
+            // reply must already see this request (the HELP text promises the time
+            // "to having its reply", not to delivering it).
+            let secs = t0.elapsed().as_secs_f64();
+            state.metrics.request("ws", "ok", secs);
+            let sent = socket.send(Message::Binary(reply.into())).await.is_ok();
+            sent.then_some(secs * 1e3)
+        }
+        Err(e) => {
+            state.metrics.error(e.kind());
+            state
+                .metrics
+                .request("ws", "error", t0.elapsed().as_secs_f64());
+            tracing::warn!(error = %e, step, "request failed; closing the session");
+            let _ = socket.send(Message::Text(e.to_string().into())).await;
+            close(socket, close_code::ERROR, &e.to_string(), read_broken).await;
+            None
+        }
+    }
 }
 
 /// A read error that only means the peer vanished (dropped without a close handshake,

@@ -43,6 +43,14 @@ async fn act(addr: std::net::SocketAddr, b: &Json) -> (u16, Json) {
     )
 }
 
+/// Posts `b` to `/act`, expects HTTP 400, and returns the JSON body and its error message.
+async fn act_rejected(addr: std::net::SocketAddr, b: &Json) -> (Json, String) {
+    let (status, e) = act(addr, b).await;
+    assert_eq!(status, 400);
+    let msg = e["error"].as_str().unwrap().to_string();
+    (e, msg)
+}
+
 fn flat(v: &Json) -> Vec<f32> {
     let rows = v.as_array().expect("a list of actions");
     assert_eq!(rows.len(), 8);
@@ -59,9 +67,7 @@ fn flat(v: &Json) -> Vec<f32> {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn act_endpoint() {
-    let model = tiny_model();
-    let stats = test_stats();
-    let srv = TestServer::start(model.clone(), Some(stats.clone()), Default::default()).await;
+    let (model, stats, srv) = start_with_stats(Default::default()).await;
     let seq = episode(21, 2, 32, "put the red block in the bowl");
     let want = reference(&model, Some(&stats), &seq, &[]);
 
@@ -117,25 +123,11 @@ async fn act_endpoint() {
     // Errors: HTTP 400 with a message naming the field.
     let mut missing = body(o, &[]);
     missing.as_object_mut().unwrap().remove("instruction");
-    let (status, e) = act(srv.addr, &missing).await;
-    assert_eq!(status, 400);
-    assert!(
-        e["error"]
-            .as_str()
-            .unwrap()
-            .starts_with("instruction: missing"),
-        "{e}"
-    );
+    let (e, msg) = act_rejected(srv.addr, &missing).await;
+    assert!(msg.starts_with("instruction: missing"), "{e}");
     let short = body(o, &[("state", np("<f8", &[7], &f64_bytes(&o.state[..7])))]);
-    let (status, e) = act(srv.addr, &short).await;
-    assert_eq!(status, 400);
-    assert!(
-        e["error"]
-            .as_str()
-            .unwrap()
-            .contains("state: expected 8 values, found 7"),
-        "{e}"
-    );
+    let (e, msg) = act_rejected(srv.addr, &short).await;
+    assert!(msg.contains("state: expected 8 values, found 7"), "{e}");
     let (status, text) = http(
         srv.addr,
         "POST",

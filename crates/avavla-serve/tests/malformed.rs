@@ -31,19 +31,8 @@ fn replace(o: &RawObs, key: &str, v: Option<Mp>) -> Vec<u8> {
     pack(&Mp::Map(m))
 }
 
-#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
-async fn mutated_frames_get_text_errors_and_close_1011() {
-    let model = tiny_model();
-    let stats = test_stats();
-    let cfg = ServerConfig {
-        max_frame_bytes: LIMIT,
-        ..ServerConfig::default()
-    };
-    let srv = TestServer::start(model.clone(), Some(stats.clone()), cfg).await;
-    let url = srv.url();
-    let seq = episode(31, 1, 32, "put the red block in the bowl");
-    let o = &seq[0];
-    let valid = obs_frame(o, vec![]);
+/// The targeted bad frames, each with the text its error must contain.
+fn targeted(o: &RawObs, valid: &[u8]) -> Vec<(&'static str, Message)> {
     let s = o.size;
     let img = o.images[0].clone();
     let mut nan_state = o.state.clone();
@@ -52,12 +41,12 @@ async fn mutated_frames_get_text_errors_and_close_1011() {
     inf_img[5] = f32::INFINITY;
     let f32_bytes = |v: &[f32]| v.iter().flat_map(|x| x.to_le_bytes()).collect::<Vec<u8>>();
 
-    let targeted: Vec<(&str, Message)> = vec![
+    vec![
         ("expected a binary msgpack frame, got a text frame", Message::text("hello")),
         ("frame too large: 100000 bytes, the limit is 65536", Message::binary(vec![0x80; 100_000])),
         ("frame too large", Message::binary(vec![0x80; 3 * LIMIT])),
         ("malformed msgpack", Message::binary(Vec::new())),
-        ("trailing bytes", Message::binary([valid.clone(), vec![0xc0]].concat())),
+        ("trailing bytes", Message::binary([valid.to_vec(), vec![0xc0]].concat())),
         ("the observation must be a map, found a list", Message::binary(pack(&Mp::Array(vec![Mp::from(1)])))),
         ("observation/image: missing (the observation has keys:", Message::binary(replace(o, "observation/image", None))),
         ("observation/wrist_image: missing", Message::binary(replace(o, "observation/wrist_image", None))),
@@ -115,43 +104,50 @@ async fn mutated_frames_get_text_errors_and_close_1011() {
                 ])),
             )),
         ),
-    ];
-    let mut errors = 0usize;
-    for (want, msg) in targeted {
-        match send_one(&url, msg).await {
-            Outcome::Error(text, code) => {
-                assert!(
-                    text.contains(want),
-                    "expected an error containing {want:?}, got {text:?}"
-                );
-                assert_eq!(code, Some(1011), "close code for {want:?}");
-                errors += 1;
-            }
-            other => panic!("{want:?}: expected a text error + close 1011, got {other:?}"),
-        }
-    }
+    ]
+}
 
-    let mut rng = ChaCha8Rng::seed_from_u64(7);
-    let mut served = 0usize;
-    // Byte flips: most break the framing; flips inside pixel data leave a valid request.
-    for _ in 0..200 {
-        let mut f = valid.clone();
-        for _ in 0..rng.random_range(1..=4) {
-            // Bias towards the structure: the first 64 bytes and the tail hold keys,
-            // headers and the state.
-            let i = if rng.random_bool(0.6) {
-                let head = rng.random_range(0..64.min(f.len()));
-                if rng.random_bool(0.5) {
-                    head
-                } else {
-                    f.len() - 1 - head
-                }
-            } else {
-                rng.random_range(0..f.len())
-            };
-            f[i] ^= 1 << rng.random_range(0..8);
+/// Sends `msg` on a fresh connection; the answer must be a text error containing `want`
+/// and a close with 1011.
+async fn expect_error(url: &str, want: &str, msg: Message) {
+    match send_one(url, msg).await {
+        Outcome::Error(text, code) => {
+            assert!(
+                text.contains(want),
+                "expected an error containing {want:?}, got {text:?}"
+            );
+            assert_eq!(code, Some(1011), "close code for {want:?}");
         }
-        match send_one(&url, Message::binary(f)).await {
+        other => panic!("{want:?}: expected a text error + close 1011, got {other:?}"),
+    }
+}
+
+/// `valid` with one to four random bits flipped, biased towards the structure: the first
+/// 64 bytes and the tail hold keys, headers and the state.
+fn flip_bits(valid: &[u8], rng: &mut ChaCha8Rng) -> Vec<u8> {
+    let mut f = valid.to_vec();
+    for _ in 0..rng.random_range(1..=4) {
+        let i = if rng.random_bool(0.6) {
+            let head = rng.random_range(0..64.min(f.len()));
+            if rng.random_bool(0.5) {
+                head
+            } else {
+                f.len() - 1 - head
+            }
+        } else {
+            rng.random_range(0..f.len())
+        };
+        f[i] ^= 1 << rng.random_range(0..8);
+    }
+    f
+}
+
+/// Sends 200 byte-flipped copies of `valid`: most break the framing; flips inside pixel
+/// data leave a valid request. Returns how many were errors and how many were served.
+async fn send_byte_flips(url: &str, valid: &[u8], rng: &mut ChaCha8Rng) -> (usize, usize) {
+    let (mut errors, mut served) = (0usize, 0usize);
+    for _ in 0..200 {
+        match send_one(url, Message::binary(flip_bits(valid, rng))).await {
             Outcome::Error(_, code) => {
                 assert_eq!(code, Some(1011));
                 errors += 1;
@@ -164,7 +160,13 @@ async fn mutated_frames_get_text_errors_and_close_1011() {
             Outcome::Other(o) => panic!("byte flip: neither actions nor an error: {o}"),
         }
     }
-    // Truncations and random garbage are never valid observations.
+    (errors, served)
+}
+
+/// Sends 100 truncations of `valid` and 50 frames of random garbage, never valid
+/// observations; returns how many were errors (all of them).
+async fn send_truncated_and_garbage(url: &str, valid: &[u8], rng: &mut ChaCha8Rng) -> usize {
+    let mut errors = 0usize;
     for i in 0..150 {
         let f = if i < 100 {
             valid[..rng.random_range(0..valid.len())].to_vec()
@@ -173,7 +175,7 @@ async fn mutated_frames_get_text_errors_and_close_1011() {
                 .map(|_| rng.random::<u8>())
                 .collect()
         };
-        match send_one(&url, Message::binary(f)).await {
+        match send_one(url, Message::binary(f)).await {
             Outcome::Error(_, code) => {
                 assert_eq!(code, Some(1011));
                 errors += 1;
@@ -181,6 +183,29 @@ async fn mutated_frames_get_text_errors_and_close_1011() {
             other => panic!("truncated / random frame {i}: expected an error, got {other:?}"),
         }
     }
+    errors
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn mutated_frames_get_text_errors_and_close_1011() {
+    let cfg = ServerConfig {
+        max_frame_bytes: LIMIT,
+        ..ServerConfig::default()
+    };
+    let (model, stats, srv) = start_with_stats(cfg).await;
+    let url = srv.url();
+    let seq = episode(31, 1, 32, "put the red block in the bowl");
+    let valid = obs_frame(&seq[0], vec![]);
+
+    let mut errors = 0usize;
+    for (want, msg) in targeted(&seq[0], &valid) {
+        expect_error(&url, want, msg).await;
+        errors += 1;
+    }
+    let mut rng = ChaCha8Rng::seed_from_u64(7);
+    let (flip_errors, served) = send_byte_flips(&url, &valid, &mut rng).await;
+    errors += flip_errors;
+    errors += send_truncated_and_garbage(&url, &valid, &mut rng).await;
     println!("{errors} errors, {served} byte-flipped frames still valid");
     assert!(errors >= 250, "too few frames were rejected: {errors}");
 

@@ -68,14 +68,12 @@ async fn metadata_first_then_action_chunks() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn concurrent_episodes_match_single_episode_policies() {
-    let model = tiny_model();
-    let stats = test_stats();
     // A long window so that the lock-stepped clients really share model calls.
     let cfg = ServerConfig {
         batch_window_ms: 40.0,
         ..ServerConfig::default()
     };
-    let srv = TestServer::start(model.clone(), Some(stats.clone()), cfg).await;
+    let (model, stats, srv) = start_with_stats(cfg).await;
     let seqs = [
         episode(1, 5, 32, "put the red block in the bowl"),
         episode(2, 5, 32, "open the top drawer"),
@@ -119,9 +117,7 @@ async fn concurrent_episodes_match_single_episode_policies() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn reset_and_episode_id_start_fresh_episodes() {
-    let model = tiny_model();
-    let stats = test_stats();
-    let srv = TestServer::start(model.clone(), Some(stats.clone()), ServerConfig::default()).await;
+    let (model, stats, srv) = start_with_stats(ServerConfig::default()).await;
     let seq = episode(5, 3, 32, "put the red block in the bowl");
     let want = reference(&model, Some(&stats), &seq, &[]);
 
@@ -198,8 +194,7 @@ async fn sessions_beyond_the_limit_are_refused() {
         max_sessions: 1,
         ..ServerConfig::default()
     };
-    let srv = TestServer::start(tiny_model(), None, cfg).await;
-    let (mut ws, _) = connect(&srv.url()).await;
+    let (srv, mut ws) = start_and_connect(cfg).await;
     match tokio_tungstenite::connect_async(srv.url()).await {
         Err(tokio_tungstenite::tungstenite::Error::Http(resp)) => {
             assert_eq!(resp.status().as_u16(), 503);
@@ -290,8 +285,7 @@ async fn shutdown_finishes_the_request_in_flight() {
         batch_window_ms: 400.0,
         ..ServerConfig::default()
     };
-    let srv = TestServer::start(tiny_model(), None, cfg).await;
-    let (mut ws, _) = connect(&srv.url()).await;
+    let (srv, mut ws) = start_and_connect(cfg).await;
     let seq = episode(8, 1, 32, "pick up the block");
     ws.send(Message::binary(obs_frame(&seq[0], vec![])))
         .await

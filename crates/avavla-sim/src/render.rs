@@ -213,88 +213,94 @@ impl Scene {
         }
     }
 
+    /// One object's triangles. A lit bowl, button cap or lamp face shows its glow
+    /// colour, emissive (unaffected by the light).
     fn object(&mut self, o: &Object) {
         let c = [o.pos[0], o.pos[1]];
         let z = o.pos[2];
         let lit = o.lit;
         let body = if lit { o.glow } else { o.color };
         match o.kind {
-            ObjectKind::Block => {
-                let h = BLOCK_SIZE / 2.0;
-                self.cuboid(
-                    [c[0] - h, c[1] - h, z],
-                    [c[0] + h, c[1] + h, z + BLOCK_SIZE],
-                    o.color,
-                    BOTH,
-                );
-            }
-            ObjectKind::Bowl => {
-                let inner = body.map(|v| v * 0.8);
-                self.wall(c, z, z + BOWL_H, BOWL_R, BOWL_R, body, lit, false, BOTH);
-                self.ring(c, z + BOWL_H, BOWL_INNER_R, BOWL_R, body, lit, BOTH);
-                let (zf, zt) = (z + BOWL_FLOOR, z + BOWL_H);
-                self.wall(
-                    c,
-                    zf,
-                    zt,
-                    BOWL_INNER_R,
-                    BOWL_INNER_R,
-                    inner,
-                    lit,
-                    true,
-                    BOTH,
-                );
-                self.ring(c, zf, 0.0, BOWL_INNER_R, inner, lit, BOTH);
-            }
-            ObjectKind::Button => {
-                let zb = z + BUTTON_BASE_H;
-                self.wall(c, z, zb, BUTTON_R, BUTTON_R, HOUSING, false, false, BOTH);
-                self.ring(c, zb, BUTTON_CAP_R, BUTTON_R, HOUSING, false, BOTH);
-                let zc = zb + o.cap;
-                let (r0, r1) = (BUTTON_CAP_R, BUTTON_CAP_R * 0.9);
-                self.wall(c, zb, zc, r0, r1, body, lit, false, BOTH);
-                self.ring(c, zc, 0.0, r1, body, lit, BOTH);
-            }
-            ObjectKind::Cup => {
-                let zt = z + CUP_H;
-                let knob = o.color.map(|v| v * 0.7);
-                self.wall(
-                    c,
-                    z,
-                    zt,
-                    CUP_R_BOTTOM,
-                    CUP_R_TOP,
-                    o.color,
-                    false,
-                    false,
-                    BOTH,
-                );
-                self.ring(c, zt, 0.0, CUP_R_TOP, o.color, false, BOTH);
-                self.wall(c, zt, zt + KNOB_H, KNOB_R, KNOB_R, knob, false, false, BOTH);
-                self.ring(c, zt + KNOB_H, 0.0, KNOB_R, knob, false, BOTH);
-            }
-            ObjectKind::Lamp => {
-                // An upright panel facing the robot: unlike a button it reads as "the
-                // lamp" at a glance, and its face is visible from both cameras.
-                let (hx, hy) = (LAMP_W / 2.0, LAMP_D / 2.0);
-                let (x0, x1, y0) = (c[0] - hx, c[0] + hx, c[1] - hy - 0.001);
-                self.cuboid(
-                    [x0 - 0.008, c[1] - hy, z],
-                    [x1 + 0.008, c[1] + hy, z + LAMP_H + 0.008],
-                    LAMP_BODY,
-                    BOTH,
-                );
-                let face = if lit { o.glow } else { LAMP_OFF };
-                let (za, zb) = (z + 0.008, z + LAMP_H);
-                self.quad(
-                    [[x0, y0, za], [x1, y0, za], [x1, y0, zb], [x0, y0, zb]],
-                    [0.0, -1.0, 0.0],
-                    face,
-                    lit,
-                    BOTH,
-                );
-            }
+            ObjectKind::Block => self.block(c, z, o.color),
+            ObjectKind::Bowl => self.bowl(c, z, body, lit),
+            ObjectKind::Button => self.button(c, z, o.cap, body, lit),
+            ObjectKind::Cup => self.cup(c, z, o.color),
+            ObjectKind::Lamp => self.lamp(c, z, o.glow, lit),
         }
+    }
+
+    /// A cube standing on its base centre `c` at height `z`.
+    fn block(&mut self, c: [f32; 2], z: f32, color: Rgb) {
+        let h = BLOCK_SIZE / 2.0;
+        self.cuboid(
+            [c[0] - h, c[1] - h, z],
+            [c[0] + h, c[1] + h, z + BLOCK_SIZE],
+            color,
+            BOTH,
+        );
+    }
+
+    /// Outer wall, rim, inner wall (darker) and floor.
+    fn bowl(&mut self, c: [f32; 2], z: f32, body: Rgb, lit: bool) {
+        let inner = body.map(|v| v * 0.8);
+        self.wall(c, z, z + BOWL_H, BOWL_R, BOWL_R, body, lit, false, BOTH);
+        self.ring(c, z + BOWL_H, BOWL_INNER_R, BOWL_R, body, lit, BOTH);
+        let (zf, zt) = (z + BOWL_FLOOR, z + BOWL_H);
+        self.wall(
+            c,
+            zf,
+            zt,
+            BOWL_INNER_R,
+            BOWL_INNER_R,
+            inner,
+            lit,
+            true,
+            BOTH,
+        );
+        self.ring(c, zf, 0.0, BOWL_INNER_R, inner, lit, BOTH);
+    }
+
+    /// The dark housing and, on top, the cap standing `cap` above it.
+    fn button(&mut self, c: [f32; 2], z: f32, cap: f32, body: Rgb, lit: bool) {
+        let zb = z + BUTTON_BASE_H;
+        self.wall(c, z, zb, BUTTON_R, BUTTON_R, HOUSING, false, false, BOTH);
+        self.ring(c, zb, BUTTON_CAP_R, BUTTON_R, HOUSING, false, BOTH);
+        let zc = zb + cap;
+        let (r0, r1) = (BUTTON_CAP_R, BUTTON_CAP_R * 0.9);
+        self.wall(c, zb, zc, r0, r1, body, lit, false, BOTH);
+        self.ring(c, zc, 0.0, r1, body, lit, BOTH);
+    }
+
+    /// An upside-down tapered cup with the (darker) knob the gripper grasps.
+    fn cup(&mut self, c: [f32; 2], z: f32, color: Rgb) {
+        let zt = z + CUP_H;
+        let knob = color.map(|v| v * 0.7);
+        self.wall(c, z, zt, CUP_R_BOTTOM, CUP_R_TOP, color, false, false, BOTH);
+        self.ring(c, zt, 0.0, CUP_R_TOP, color, false, BOTH);
+        self.wall(c, zt, zt + KNOB_H, KNOB_R, KNOB_R, knob, false, false, BOTH);
+        self.ring(c, zt + KNOB_H, 0.0, KNOB_R, knob, false, BOTH);
+    }
+
+    /// An upright panel facing the robot: unlike a button it reads as "the lamp" at a
+    /// glance, and its face is visible from both cameras.
+    fn lamp(&mut self, c: [f32; 2], z: f32, glow: Rgb, lit: bool) {
+        let (hx, hy) = (LAMP_W / 2.0, LAMP_D / 2.0);
+        let (x0, x1, y0) = (c[0] - hx, c[0] + hx, c[1] - hy - 0.001);
+        self.cuboid(
+            [x0 - 0.008, c[1] - hy, z],
+            [x1 + 0.008, c[1] + hy, z + LAMP_H + 0.008],
+            LAMP_BODY,
+            BOTH,
+        );
+        let face = if lit { glow } else { LAMP_OFF };
+        let (za, zb) = (z + 0.008, z + LAMP_H);
+        self.quad(
+            [[x0, y0, za], [x1, y0, za], [x1, y0, zb], [x0, y0, zb]],
+            [0.0, -1.0, 0.0],
+            face,
+            lit,
+            BOTH,
+        );
     }
 
     fn gripper(&mut self, world: &World) {

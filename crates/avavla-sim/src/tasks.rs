@@ -291,6 +291,14 @@ fn only_goal_objects(objects: Vec<Object>, goal: Goal) -> (Vec<Object>, Goal) {
     (objects, goal)
 }
 
+/// The objects, goal and instruction of one episode, as a task's scene builder samples
+/// them (before `target_only` and the cue schedule).
+struct TaskScene {
+    objects: Vec<Object>,
+    goal: Goal,
+    instruction: String,
+}
+
 /// Sample the scene of `task` for `seed`; `answer` overrides the hidden answer (taken
 /// modulo the number of candidates). `target_only` drops a fully observable task's
 /// distractors (the same layout otherwise): a scene with one candidate has a first-order
@@ -311,104 +319,22 @@ pub(crate) fn build(
     let n = task.num_candidates.max(1);
     let answer = answer.unwrap_or_else(|| hidden.random_range(0..n)) % n;
 
-    let mut colors: Vec<usize> = (0..PALETTE.len()).collect();
-    colors.shuffle(&mut layout);
-    let col = |i: usize| PALETTE[colors[i]].1;
-    let word = |i: usize| PALETTE[colors[i]].0;
-
-    use ObjectKind::*;
-    let start: Vec3 =
-        std::array::from_fn(|k| START_POS[k] + layout.random_range(-1.0..=1.0) * START_SPREAD[k]);
-    let mut gripper = Gripper {
-        pos: start,
-        open: 1.0,
-        held: None,
-    };
-    // Pressing is done with a closed gripper; those tasks start closed so that nothing
-    // has to happen while the arm is locked during a cue.
-    if matches!(
-        task.kind,
-        TaskKind::PressButton | TaskKind::LitButton | TaskKind::ColorMatch
-    ) {
-        gripper.open = 0.0;
-    }
-    let (objects, goal, instruction) = match task.kind {
-        TaskKind::PickPlace => {
-            let kinds = [Bowl, Bowl, Block, Block];
-            let pos = slot_positions(&mut layout, &GRID_SLOTS, kinds.len());
-            let objs = objects_at(&kinds, &pos, &[col(0), col(1), col(2), col(3)]);
-            let (block, bowl) = (2 + answer / 2, answer % 2);
-            let text = fill(task.kind.template(), &[word(block), word(bowl)]);
-            (objs, Goal::Place { block, bowl }, text)
-        }
+    let palette = shuffled_palette(&mut layout);
+    let mut gripper = start_gripper(task, &mut layout);
+    let scene = match task.kind {
+        TaskKind::PickPlace => pick_place(task, &mut layout, &palette, answer),
         TaskKind::PressButton | TaskKind::LiftCup => {
-            let (k, g) = if task.kind == TaskKind::PressButton {
-                (Button, Goal::Press { button: answer })
-            } else {
-                (Cup, Goal::Lift { cup: answer })
-            };
-            let kinds = [k; 3];
-            let pos = slot_positions(&mut layout, &ROW_SLOTS, kinds.len());
-            let objs = objects_at(&kinds, &pos, &[col(0), col(1), col(2)]);
-            (objs, g, fill(task.kind.template(), &[word(answer)]))
+            colored_row(task, &mut layout, &palette, answer)
         }
-        TaskKind::LitButton => {
-            let kinds = [Button; 3];
-            let pos = slot_positions(&mut layout, &ROW_SLOTS, kinds.len());
-            let mut objs = objects_at(&kinds, &pos, &[NEUTRAL; 3]);
-            objs.iter_mut().for_each(|o| o.glow = GLOW);
-            let goal = Goal::Press { button: answer };
-            (objs, goal, task.kind.template().to_string())
-        }
-        TaskKind::ShellGame => {
-            let kinds = [Cup; 3];
-            let pos = slot_positions(&mut layout, &ROW_SLOTS, kinds.len());
-            let mut objs = objects_at(&kinds, &pos, &[NEUTRAL; 3]);
-            let p = pos[answer];
-            objs.push(Object::new(Block, p[0], p[1], RED));
-            let goal = Goal::Lift { cup: answer };
-            (objs, goal, task.kind.template().to_string())
-        }
-        TaskKind::FlashBowl => {
-            let kinds = [Bowl; 3];
-            let pos = slot_positions(&mut layout, &ROW_SLOTS, kinds.len());
-            let mut objs = objects_at(&kinds, &pos, &[NEUTRAL; 3]);
-            objs.iter_mut().for_each(|o| o.glow = GLOW);
-            let mut block = Object::new(Block, start[0], start[1], RED);
-            block.pos[2] = start[2];
-            objs.push(block);
-            gripper.open = 0.0;
-            gripper.held = Some(3);
-            let goal = Goal::Place {
-                block: 3,
-                bowl: answer,
-            };
-            (objs, goal, task.kind.template().to_string())
-        }
-        TaskKind::ColorMatch => {
-            let kinds = [Button; 3];
-            let pos = slot_positions(&mut layout, &ROW_SLOTS, kinds.len());
-            // Buttons are always red, green, blue (in random places); the answer is the
-            // colour the lamp shows.
-            let mut order = [0usize, 1, 2];
-            order.shuffle(&mut layout);
-            let rgb = order.map(|i| PALETTE[i].1);
-            let mut objs = objects_at(&kinds, &pos, &rgb);
-            let button = order.iter().position(|&i| i == answer).unwrap_or(0);
-            let mut lamp = Object::new(Lamp, LAMP_POS[0], LAMP_POS[1], PALETTE[answer].1);
-            lamp.glow = PALETTE[answer].1;
-            objs.push(lamp);
-            (
-                objs,
-                Goal::Press { button },
-                task.kind.template().to_string(),
-            )
-        }
+        TaskKind::LitButton => lit_button(task, &mut layout, answer),
+        TaskKind::ShellGame => shell_game(task, &mut layout, answer),
+        TaskKind::FlashBowl => flash_bowl(task, &mut layout, answer, &mut gripper),
+        TaskKind::ColorMatch => color_match(task, &mut layout, answer),
     };
     let (objects, goal) = if target_only && task.suite == Suite::Mdp {
-        only_goal_objects(objects, goal)
+        only_goal_objects(scene.objects, scene.goal)
     } else {
-        (objects, goal)
+        (scene.objects, scene.goal)
     };
     let mut world = World {
         gripper,
@@ -419,8 +345,162 @@ pub(crate) fn build(
     Setup {
         world,
         goal,
-        instruction,
+        instruction: scene.instruction,
         answer,
+    }
+}
+
+/// [`PALETTE`] in the episode's random order: the fully observable tasks colour their
+/// objects by position in it.
+fn shuffled_palette(layout: &mut ChaCha8Rng) -> Vec<(&'static str, Rgb)> {
+    let mut colors: Vec<usize> = (0..PALETTE.len()).collect();
+    colors.shuffle(layout);
+    colors.into_iter().map(|c| PALETTE[c]).collect()
+}
+
+/// The gripper at its drawn start pose (see [`START_SPREAD`]), open unless the task is
+/// about pressing.
+fn start_gripper(task: &TaskSpec, layout: &mut ChaCha8Rng) -> Gripper {
+    let pos: Vec3 =
+        std::array::from_fn(|k| START_POS[k] + layout.random_range(-1.0..=1.0) * START_SPREAD[k]);
+    // Pressing is done with a closed gripper; those tasks start closed so that nothing
+    // has to happen while the arm is locked during a cue.
+    let pressing = matches!(
+        task.kind,
+        TaskKind::PressButton | TaskKind::LitButton | TaskKind::ColorMatch
+    );
+    Gripper {
+        pos,
+        open: if pressing { 0.0 } else { 1.0 },
+        held: None,
+    }
+}
+
+/// Two bowls and two blocks of four distinct colours on the grid; the answer picks the
+/// block (`answer / 2`) and the bowl (`answer % 2`).
+fn pick_place(
+    task: &TaskSpec,
+    layout: &mut ChaCha8Rng,
+    palette: &[(&'static str, Rgb)],
+    answer: usize,
+) -> TaskScene {
+    use ObjectKind::{Block, Bowl};
+    let kinds = [Bowl, Bowl, Block, Block];
+    let pos = slot_positions(layout, &GRID_SLOTS, kinds.len());
+    let colors: Vec<Rgb> = palette.iter().map(|&(_, c)| c).collect();
+    let objects = objects_at(&kinds, &pos, &colors);
+    let (block, bowl) = (2 + answer / 2, answer % 2);
+    let instruction = fill(task.kind.template(), &[palette[block].0, palette[bowl].0]);
+    TaskScene {
+        objects,
+        goal: Goal::Place { block, bowl },
+        instruction,
+    }
+}
+
+/// Three buttons (press_button) or cups (lift_cup) of distinct colours on the row; the
+/// instruction names the answer's colour.
+fn colored_row(
+    task: &TaskSpec,
+    layout: &mut ChaCha8Rng,
+    palette: &[(&'static str, Rgb)],
+    answer: usize,
+) -> TaskScene {
+    let (kind, goal) = if task.kind == TaskKind::PressButton {
+        (ObjectKind::Button, Goal::Press { button: answer })
+    } else {
+        (ObjectKind::Cup, Goal::Lift { cup: answer })
+    };
+    let kinds = [kind; 3];
+    let pos = slot_positions(layout, &ROW_SLOTS, kinds.len());
+    let colors: Vec<Rgb> = palette[..3].iter().map(|&(_, c)| c).collect();
+    TaskScene {
+        objects: objects_at(&kinds, &pos, &colors),
+        goal,
+        instruction: fill(task.kind.template(), &[palette[answer].0]),
+    }
+}
+
+/// Three identical candidates of `kind` on the row, in [`NEUTRAL`] (the memory tasks'
+/// candidates, which only the cue tells apart), and their positions.
+fn neutral_row(layout: &mut ChaCha8Rng, kind: ObjectKind) -> (Vec<Object>, Vec<[f32; 2]>) {
+    let kinds = [kind; 3];
+    let pos = slot_positions(layout, &ROW_SLOTS, kinds.len());
+    (objects_at(&kinds, &pos, &[NEUTRAL; 3]), pos)
+}
+
+/// Three identical buttons; the answer's glows during the cue.
+fn lit_button(task: &TaskSpec, layout: &mut ChaCha8Rng, answer: usize) -> TaskScene {
+    let (mut objects, _) = neutral_row(layout, ObjectKind::Button);
+    objects.iter_mut().for_each(|o| o.glow = GLOW);
+    TaskScene {
+        objects,
+        goal: Goal::Press { button: answer },
+        instruction: task.kind.template().to_string(),
+    }
+}
+
+/// Three identical cups, the answer's above a red block (the schedule lowers them).
+fn shell_game(task: &TaskSpec, layout: &mut ChaCha8Rng, answer: usize) -> TaskScene {
+    let (mut objects, pos) = neutral_row(layout, ObjectKind::Cup);
+    let p = pos[answer];
+    objects.push(Object::new(ObjectKind::Block, p[0], p[1], RED));
+    TaskScene {
+        objects,
+        goal: Goal::Lift { cup: answer },
+        instruction: task.kind.template().to_string(),
+    }
+}
+
+/// Three identical bowls (the answer's glows during the cue) and a red block that the
+/// closed `gripper` already holds at its start pose.
+fn flash_bowl(
+    task: &TaskSpec,
+    layout: &mut ChaCha8Rng,
+    answer: usize,
+    gripper: &mut Gripper,
+) -> TaskScene {
+    let (mut objects, _) = neutral_row(layout, ObjectKind::Bowl);
+    objects.iter_mut().for_each(|o| o.glow = GLOW);
+    let start = gripper.pos;
+    let mut block = Object::new(ObjectKind::Block, start[0], start[1], RED);
+    block.pos[2] = start[2];
+    objects.push(block);
+    gripper.open = 0.0;
+    gripper.held = Some(3);
+    TaskScene {
+        objects,
+        goal: Goal::Place {
+            block: 3,
+            bowl: answer,
+        },
+        instruction: task.kind.template().to_string(),
+    }
+}
+
+/// The three buttons and the signal lamp of `color_match`.
+fn color_match(task: &TaskSpec, layout: &mut ChaCha8Rng, answer: usize) -> TaskScene {
+    let kinds = [ObjectKind::Button; 3];
+    let pos = slot_positions(layout, &ROW_SLOTS, kinds.len());
+    // Buttons are always red, green, blue (in random places); the answer is the
+    // colour the lamp shows.
+    let mut order = [0usize, 1, 2];
+    order.shuffle(layout);
+    let rgb = order.map(|i| PALETTE[i].1);
+    let mut objects = objects_at(&kinds, &pos, &rgb);
+    let button = order.iter().position(|&i| i == answer).unwrap_or(0);
+    let mut lamp = Object::new(
+        ObjectKind::Lamp,
+        LAMP_POS[0],
+        LAMP_POS[1],
+        PALETTE[answer].1,
+    );
+    lamp.glow = PALETTE[answer].1;
+    objects.push(lamp);
+    TaskScene {
+        objects,
+        goal: Goal::Press { button },
+        instruction: task.kind.template().to_string(),
     }
 }
 
@@ -428,6 +508,11 @@ pub(crate) fn build(
 /// (the block is visible under one of them), lowered together, down from frame 6 on.
 fn cup_hover(t: usize) -> f32 {
     0.12 * ((6.0 - t as f32) / 4.0).clamp(0.0, 1.0)
+}
+
+/// The objects of `kind`, in scene order.
+fn of_kind(objects: &mut [Object], kind: ObjectKind) -> impl Iterator<Item = &mut Object> {
+    objects.iter_mut().filter(move |o| o.kind == kind)
 }
 
 /// Scripted, answer-driven state for frame `t` (the cue). After the cue phase it leaves
@@ -441,21 +526,12 @@ pub(crate) fn apply_schedule(task: &TaskSpec, world: &mut World, t: usize, answe
             } else {
                 ObjectKind::Bowl
             };
-            for (i, o) in world
-                .objects
-                .iter_mut()
-                .filter(|o| o.kind == kind)
-                .enumerate()
-            {
+            for (i, o) in of_kind(&mut world.objects, kind).enumerate() {
                 o.lit = cue && i == answer;
             }
         }
         TaskKind::ColorMatch => {
-            for o in world
-                .objects
-                .iter_mut()
-                .filter(|o| o.kind == ObjectKind::Lamp)
-            {
+            for o in of_kind(&mut world.objects, ObjectKind::Lamp) {
                 o.lit = cue;
             }
         }

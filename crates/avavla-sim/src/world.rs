@@ -245,6 +245,15 @@ impl World {
     /// sanitised), `close` the gripper command.
     pub fn step(&mut self, delta: [f32; 3], close: bool) {
         let g_prev = self.gripper.open;
+        let p = self.move_gripper(delta, close);
+        self.grasp_or_release(g_prev, p);
+        self.settle_objects(p);
+    }
+
+    /// Opens or closes the gripper by one [`GRIP_SPEED`] towards the command and moves
+    /// the fingertip by `delta`, within the bounds and not through a surface; returns the
+    /// new fingertip position.
+    fn move_gripper(&mut self, delta: [f32; 3], close: bool) -> Vec3 {
         let target = if close { 0.0 } else { 1.0 };
         let g = &mut self.gripper;
         g.open = if target > g.open {
@@ -263,7 +272,12 @@ impl World {
         // teleport.
         p[2] = p[2].max(self.floor_at(p).min(prev_z));
         self.gripper.pos = p;
+        p
+    }
 
+    /// Grasps as the gripper closes past half-open (it was `g_prev` open before this
+    /// step), releases as it opens, and carries the held object to the fingertip `p`.
+    fn grasp_or_release(&mut self, g_prev: f32, p: Vec3) {
         // Grasp on the closing edge only, so that an already-closed gripper sweeping over
         // a block does not pick it up.
         if self.gripper.held.is_none() && g_prev >= 0.5 && self.gripper.open < 0.5 {
@@ -279,7 +293,11 @@ impl World {
                 _ => p,
             };
         }
+    }
 
+    /// Free blocks and cups fall towards their resting height; a button's cap follows a
+    /// fingertip at `p` pushing it down, and latches as pressed once pushed deep enough.
+    fn settle_objects(&mut self, p: Vec3) {
         for i in 0..self.objects.len() {
             let o = &self.objects[i];
             match o.kind {

@@ -4,6 +4,14 @@ use avavla_sim::{Env, SimConfig, TASKS};
 
 const SEEDS: u64 = 50;
 
+/// Steps `env` with the scripted expert's actions until the episode ends.
+fn run_expert(env: &mut Env) {
+    while !env.is_done() {
+        let a = env.expert_action();
+        env.step(&a);
+    }
+}
+
 #[test]
 fn expert_succeeds_on_every_task() {
     let cfg = SimConfig::default();
@@ -13,10 +21,7 @@ fn expert_succeeds_on_every_task() {
         let mut lens = Vec::new();
         for seed in 0..SEEDS {
             let mut env = Env::new(task, seed, &cfg);
-            while !env.is_done() {
-                let a = env.expert_action();
-                env.step(&a);
-            }
+            run_expert(&mut env);
             if env.is_success() {
                 ok += 1;
                 lens.push(env.t());
@@ -53,10 +58,7 @@ fn every_answer_is_solvable() {
             for seed in 0..5 {
                 let mut env = Env::with_answer(task, seed, &cfg, answer);
                 assert_eq!(env.answer(), answer);
-                while !env.is_done() {
-                    let a = env.expert_action();
-                    env.step(&a);
-                }
+                run_expert(&mut env);
                 assert!(
                     env.is_success(),
                     "{} seed {seed} answer {answer}",
@@ -99,10 +101,7 @@ fn target_only_scenes_keep_the_goal_objects_and_stay_solvable() {
                 }
                 Suite::Memory => assert_eq!(kept, a.world().objects.len()),
             }
-            while !b.is_done() {
-                let act = b.expert_action();
-                b.step(&act);
-            }
+            run_expert(&mut b);
             assert!(
                 b.is_success(),
                 "{} seed {seed}: expert failed alone",

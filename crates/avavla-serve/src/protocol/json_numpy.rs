@@ -46,13 +46,6 @@ pub fn decode_body(bytes: &[u8]) -> Result<ActBody, ProtocolError> {
 
 /// `path` locates errors in the document (`full_image: ...`).
 pub fn decode(v: serde_json::Value, path: &str) -> Result<Value, ProtocolError> {
-    let at = |msg: String| {
-        if path.is_empty() {
-            ProtocolError::new(msg)
-        } else {
-            ProtocolError::new(format!("{path}: {msg}"))
-        }
-    };
     Ok(match v {
         serde_json::Value::Null => Value::Nil,
         serde_json::Value::Bool(b) => Value::Bool(b),
@@ -66,16 +59,12 @@ pub fn decode(v: serde_json::Value, path: &str) -> Result<Value, ProtocolError> 
             }
         }
         serde_json::Value::String(s) => Value::Str(s),
-        serde_json::Value::Array(items) => Value::Array(
-            items
-                .into_iter()
-                .enumerate()
-                .map(|(i, x)| decode(x, &format!("{path}[{i}]")))
-                .collect::<Result<_, _>>()?,
-        ),
+        serde_json::Value::Array(items) => super::decode_list(items, path, decode)?,
         serde_json::Value::Object(o) => {
             if o.contains_key("__numpy__") {
-                return array(&o).map(Value::NdArray).map_err(|e| at(e.0));
+                return array(&o)
+                    .map(Value::NdArray)
+                    .map_err(|e| ProtocolError::at(path, e.0));
             }
             let mut out = Vec::with_capacity(o.len());
             for (k, v) in o {

@@ -21,6 +21,17 @@ impl ProtocolError {
     pub fn new(msg: impl Into<String>) -> Self {
         Self(msg.into())
     }
+
+    /// `msg` prefixed with the `path` in the document it is about (`observation/image:
+    /// ...`); at the top level (`path` empty) `msg` alone.
+    pub(crate) fn at(path: &str, msg: impl Into<String>) -> Self {
+        let msg = msg.into();
+        if path.is_empty() {
+            Self(msg)
+        } else {
+            Self(format!("{path}: {msg}"))
+        }
+    }
 }
 
 /// Element types of numpy arrays that can carry observations (numpy's `dtype.kind` +
@@ -275,7 +286,6 @@ fn f16_to_f64(h: u16) -> f64 {
     }
 }
 
-/// `(224, 224, 3)`, the way numpy prints a shape.
 /// Array dimensions from a decoded list (JSON or msgpack), each a non-negative integer.
 pub fn parse_shape<T: fmt::Display>(
     dims: &[T],
@@ -294,6 +304,20 @@ pub fn parse_shape<T: fmt::Display>(
         .collect()
 }
 
+/// A decoded list: each item decoded by `decode` with the error path `path[i]`.
+pub(crate) fn decode_list<T>(
+    items: Vec<T>,
+    path: &str,
+    decode: impl Fn(T, &str) -> Result<Value, ProtocolError>,
+) -> Result<Value, ProtocolError> {
+    let values = items
+        .into_iter()
+        .enumerate()
+        .map(|(i, x)| decode(x, &format!("{path}[{i}]")))
+        .collect::<Result<_, _>>()?;
+    Ok(Value::Array(values))
+}
+
 /// The error path of `key` inside the map at `path` ("" at the top level).
 pub(crate) fn child_path(path: &str, key: &str) -> String {
     if path.is_empty() {
@@ -303,6 +327,7 @@ pub(crate) fn child_path(path: &str, key: &str) -> String {
     }
 }
 
+/// `(224, 224, 3)`, the way numpy prints a shape.
 pub fn shape_str(shape: &[usize]) -> String {
     match shape {
         [] => "()".to_string(),

@@ -49,13 +49,7 @@ fn map_get<'a>(entries: &'a [(Mp, Mp)], key: &str) -> Option<&'a Mp> {
 
 /// `path` is where in the document we are, for error messages (`observation/image: ...`).
 fn convert(v: Mp, path: &str) -> Result<Value, ProtocolError> {
-    let at = |msg: String| {
-        if path.is_empty() {
-            ProtocolError::new(msg)
-        } else {
-            ProtocolError::new(format!("{path}: {msg}"))
-        }
-    };
+    let at = |msg: String| ProtocolError::at(path, msg);
     Ok(match v {
         Mp::Nil => Value::Nil,
         Mp::Boolean(b) => Value::Bool(b),
@@ -71,13 +65,7 @@ fn convert(v: Mp, path: &str) -> Result<Value, ProtocolError> {
             None => return Err(at("string is not valid UTF-8".into())),
         },
         Mp::Binary(b) => Value::Bytes(b),
-        Mp::Array(items) => Value::Array(
-            items
-                .into_iter()
-                .enumerate()
-                .map(|(i, x)| convert(x, &format!("{path}[{i}]")))
-                .collect::<Result<_, _>>()?,
-        ),
+        Mp::Array(items) => super::decode_list(items, path, convert)?,
         Mp::Map(entries) => {
             if map_get(&entries, "__ndarray__").is_some() {
                 return ndarray(entries).map(Value::NdArray).map_err(|e| at(e.0));

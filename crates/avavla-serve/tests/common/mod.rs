@@ -98,6 +98,24 @@ impl TestServer {
     }
 }
 
+/// A server on the `tiny` model with [`test_stats`] and `config`, with the model and the
+/// statistics that [`reference`] needs.
+pub async fn start_with_stats(
+    config: ServerConfig,
+) -> (Arc<VlaModel>, UnnormStatistics, TestServer) {
+    let model = tiny_model();
+    let stats = test_stats();
+    let srv = TestServer::start(model.clone(), Some(stats.clone()), config).await;
+    (model, stats, srv)
+}
+
+/// A server on the `tiny` model without statistics, and a websocket session on it.
+pub async fn start_and_connect(config: ServerConfig) -> (TestServer, Ws) {
+    let srv = TestServer::start(tiny_model(), None, config).await;
+    let (ws, _) = connect(&srv.url()).await;
+    (srv, ws)
+}
+
 /// One observation of a test episode: images already at the model size (so the test's
 /// expectation needs no resizing), raw state in robot units, prompt.
 #[derive(Debug, Clone)]
