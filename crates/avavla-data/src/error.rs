@@ -5,6 +5,10 @@
 
 use std::path::{Path, PathBuf};
 
+use arrow::error::ArrowError;
+use avavla_fs::FsError;
+use parquet::errors::ParquetError;
+
 /// Errors of the dataset reader, writer, window sampler and statistics.
 #[derive(Debug, thiserror::Error)]
 pub enum DataError {
@@ -12,21 +16,10 @@ pub enum DataError {
     #[error("{}: missing ({what})", path.display())]
     MissingFile { path: PathBuf, what: String },
 
-    /// Reading, writing or renaming failed at the operating-system level.
-    #[error("{}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-
-    /// A JSON file that does not parse at all.
-    #[error("{}: invalid JSON: {source}", path.display())]
-    Json {
-        path: PathBuf,
-        #[source]
-        source: serde_json::Error,
-    },
+    /// Reading, writing or renaming failed at the operating-system level, or a JSON file
+    /// does not parse at all.
+    #[error(transparent)]
+    Fs(#[from] FsError),
 
     /// A required key of a JSON document is absent.
     #[error("{}: missing key \"{key}\"", path.display())]
@@ -130,10 +123,11 @@ pub type Result<T, E = DataError> = std::result::Result<T, E>;
 
 impl DataError {
     pub(crate) fn io(path: &Path, source: std::io::Error) -> Self {
-        DataError::Io {
-            path: path.to_path_buf(),
-            source,
-        }
+        DataError::Fs(FsError::io(path, source))
+    }
+
+    pub(crate) fn json(path: &Path, source: serde_json::Error) -> Self {
+        DataError::Fs(FsError::json(path, source))
     }
 
     pub(crate) fn invalid(
@@ -155,5 +149,39 @@ impl DataError {
             context: context.into(),
             message: message.into(),
         }
+    }
+}
+
+/// Maps a failure to open or read `path`: a missing file becomes [`DataError::MissingFile`]
+/// saying `what` it is, anything else an I/O error.
+pub(crate) fn missing_or_io<'a>(
+    path: &'a Path,
+    what: &'a str,
+) -> impl FnOnce(std::io::Error) -> DataError + 'a {
+    move |e| {
+        if e.kind() == std::io::ErrorKind::NotFound {
+            DataError::MissingFile {
+                path: path.to_path_buf(),
+                what: what.into(),
+            }
+        } else {
+            DataError::io(path, e)
+        }
+    }
+}
+
+/// Maps a parquet failure on `path` to [`DataError::Parquet`].
+pub(crate) fn parquet_error(path: &Path) -> impl Fn(ParquetError) -> DataError + '_ {
+    |source| DataError::Parquet {
+        path: path.to_path_buf(),
+        source,
+    }
+}
+
+/// Maps an Arrow failure on `path` to [`DataError::Arrow`].
+pub(crate) fn arrow_error(path: &Path) -> impl Fn(ArrowError) -> DataError + '_ {
+    |source| DataError::Arrow {
+        path: path.to_path_buf(),
+        source,
     }
 }

@@ -10,7 +10,6 @@
 //! - [`error`]: the error type; every message names the file and the field.
 
 pub mod error;
-mod fsutil;
 pub mod lerobot;
 pub mod stats;
 pub mod windows;
@@ -19,5 +18,5 @@ pub use error::{DataError, Result};
 pub use lerobot::reader::{Dataset, EpisodeData, ReadOptions, RgbImage};
 pub use lerobot::writer::{CameraSpec, FrameRecord, LeRobotWriter, WriterConfig};
 pub use lerobot::{Feature, FeatureMap, Info};
-pub use stats::{DatasetStatistics, FeatureStats, UnnormStatistics};
+pub use stats::{DatasetStatistics, FeatureStats, UnnormStatistics, STATISTICS_FILE};
 pub use windows::{Window, WindowConfig, WindowRef, WindowSampler, WindowStep};

@@ -20,13 +20,15 @@ use std::path::Path;
 
 use serde::{Deserialize, Serialize};
 
+use crate::error::missing_or_io;
 use crate::error::{DataError, Result};
-use crate::fsutil::write_atomic;
-use crate::lerobot::missing_or_io;
 use crate::lerobot::reader::Dataset;
 
 /// The `1e-8` OpenVLA adds to `q99 - q01` so that constant dimensions do not divide by 0.
 pub const NORM_EPS: f64 = 1e-8;
+
+/// The statistics' file name, next to a trained checkpoint (OpenVLA's name).
+pub const STATISTICS_FILE: &str = "dataset_statistics.json";
 
 /// The `q`-quantile (`0 <= q <= 1`) of ascending `sorted` values, with numpy's default
 /// linear interpolation. Returns NaN for an empty slice.
@@ -269,10 +271,7 @@ impl DatasetStatistics {
         let text =
             std::fs::read_to_string(path).map_err(missing_or_io(path, "dataset statistics"))?;
         let mut stats: DatasetStatistics =
-            serde_json::from_str(&text).map_err(|source| DataError::Json {
-                path: path.to_path_buf(),
-                source,
-            })?;
+            serde_json::from_str(&text).map_err(|e| DataError::json(path, e))?;
         for (key, entry) in &mut stats.0 {
             entry.action.validate(path, &format!("{key}.action"))?;
             entry.proprio.validate(path, &format!("{key}.proprio"))?;
@@ -282,11 +281,6 @@ impl DatasetStatistics {
 
     /// Writes the file atomically (temporary sibling, then rename).
     pub fn save(&self, path: impl AsRef<Path>) -> Result<()> {
-        let path = path.as_ref();
-        let text = serde_json::to_string_pretty(self).map_err(|source| DataError::Json {
-            path: path.to_path_buf(),
-            source,
-        })?;
-        write_atomic(path, text.as_bytes())
+        Ok(avavla_fs::write_json(path.as_ref(), self)?)
     }
 }

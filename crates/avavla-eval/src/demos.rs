@@ -4,12 +4,9 @@
 use std::path::Path;
 
 use anyhow::Context;
-use avavla_data::{CameraSpec, FrameRecord, LeRobotWriter};
-use avavla_sim::{record_expert_episode, SimConfig, Suite, CAMERA_NAMES};
+use avavla_sim::dataset::{add_episode, dataset_writer};
+use avavla_sim::{record_expert_episode, SimConfig, Suite};
 use indicatif::{ProgressBar, ProgressStyle};
-
-/// Control rate written to `info.json` (LIBERO's).
-pub const FPS: f64 = 10.0;
 
 /// Seeds of demonstration episodes start here; evaluation uses disjoint seeds.
 pub const DEMO_SEED_BASE: u64 = 0;
@@ -25,17 +22,7 @@ pub fn write_demos(
 ) -> anyhow::Result<usize> {
     let tasks: Vec<_> = suites.iter().flat_map(|s| s.tasks()).collect();
     anyhow::ensure!(!tasks.is_empty(), "no tasks selected");
-    let cameras: Vec<CameraSpec> = CAMERA_NAMES
-        .iter()
-        .map(|c| {
-            CameraSpec::new(
-                format!("observation.images.{c}"),
-                sim.image_size,
-                sim.image_size,
-            )
-        })
-        .collect();
-    let mut writer = LeRobotWriter::create(out, FPS, &cameras, 8, 7)
+    let mut writer = dataset_writer(out, sim.image_size)
         .with_context(|| format!("creating dataset {}", out.display()))?;
     let bar = if progress {
         ProgressBar::new(episodes as u64).with_style(
@@ -55,17 +42,7 @@ pub fn write_demos(
             task.name,
             DEMO_SEED_BASE + i as u64
         );
-        let frames: Vec<FrameRecord> = episode
-            .frames
-            .into_iter()
-            .map(|f| FrameRecord {
-                images: f.images,
-                state: f.proprio.to_vec(),
-                action: f.action.to_vec(),
-            })
-            .collect();
-        frames_written += frames.len();
-        writer.add_episode(&episode.instruction, &frames)?;
+        frames_written += add_episode(&mut writer, episode)?;
         bar.inc(1);
     }
     writer.finish()?;

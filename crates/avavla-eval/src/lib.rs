@@ -21,10 +21,7 @@ pub mod strip;
 use std::path::Path;
 
 use anyhow::Context;
-use avavla_data::{DatasetStatistics, UnnormStatistics};
-
-/// File of the normalisation statistics kept next to a trained checkpoint.
-pub const STATISTICS_FILE: &str = "dataset_statistics.json";
+use avavla_data::{DatasetStatistics, UnnormStatistics, STATISTICS_FILE};
 
 /// The statistics stored next to a checkpoint: `key`, or the file's only key.
 pub fn checkpoint_statistics_for(

@@ -39,10 +39,12 @@ pub struct BenchReport {
     pub rows: Vec<BenchRow>,
 }
 
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct BenchOptions {
     /// Timed steps per row (after one warm-up step).
     pub iters: usize,
+    /// Where the models and the GEMM run.
+    pub device: Device,
 }
 
 fn median(mut xs: Vec<f64>) -> f64 {
@@ -73,9 +75,9 @@ pub fn random_observation(cfg: &VlaConfig, seed: u64) -> Observation {
 }
 
 /// GFLOP/s of a plain (m x k) @ (k x n) f32 product, median of `iters`.
-pub fn gemm_gflops(m: usize, k: usize, n: usize, iters: usize) -> Result<f64> {
-    let a = Tensor::randn(0f32, 1.0, (m, k), &Device::Cpu)?;
-    let b = Tensor::randn(0f32, 1.0, (k, n), &Device::Cpu)?;
+pub fn gemm_gflops(m: usize, k: usize, n: usize, iters: usize, dev: &Device) -> Result<f64> {
+    let a = Tensor::randn(0f32, 1.0, (m, k), dev)?;
+    let b = Tensor::randn(0f32, 1.0, (k, n), dev)?;
     a.matmul(&b)?;
     let times = (0..iters.max(3))
         .map(|_| {
@@ -130,7 +132,7 @@ pub fn run(
     opts: BenchOptions,
     mut on_row: impl FnMut(&BenchRow),
 ) -> Result<BenchReport> {
-    let dev = Device::Cpu;
+    let dev = &opts.device;
     let mut full = cfg.clone();
     full.use_ava = true;
     full.state_init = true;
@@ -145,7 +147,7 @@ pub fn run(
         let mut variant = full.clone();
         variant.use_ava = ava;
         variant.state_init = ava;
-        let model = VlaModel::random(&variant, tokenizer.clone(), 0, &dev)?;
+        let model = VlaModel::random(&variant, tokenizer.clone(), 0, dev)?;
         for &ratio in ratios {
             let row = measure_step(&model, &obs, ratio, opts.iters)?;
             seq_len = seq_len.max(row.seq_len);
@@ -153,7 +155,13 @@ pub fn run(
             rows.push(row);
         }
     }
-    let gemm_peak_gflops = gemm_gflops(seq_len.max(256), cfg.llm.hidden, cfg.llm.mlp_hidden, 10)?;
+    let gemm_peak_gflops = gemm_gflops(
+        seq_len.max(256),
+        cfg.llm.hidden,
+        cfg.llm.mlp_hidden,
+        10,
+        dev,
+    )?;
     Ok(BenchReport {
         preset: cfg.name.clone(),
         params,

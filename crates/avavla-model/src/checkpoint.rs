@@ -246,42 +246,6 @@ pub fn varmap_tensors(varmap: &VarMap) -> HashMap<String, Tensor> {
         .collect()
 }
 
-/// Writes a directory atomically: `fill` writes into a hidden temporary sibling, which then
-/// replaces `dir`. Used for model checkpoints and training checkpoints alike.
-pub fn write_dir_atomically(dir: &Path, fill: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
-    let parent = dir
-        .parent()
-        .filter(|p| !p.as_os_str().is_empty())
-        .unwrap_or(Path::new("."));
-    std::fs::create_dir_all(parent).map_err(|e| ModelError::io(parent, e))?;
-    let name = dir
-        .file_name()
-        .ok_or_else(|| ModelError::Checkpoint {
-            dir: dir.to_path_buf(),
-            message: "not a directory name".into(),
-        })?
-        .to_string_lossy()
-        .to_string();
-    let tmp = parent.join(format!(".{name}.partial-{}", std::process::id()));
-    if tmp.exists() {
-        std::fs::remove_dir_all(&tmp).map_err(|e| ModelError::io(&tmp, e))?;
-    }
-    std::fs::create_dir_all(&tmp).map_err(|e| ModelError::io(&tmp, e))?;
-    if let Err(e) = fill(&tmp) {
-        let _ = std::fs::remove_dir_all(&tmp);
-        return Err(e);
-    }
-    if dir.exists() {
-        let old = parent.join(format!(".{name}.old-{}", std::process::id()));
-        std::fs::rename(dir, &old).map_err(|e| ModelError::io(dir, e))?;
-        std::fs::rename(&tmp, dir).map_err(|e| ModelError::io(dir, e))?;
-        std::fs::remove_dir_all(&old).map_err(|e| ModelError::io(&old, e))?;
-    } else {
-        std::fs::rename(&tmp, dir).map_err(|e| ModelError::io(dir, e))?;
-    }
-    Ok(())
-}
-
 /// Writes config, weights and tokenizer into `dir` atomically.
 pub fn save_checkpoint(
     dir: &Path,
@@ -289,13 +253,13 @@ pub fn save_checkpoint(
     tensors: &HashMap<String, Tensor>,
     tokenizer: &PromptTokenizer,
 ) -> Result<()> {
-    write_dir_atomically(dir, |tmp| {
+    avavla_fs::write_dir(dir, |tmp| {
         write_checkpoint_files(tmp, cfg, tensors, tokenizer)
     })
 }
 
 /// The files of a checkpoint, written into an existing directory (callers that add files
-/// of their own, like the trainer, use this inside [`write_dir_atomically`]).
+/// of their own, like the trainer, use this inside [`avavla_fs::write_dir`]).
 pub fn write_checkpoint_files(
     dir: &Path,
     cfg: &VlaConfig,

@@ -13,12 +13,8 @@ pub enum ModelError {
     Observation(String),
     #[error("checkpoint {}: {message}", dir.display())]
     Checkpoint { dir: PathBuf, message: String },
-    #[error("{}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
+    #[error(transparent)]
+    Fs(#[from] avavla_fs::FsError),
     #[error("tokenizer: {0}")]
     Tokenizer(String),
     #[error("{0}")]
@@ -31,9 +27,6 @@ pub type Result<T> = std::result::Result<T, ModelError>;
 
 impl ModelError {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        ModelError::Io {
-            path: path.into(),
-            source,
-        }
+        ModelError::Fs(avavla_fs::FsError::io(path, source))
     }
 }

@@ -28,16 +28,14 @@ use std::path::Path;
 use std::sync::Arc;
 
 use anyhow::Context;
-use avavla_data::{DatasetStatistics, UnnormStatistics};
+use avavla_data::{DatasetStatistics, UnnormStatistics, STATISTICS_FILE};
 use avavla_model::VlaModel;
+use candle_core::Device;
 
 pub use error::{RequestError, ServeError};
 pub use observation::ObservationMapping;
 pub use options::{ServeOptions, ServerConfig};
 pub use server::{Server, ShutdownHandle};
-
-/// File name of the normalisation statistics inside a checkpoint directory.
-pub const STATISTICS_FILE: &str = "dataset_statistics.json";
 
 /// Picks one entry of a statistics file: `key` when given, else the only entry.
 pub fn select_statistics(
@@ -61,17 +59,16 @@ pub fn select_statistics(
     }
 }
 
-/// Loads a checkpoint directory on the CPU and its statistics when present (a missing
+/// Loads a checkpoint directory onto `device` and its statistics when present (a missing
 /// file is logged as a warning: actions are then served normalised).
 pub fn load_checkpoint(
     dir: &Path,
     unnorm_key: Option<&str>,
+    device: &Device,
 ) -> Result<(Arc<VlaModel>, Option<UnnormStatistics>), ServeError> {
-    let model = VlaModel::load(dir, &candle_core::Device::Cpu).map_err(|source| {
-        ServeError::Checkpoint {
-            dir: dir.to_path_buf(),
-            source: Box::new(source),
-        }
+    let model = VlaModel::load(dir, device).map_err(|source| ServeError::Checkpoint {
+        dir: dir.to_path_buf(),
+        source: Box::new(source),
     })?;
     let path = dir.join(STATISTICS_FILE);
     let stats = if path.exists() {
@@ -124,24 +121,26 @@ pub async fn shutdown_signal() {
     }
 }
 
-/// `avavla serve`: loads `opts.checkpoint`, listens on `opts.host:opts.port` and serves
-/// until SIGINT / SIGTERM, finishing the requests in flight.
-pub async fn serve(opts: ServeOptions) -> anyhow::Result<()> {
-    serve_until(opts, shutdown_signal()).await
+/// `avavla serve`: loads `opts.checkpoint` onto `device`, listens on `opts.host:opts.port`
+/// and serves until SIGINT / SIGTERM, finishing the requests in flight.
+pub async fn serve(opts: ServeOptions, device: Device) -> anyhow::Result<()> {
+    serve_until(opts, device, shutdown_signal()).await
 }
 
 /// [`serve`] with the stop condition given by the caller instead of the signals.
 pub async fn serve_until(
     opts: ServeOptions,
+    device: Device,
     stop: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     let config = opts.server_config()?;
     config.validate()?;
     let dir = opts.checkpoint.clone();
     let key = opts.unnorm_key.clone();
-    let (model, stats) = tokio::task::spawn_blocking(move || load_checkpoint(&dir, key.as_deref()))
-        .await
-        .context("checkpoint loading task failed")??;
+    let (model, stats) =
+        tokio::task::spawn_blocking(move || load_checkpoint(&dir, key.as_deref(), &device))
+            .await
+            .context("checkpoint loading task failed")??;
     tracing::info!(
         checkpoint = %opts.checkpoint.display(),
         model = %model.config().name,

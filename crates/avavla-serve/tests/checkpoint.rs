@@ -6,19 +6,18 @@ mod common;
 
 use std::collections::BTreeMap;
 
-use avavla_data::DatasetStatistics;
+use avavla_data::{DatasetStatistics, STATISTICS_FILE};
 use avavla_model::checkpoint::{init_model, save_checkpoint, varmap_tensors};
 use avavla_model::{PromptTokenizer, VlaConfig};
-use avavla_serve::{
-    load_checkpoint, serve_until, ServeError, ServeOptions, ServerConfig, STATISTICS_FILE,
-};
+use avavla_serve::{load_checkpoint, serve_until, ServeError, ServeOptions, ServerConfig};
+use candle_core::Device;
 use common::*;
 
 fn write_checkpoint(dir: &std::path::Path, keys: &[&str]) {
     let cfg = VlaConfig::preset("tiny").unwrap();
     let tok = PromptTokenizer::word_level(WORDS.iter().copied()).unwrap();
     // Seed 0, as tiny_model(): the saved weights are the in-memory model's.
-    let (_, varmap) = init_model(&cfg, &tok, 0, &candle_core::Device::Cpu).unwrap();
+    let (_, varmap) = init_model(&cfg, &tok, 0, &Device::Cpu).unwrap();
     save_checkpoint(dir, &cfg, &varmap_tensors(&varmap), &tok).unwrap();
     if !keys.is_empty() {
         let stats = DatasetStatistics(
@@ -35,7 +34,7 @@ async fn serves_a_checkpoint_directory() {
     let tmp = tempfile::tempdir().unwrap();
     let dir = tmp.path().join("ck");
     write_checkpoint(&dir, &["libero_spatial"]);
-    let (model, stats) = load_checkpoint(&dir, None).unwrap();
+    let (model, stats) = load_checkpoint(&dir, None, &Device::Cpu).unwrap();
     let stats = stats.expect("statistics loaded");
     assert_eq!(stats, test_stats());
     assert_eq!(model.config().name, "tiny");
@@ -62,7 +61,7 @@ async fn serves_a_checkpoint_directory() {
         server: ServerConfig::default(),
     };
     let stop = tokio::time::sleep(std::time::Duration::from_millis(200));
-    tokio::time::timeout(TIMEOUT, serve_until(opts, stop))
+    tokio::time::timeout(TIMEOUT, serve_until(opts, Device::Cpu, stop))
         .await
         .unwrap()
         .unwrap();
@@ -73,13 +72,20 @@ fn unnorm_key_selection() {
     let tmp = tempfile::tempdir().unwrap();
     let two = tmp.path().join("two");
     write_checkpoint(&two, &["a", "b"]);
-    let e = load_checkpoint(&two, None).unwrap_err().to_string();
+    let e = load_checkpoint(&two, None, &Device::Cpu)
+        .unwrap_err()
+        .to_string();
     assert!(
         e.contains("has 2 entries (a, b); choose one with --unnorm-key"),
         "{e}"
     );
-    assert!(load_checkpoint(&two, Some("b")).unwrap().1.is_some());
-    let e = load_checkpoint(&two, Some("c")).unwrap_err().to_string();
+    assert!(load_checkpoint(&two, Some("b"), &Device::Cpu)
+        .unwrap()
+        .1
+        .is_some());
+    let e = load_checkpoint(&two, Some("c"), &Device::Cpu)
+        .unwrap_err()
+        .to_string();
     assert!(
         e.contains("\"c\" is not in dataset_statistics.json (keys: a, b)"),
         "{e}"
@@ -88,13 +94,16 @@ fn unnorm_key_selection() {
     // Without statistics the model is served normalised (a warning, not an error).
     let none = tmp.path().join("none");
     write_checkpoint(&none, &[]);
-    assert!(load_checkpoint(&none, None).unwrap().1.is_none());
+    assert!(load_checkpoint(&none, None, &Device::Cpu)
+        .unwrap()
+        .1
+        .is_none());
     assert!(matches!(
-        load_checkpoint(&none, Some("a")),
+        load_checkpoint(&none, Some("a"), &Device::Cpu),
         Err(ServeError::Config(_))
     ));
     assert!(matches!(
-        load_checkpoint(&tmp.path().join("missing"), None),
+        load_checkpoint(&tmp.path().join("missing"), None, &Device::Cpu),
         Err(ServeError::Checkpoint { .. })
     ));
 }

@@ -28,6 +28,7 @@
 //! - [`expert`]: the scripted expert (privileged state, no internal state).
 //! - [`reach`]: reaching scenes for pretraining (not an evaluation task).
 //! - `env` (re-exported here): [`Env`], observations, and demonstration recording.
+//! - [`dataset`]: recorded episodes written as a LeRobot dataset.
 //!
 //! Conventions: action `[dx, dy, dz, droll, dpitch, dyaw, gripper]`, translations in
 //! `[-1, 1]` scaled by [`SimConfig::max_step`] metres per step, rotations ignored,
@@ -36,6 +37,7 @@
 //! `u8`. One env step is one frame; a policy that outputs chunks of 8 actions sees
 //! frames 0, 8, 16, ...
 
+pub mod dataset;
 pub mod expert;
 pub mod reach;
 pub mod render;

@@ -14,7 +14,8 @@
 use std::path::Path;
 use std::process::Command;
 
-use avavla_data::{CameraSpec, Dataset, FeatureMap, FrameRecord, LeRobotWriter};
+use avavla_data::{Dataset, FeatureMap};
+use avavla_sim::dataset::{add_episode, dataset_writer};
 use avavla_sim::{record_expert_episode, SimConfig, Suite};
 use avavla_train::{train_dataset, TrainConfig, TrainOptions};
 
@@ -58,25 +59,11 @@ fn main() -> Result<(), Box<dyn std::error::Error>> {
 
 fn record_dataset(dir: &Path, episodes: usize) -> Result<(), Box<dyn std::error::Error>> {
     let sim = SimConfig::default();
-    let s = sim.image_size;
-    let cams = [
-        CameraSpec::new("observation.images.image", s, s),
-        CameraSpec::new("observation.images.wrist_image", s, s),
-    ];
-    let mut writer = LeRobotWriter::create(dir, 10.0, &cams, 8, 7)?;
+    let mut writer = dataset_writer(dir, sim.image_size)?;
     let tasks = Suite::Mdp.tasks();
     for e in 0..episodes {
         let ep = record_expert_episode(&tasks[e % tasks.len()], e as u64, &sim);
-        let frames: Vec<FrameRecord> = ep
-            .frames
-            .iter()
-            .map(|f| FrameRecord {
-                images: f.images.clone(),
-                state: f.proprio.to_vec(),
-                action: f.action.to_vec(),
-            })
-            .collect();
-        writer.add_episode(&ep.instruction, &frames)?;
+        add_episode(&mut writer, ep)?;
     }
     writer.finish()?;
     Ok(())

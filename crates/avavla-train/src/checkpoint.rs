@@ -21,7 +21,7 @@
 //! Without LoRA a step folder is itself a loadable model checkpoint. With LoRA its
 //! `model.safetensors` holds base weights plus adapters (see [`crate::lora`]), which
 //! `VlaModel::load` refuses; `OUT/final/` is always merged. Every folder is written
-//! through `write_dir_atomically` (a hidden sibling renamed into place when complete), so
+//! through `avavla_fs::write_dir` (a hidden sibling renamed into place when complete), so
 //! a crash or a failed write leaves the previous checkpoints as they were and never a
 //! partial one under a `step-*` name; `latest` is updated (atomically, by rename) only
 //! after the folder is in place, and old folders are pruned only after that. Hidden
@@ -30,21 +30,20 @@
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
-use avavla_data::DatasetStatistics;
-use avavla_model::checkpoint::{write_checkpoint_files, write_dir_atomically};
-use avavla_model::ModelError;
+use avavla_data::{DatasetStatistics, STATISTICS_FILE};
+use avavla_model::checkpoint::{read_config_and_tokenizer, write_checkpoint_files, WEIGHTS_FILE};
 use candle_core::{Device, Tensor};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainError};
 use crate::grounding::{self, GroundingHead};
+use crate::lora::{merge_tensors, AdapterConfig, ADAPTER_CONFIG_FILE};
 use crate::optim::Optimizer;
-use crate::params::{load_safetensors, ParamStore};
+use crate::params::{check_parameters, load_safetensors, ParamStore};
 
 pub const CHECKPOINTS_DIR: &str = "checkpoints";
 pub const LATEST_FILE: &str = "latest";
 pub const FINAL_DIR: &str = "final";
-pub const STATS_FILE: &str = "dataset_statistics.json";
 pub const OPTIMIZER_FILE: &str = "optimizer.safetensors";
 pub const TRAINER_STATE_FILE: &str = "trainer_state.json";
 /// Version of the trainer_state.json layout.
@@ -82,12 +81,7 @@ pub struct TrainerState {
 
 impl TrainerState {
     fn load(path: &Path) -> Result<Self> {
-        let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
-        let state: TrainerState =
-            serde_json::from_str(&text).map_err(|source| TrainError::Json {
-                path: path.to_path_buf(),
-                source,
-            })?;
+        let state: TrainerState = avavla_fs::read_json(path)?;
         if state.format != STATE_FORMAT {
             return Err(TrainError::checkpoint(
                 path,
@@ -120,27 +114,6 @@ fn step_of(name: &str) -> Option<usize> {
     name.strip_prefix("step-")?.parse().ok()
 }
 
-/// Runs `fill` through the model crate's atomic directory writer, keeping the trainer's
-/// own error (the writer's closure has to return a model error).
-pub(crate) fn write_atomically(dir: &Path, fill: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
-    let mut inner = None;
-    let res = write_dir_atomically(dir, |tmp| {
-        fill(tmp).map_err(|e| {
-            let message = e.to_string();
-            inner = Some(e);
-            ModelError::Checkpoint {
-                dir: tmp.to_path_buf(),
-                message,
-            }
-        })
-    });
-    match (res, inner) {
-        (Ok(()), _) => Ok(()),
-        (Err(_), Some(e)) => Err(e),
-        (Err(e), None) => Err(e.into()),
-    }
-}
-
 /// The files of a training checkpoint, written into the (temporary) folder `dir`.
 fn write_snapshot_files(dir: &Path, s: &Snapshot) -> Result<()> {
     let store = s.store;
@@ -153,7 +126,7 @@ fn write_snapshot_files(dir: &Path, s: &Snapshot) -> Result<()> {
     if let Some(adapter) = store.adapter_config() {
         adapter.save(dir)?;
     }
-    s.stats.save(dir.join(STATS_FILE))?;
+    s.stats.save(dir.join(STATISTICS_FILE))?;
     if let Some(head) = s.grounding {
         let path = dir.join(grounding::HEAD_FILE);
         candle_core::safetensors::save(&head.tensors(), &path)
@@ -163,15 +136,14 @@ fn write_snapshot_files(dir: &Path, s: &Snapshot) -> Result<()> {
     candle_core::safetensors::save(&s.optimizer.state_tensors(), &opt_path)
         .map_err(|e| TrainError::checkpoint(&opt_path, e.to_string()))?;
     let state_path = dir.join(TRAINER_STATE_FILE);
-    let text = serde_json::to_string_pretty(s.state).expect("TrainerState serialises");
-    std::fs::write(&state_path, text).map_err(|e| TrainError::io(&state_path, e))
+    Ok(avavla_fs::write_json(&state_path, s.state)?)
 }
 
 /// Writes the checkpoint of `snapshot.state.step`, points `latest` at it and removes all
 /// but the newest `keep_last` step folders. Returns the new folder.
 pub fn save(out: &Path, snapshot: &Snapshot, keep_last: usize) -> Result<PathBuf> {
     let dir = step_dir(out, snapshot.state.step);
-    write_atomically(&dir, |tmp| write_snapshot_files(tmp, snapshot))?;
+    avavla_fs::write_dir(&dir, |tmp| write_snapshot_files(tmp, snapshot))?;
     let root = out.join(CHECKPOINTS_DIR);
     let name = dir
         .file_name()
@@ -179,9 +151,7 @@ pub fn save(out: &Path, snapshot: &Snapshot, keep_last: usize) -> Result<PathBuf
         .to_string_lossy()
         .to_string();
     let latest = root.join(LATEST_FILE);
-    let tmp = root.join(format!(".{LATEST_FILE}.tmp"));
-    std::fs::write(&tmp, format!("{name}\n")).map_err(|e| TrainError::io(&tmp, e))?;
-    std::fs::rename(&tmp, &latest).map_err(|e| TrainError::io(&latest, e))?;
+    avavla_fs::write_file(&latest, format!("{name}\n").as_bytes())?;
     let mut steps = list_steps(&root)?;
     steps.sort_unstable();
     let excess = steps.len().saturating_sub(keep_last.max(1));
@@ -225,7 +195,7 @@ pub fn remove_partial_writes(out: &Path) -> Result<()> {
     for entry in std::fs::read_dir(&root).map_err(|e| TrainError::io(&root, e))? {
         let entry = entry.map_err(|e| TrainError::io(&root, e))?;
         let name = entry.file_name().to_string_lossy().to_string();
-        if name.starts_with(".step-") && entry.path().is_dir() {
+        if avavla_fs::is_leftover_dir(&name, "step-") && entry.path().is_dir() {
             let p = entry.path();
             tracing::info!(
                 "removing the leftover of an interrupted write: {}",
@@ -284,7 +254,7 @@ pub fn restore(dir: &Path, device: &Device) -> Result<Restored> {
     let state = TrainerState::load(&state_path)?;
     let store = ParamStore::from_checkpoint_dir(dir, device)?;
     let optimizer_tensors = load_safetensors(&dir.join(OPTIMIZER_FILE), device)?;
-    let stats = DatasetStatistics::load(dir.join(STATS_FILE))?;
+    let stats = DatasetStatistics::load(dir.join(STATISTICS_FILE))?;
     let head = dir.join(grounding::HEAD_FILE);
     let grounding = head
         .is_file()
@@ -303,12 +273,40 @@ pub fn restore(dir: &Path, device: &Device) -> Result<Restored> {
 pub fn write_final(out: &Path, store: &ParamStore, stats: &DatasetStatistics) -> Result<PathBuf> {
     let dir = out.join(FINAL_DIR);
     let tensors = store.merged_tensors()?;
-    write_atomically(&dir, |tmp| {
+    avavla_fs::write_dir(&dir, |tmp| -> Result<()> {
         write_checkpoint_files(tmp, store.config(), &tensors, store.tokenizer())?;
-        stats.save(tmp.join(STATS_FILE))?;
+        stats.save(tmp.join(STATISTICS_FILE))?;
         Ok(())
     })?;
     Ok(dir)
+}
+
+/// Turns a LoRA training checkpoint into a plain model checkpoint at `out_dir` (config,
+/// merged weights, tokenizer, and `dataset_statistics.json` when the source has one),
+/// loadable by `VlaModel::load`. Written atomically.
+pub fn merge(checkpoint_dir: &Path, out_dir: &Path) -> Result<()> {
+    let adapter = AdapterConfig::load(checkpoint_dir)?.ok_or_else(|| {
+        TrainError::checkpoint(
+            checkpoint_dir,
+            format!("no {ADAPTER_CONFIG_FILE}: not a LoRA checkpoint (nothing to merge)"),
+        )
+    })?;
+    let (cfg, tokenizer) = read_config_and_tokenizer(checkpoint_dir)?;
+    let weights = checkpoint_dir.join(WEIGHTS_FILE);
+    let tensors = candle_core::safetensors::load(&weights, &Device::Cpu).map_err(|e| {
+        TrainError::checkpoint(&weights, format!("not a readable safetensors file: {e}"))
+    })?;
+    let merged = merge_tensors(tensors, adapter.scale(), checkpoint_dir)?;
+    check_parameters(&cfg, &merged, &weights)?;
+    let stats = checkpoint_dir.join(STATISTICS_FILE);
+    avavla_fs::write_dir(out_dir, |tmp| {
+        write_checkpoint_files(tmp, &cfg, &merged, &tokenizer)?;
+        if stats.exists() {
+            let to = tmp.join(STATISTICS_FILE);
+            std::fs::copy(&stats, &to).map_err(|e| TrainError::io(to, e))?;
+        }
+        Ok(())
+    })
 }
 
 #[cfg(test)]
@@ -379,7 +377,7 @@ mod tests {
             state: &second,
             ..snapshot
         };
-        let err = write_atomically(&step_dir(out, 2), |tmp| {
+        let err = avavla_fs::write_dir(&step_dir(out, 2), |tmp| {
             write_snapshot_files(tmp, &snapshot)?;
             Err(TrainError::checkpoint(tmp, "simulated failure"))
         })

@@ -6,6 +6,7 @@
 use std::path::PathBuf;
 
 use avavla_data::DataError;
+use avavla_fs::FsError;
 use avavla_model::ModelError;
 
 #[derive(Debug, thiserror::Error)]
@@ -22,19 +23,8 @@ pub enum TrainError {
     #[error("checkpoint {}: {message}", path.display())]
     Checkpoint { path: PathBuf, message: String },
 
-    #[error("{}: {source}", path.display())]
-    Io {
-        path: PathBuf,
-        #[source]
-        source: std::io::Error,
-    },
-
-    #[error("{}: invalid JSON: {source}", path.display())]
-    Json {
-        path: PathBuf,
-        #[source]
-        source: serde_json::Error,
-    },
+    #[error(transparent)]
+    Fs(#[from] FsError),
 
     #[error(transparent)]
     Data(#[from] DataError),
@@ -50,10 +40,7 @@ pub type Result<T, E = TrainError> = std::result::Result<T, E>;
 
 impl TrainError {
     pub(crate) fn io(path: impl Into<PathBuf>, source: std::io::Error) -> Self {
-        TrainError::Io {
-            path: path.into(),
-            source,
-        }
+        TrainError::Fs(FsError::io(path, source))
     }
 
     pub(crate) fn checkpoint(path: impl Into<PathBuf>, message: impl Into<String>) -> Self {

@@ -6,10 +6,11 @@
 //! for bit, JSONL metrics and a PNG of the curves.
 //!
 //! Modules: [`config`] (the TOML config), [`batch`] (dataset -> window tensors),
-//! [`loss`] (objective and unroll), [`grounding`] (the colour-word grounding loss), [`optim`] (AdamW, Muon, schedule, clipping), [`params`]
-//! (trained / frozen parameters, the model builder), [`lora`] (adapters and `merge`),
-//! [`checkpoint`] (training checkpoints and resume), [`trainer`] (the loop), [`metrics`]
-//! (the metrics log), [`plot`] (the curves), [`error`].
+//! [`loss`] (objective and unroll), [`grounding`] (the colour-word grounding loss),
+//! [`optim`] (AdamW, Muon, schedule, clipping), [`params`] (trained / frozen parameters,
+//! the model builder), [`lora`] (adapters), [`checkpoint`] (training checkpoints, resume
+//! and `merge`), [`trainer`] (the loop), [`metrics`] (the metrics log), [`plot`] (the
+//! curves), [`error`].
 //!
 //! Entry points for a CLI: [`train`] (`avavla train --config FILE --data DIR --out DIR
 //! [--resume]`, with [`TrainConfig::load`]) and [`merge`] (`avavla merge --checkpoint DIR
@@ -29,8 +30,8 @@ pub mod plot;
 pub mod probe;
 pub mod trainer;
 
+pub use checkpoint::merge;
 pub use config::{DataConfig, LoraConfig, LoraGroup, ModelSource, TrainConfig};
 pub use error::{Result, TrainError};
-pub use lora::merge;
 pub use metrics::Metrics;
 pub use trainer::{train, train_dataset, TrainOptions, TrainSummary};

@@ -1,5 +1,5 @@
 //! LoRA without touching the model code: which weights are adapted, the adapter maths, the
-//! adapter config file, and `merge`.
+//! adapter config file, and the merged tensors ([`crate::checkpoint::merge`] writes them).
 //!
 //! An adapted linear weight `X.weight` (out x in) gets two trainable matrices,
 //! `X.lora_A.weight` (rank x in, uniform in +-1/sqrt(in), PEFT's default) and
@@ -17,15 +17,13 @@
 //! model names plus the adapters under the `lora_A` / `lora_B` names, and
 //! `adapter_config.json` gives `r` (PEFT's key for the rank), `lora_alpha` and the groups. Because of the adapter
 //! tensors, `VlaModel::load` refuses such a directory (unexpected tensors) instead of
-//! silently loading the base model; [`merge`] turns it into a plain checkpoint.
+//! silently loading the base model; [`crate::checkpoint::merge`] turns it into a plain
+//! checkpoint.
 
 use std::collections::HashMap;
 use std::path::Path;
 
-use avavla_model::checkpoint::{
-    read_config_and_tokenizer, write_checkpoint_files, write_dir_atomically, WEIGHTS_FILE,
-};
-use candle_core::{Device, Tensor};
+use candle_core::Tensor;
 use serde::{Deserialize, Serialize};
 
 use crate::config::{LoraConfig, LoraGroup};
@@ -85,7 +83,7 @@ pub fn adapter_names(weight: &str) -> (String, String) {
 }
 
 /// W' = W + scale * lora_B lora_A. The one place the adapted weight is computed: training, the
-/// unmerged model and [`merge`] all call it, so merged weights are bit-identical to the
+/// unmerged model and [`crate::checkpoint::merge`] all call it, so merged weights are bit-identical to the
 /// ones the LoRA model ran with.
 pub fn adapted_weight(
     w: &Tensor,
@@ -131,12 +129,7 @@ impl AdapterConfig {
         if !path.exists() {
             return Ok(None);
         }
-        let text = std::fs::read_to_string(&path).map_err(|e| TrainError::io(&path, e))?;
-        let cfg: AdapterConfig =
-            serde_json::from_str(&text).map_err(|source| TrainError::Json {
-                path: path.clone(),
-                source,
-            })?;
+        let cfg: AdapterConfig = avavla_fs::read_json(&path)?;
         if cfg.rank == 0 {
             return Err(TrainError::checkpoint(&path, "r must be at least 1"));
         }
@@ -176,38 +169,6 @@ pub fn merge_tensors(
         ));
     }
     Ok(tensors)
-}
-
-/// Turns a LoRA training checkpoint into a plain model checkpoint at `out_dir` (config,
-/// merged weights, tokenizer, and `dataset_statistics.json` when the source has one),
-/// loadable by `VlaModel::load`. Written atomically.
-pub fn merge(checkpoint_dir: &Path, out_dir: &Path) -> Result<()> {
-    let adapter = AdapterConfig::load(checkpoint_dir)?.ok_or_else(|| {
-        TrainError::checkpoint(
-            checkpoint_dir,
-            format!("no {ADAPTER_CONFIG_FILE}: not a LoRA checkpoint (nothing to merge)"),
-        )
-    })?;
-    let (cfg, tokenizer) = read_config_and_tokenizer(checkpoint_dir)?;
-    let weights = checkpoint_dir.join(WEIGHTS_FILE);
-    let tensors = candle_core::safetensors::load(&weights, &Device::Cpu).map_err(|e| {
-        TrainError::checkpoint(&weights, format!("not a readable safetensors file: {e}"))
-    })?;
-    let merged = merge_tensors(tensors, adapter.scale(), checkpoint_dir)?;
-    crate::params::check_parameters(&cfg, &merged, &weights)?;
-    let stats = checkpoint_dir.join(crate::checkpoint::STATS_FILE);
-    write_dir_atomically(out_dir, |tmp| {
-        write_checkpoint_files(tmp, &cfg, &merged, &tokenizer)?;
-        if stats.exists() {
-            let to = tmp.join(crate::checkpoint::STATS_FILE);
-            std::fs::copy(&stats, &to).map_err(|e| avavla_model::ModelError::Io {
-                path: to.clone(),
-                source: e,
-            })?;
-        }
-        Ok(())
-    })?;
-    Ok(())
 }
 
 #[cfg(test)]

@@ -146,12 +146,7 @@ pub fn read_metrics(path: &Path) -> Result<Vec<Metrics>> {
     let text = std::fs::read_to_string(path).map_err(|e| TrainError::io(path, e))?;
     text.lines()
         .filter(|l| !l.trim().is_empty())
-        .map(|l| {
-            serde_json::from_str(l).map_err(|source| TrainError::Json {
-                path: path.to_path_buf(),
-                source,
-            })
-        })
+        .map(|l| serde_json::from_str(l).map_err(|e| avavla_fs::FsError::json(path, e).into()))
         .collect()
 }
 

@@ -644,7 +644,7 @@ fn broken_or_interrupted_checkpoints_never_load_wrong() {
     eprintln!("{err}");
     assert!(err.contains("changed: lr"), "{err}");
 
-    // A killed writer's hidden leftover (as write_dir_atomically names them) is ignored
+    // A killed writer's hidden leftover (as avavla_fs::write_dir names them) is ignored
     // and removed; the run resumes from step 2.
     let leftover = out.join("checkpoints/.step-000004.partial-4242");
     std::fs::create_dir_all(&leftover).unwrap();

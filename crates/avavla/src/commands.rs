@@ -19,7 +19,7 @@ pub fn default_tokenizer() -> anyhow::Result<PromptTokenizer> {
 }
 
 /// The device every command computes on: the CPU (a CUDA build chooses its device here).
-fn device() -> Device {
+pub fn device() -> Device {
     Device::Cpu
 }
 
@@ -127,7 +127,10 @@ pub fn bench(args: BenchArgs) -> anyhow::Result<()> {
     let report = bench::run(
         &cfg,
         &tokenizer,
-        BenchOptions { iters: args.iters },
+        BenchOptions {
+            iters: args.iters,
+            device: device(),
+        },
         |row| {
             if !args.json {
                 println!("{}", line(row));

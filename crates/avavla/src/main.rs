@@ -73,6 +73,8 @@ fn main() -> anyhow::Result<()> {
         Command::Sim(SimCommand::Demos(args)) => commands::demos(args),
         Command::Eval(args) => commands::eval(args),
         Command::Quickstart(args) => commands::quickstart(args),
-        Command::Serve(opts) => tokio::runtime::Runtime::new()?.block_on(avavla_serve::serve(opts)),
+        Command::Serve(opts) => {
+            tokio::runtime::Runtime::new()?.block_on(avavla_serve::serve(opts, commands::device()))
+        }
     }
 }

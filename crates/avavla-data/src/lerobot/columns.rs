@@ -21,7 +21,8 @@ use arrow::datatypes::{
 use parquet::arrow::arrow_reader::ParquetRecordBatchReaderBuilder;
 use parquet::arrow::ProjectionMask;
 
-use super::{arrow_error, arrow_type_name, missing_or_io, parquet_error};
+use super::arrow_type_name;
+use crate::error::{arrow_error, missing_or_io, parquet_error};
 use crate::error::{DataError, Result};
 
 /// Opens `path` as a parquet file; `what` says in the error what a missing file is.

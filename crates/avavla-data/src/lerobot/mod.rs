@@ -22,8 +22,6 @@ use std::collections::BTreeMap;
 use std::path::Path;
 
 use arrow::datatypes::DataType;
-use arrow::error::ArrowError;
-use parquet::errors::ParquetError;
 use serde::{Deserialize, Serialize};
 use serde_json::{Map, Value};
 
@@ -142,10 +140,7 @@ impl Info {
             });
         }
         let text = std::fs::read_to_string(path).map_err(|e| DataError::io(path, e))?;
-        let value: Value = serde_json::from_str(&text).map_err(|source| DataError::Json {
-            path: path.to_path_buf(),
-            source,
-        })?;
+        let value: Value = serde_json::from_str(&text).map_err(|e| DataError::json(path, e))?;
         Info::from_json(path, &value)
     }
 
@@ -491,40 +486,6 @@ pub(crate) fn kind(v: &Value) -> String {
         Value::String(s) => format!("the string \"{s}\""),
         Value::Array(_) => "a list".into(),
         Value::Object(_) => "an object".into(),
-    }
-}
-
-/// Maps a failure to open or read `path`: a missing file becomes [`DataError::MissingFile`]
-/// saying `what` it is, anything else [`DataError::Io`].
-pub(crate) fn missing_or_io<'a>(
-    path: &'a Path,
-    what: &'a str,
-) -> impl FnOnce(std::io::Error) -> DataError + 'a {
-    move |e| {
-        if e.kind() == std::io::ErrorKind::NotFound {
-            DataError::MissingFile {
-                path: path.to_path_buf(),
-                what: what.into(),
-            }
-        } else {
-            DataError::io(path, e)
-        }
-    }
-}
-
-/// Maps a parquet failure on `path` to [`DataError::Parquet`].
-pub(crate) fn parquet_error(path: &Path) -> impl Fn(ParquetError) -> DataError + '_ {
-    |source| DataError::Parquet {
-        path: path.to_path_buf(),
-        source,
-    }
-}
-
-/// Maps an Arrow failure on `path` to [`DataError::Arrow`].
-pub(crate) fn arrow_error(path: &Path) -> impl Fn(ArrowError) -> DataError + '_ {
-    |source| DataError::Arrow {
-        path: path.to_path_buf(),
-        source,
     }
 }
 

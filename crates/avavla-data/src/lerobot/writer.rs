@@ -32,13 +32,12 @@ use parquet::file::properties::WriterProperties;
 use serde_json::{json, Map, Value};
 
 use super::{
-    arrow_error, format_template, parquet_error, Feature, Info, CODEBASE_VERSION,
-    DEFAULT_CHUNKS_SIZE, DEFAULT_DATA_PATH, DEFAULT_EPISODES_PATH, INDEX_COLUMNS, INFO_PATH,
-    STATS_PATH, TASKS_PATH,
+    format_template, Feature, Info, CODEBASE_VERSION, DEFAULT_CHUNKS_SIZE, DEFAULT_DATA_PATH,
+    DEFAULT_EPISODES_PATH, INDEX_COLUMNS, INFO_PATH, STATS_PATH, TASKS_PATH,
 };
-use crate::error::{DataError, Result};
-use crate::fsutil::{create_parent, rename, temp_path, write_atomic};
+use crate::error::{arrow_error, parquet_error, DataError, Result};
 use crate::stats::meta::{PixelStats, VectorStats};
+use avavla_fs::{create_parent, rename, temp_path};
 
 /// One camera of the dataset: its feature key and image size.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -479,7 +478,7 @@ impl LeRobotWriter {
         self.write_episodes()?;
         self.write_stats()?;
         let info = self.info();
-        write_json(&self.root.join(INFO_PATH), &info.to_json())?;
+        avavla_fs::write_json(&self.root.join(INFO_PATH), &info.to_json())?;
         Ok(info)
     }
 
@@ -618,7 +617,10 @@ impl LeRobotWriter {
             let col: Vec<f64> = self.all_index.iter().map(|r| r[i]).collect();
             obj.insert(name.to_string(), VectorStats::compute(&col, 1).to_json());
         }
-        write_json(&self.root.join(STATS_PATH), &Value::Object(obj))
+        Ok(avavla_fs::write_json(
+            &self.root.join(STATS_PATH),
+            &Value::Object(obj),
+        )?)
     }
 }
 
@@ -715,15 +717,6 @@ impl Columns {
     }
 }
 
-/// Writes `value` as pretty-printed JSON, through a temporary sibling and a rename.
-fn write_json(path: &Path, value: &Value) -> Result<()> {
-    let text = serde_json::to_string_pretty(value).map_err(|source| DataError::Json {
-        path: path.to_path_buf(),
-        source,
-    })?;
-    write_atomic(path, text.as_bytes())
-}
-
 /// Writes one record batch as a snappy-compressed parquet file, through a temporary
 /// sibling and a rename.
 fn write_parquet(path: &Path, schema: Schema, columns: Vec<ArrayRef>) -> Result<()> {
@@ -743,5 +736,5 @@ fn write_parquet(path: &Path, schema: Schema, columns: Vec<ArrayRef>) -> Result<
     writer.write(&batch).map_err(&parquet_err)?;
     let file = writer.into_inner().map_err(&parquet_err)?;
     file.sync_all().map_err(|e| DataError::io(&tmp, e))?;
-    rename(&tmp, path)
+    Ok(rename(&tmp, path)?)
 }

@@ -5,7 +5,8 @@
 
 use std::path::{Path, PathBuf};
 
-use avavla_data::{CameraSpec, Dataset, FeatureMap, FrameRecord, LeRobotWriter};
+use avavla_data::{Dataset, FeatureMap};
+use avavla_sim::dataset::{add_episode, dataset_writer};
 use avavla_sim::{record_expert_episode, SimConfig, Suite};
 use avavla_train::TrainConfig;
 
@@ -33,17 +34,13 @@ pub fn sim_dataset(dir: &Path, episodes: usize, frames: usize, image_size: usize
         image_size,
         ..SimConfig::default()
     };
-    let cams = [
-        CameraSpec::new("observation.images.image", image_size, image_size),
-        CameraSpec::new("observation.images.wrist_image", image_size, image_size),
-    ];
-    let mut writer = LeRobotWriter::create(dir, 10.0, &cams, 8, 7).unwrap();
+    let mut writer = dataset_writer(dir, image_size).unwrap();
     let tasks = Suite::Mdp.tasks();
     let mut k = 0u64;
     for _ in 0..episodes {
         // Some tasks' expert episodes are short; take (task, seed) pairs in turn until
         // one is long enough.
-        let ep = loop {
+        let mut ep = loop {
             let ep = record_expert_episode(&tasks[k as usize % tasks.len()], k, &sim);
             k += 1;
             if ep.frames.len() >= frames {
@@ -51,15 +48,8 @@ pub fn sim_dataset(dir: &Path, episodes: usize, frames: usize, image_size: usize
             }
             assert!(k < 1000, "no sim episode of {frames} frames");
         };
-        let records: Vec<FrameRecord> = ep.frames[..frames]
-            .iter()
-            .map(|f| FrameRecord {
-                images: f.images.clone(),
-                state: f.proprio.to_vec(),
-                action: f.action.to_vec(),
-            })
-            .collect();
-        writer.add_episode(&ep.instruction, &records).unwrap();
+        ep.frames.truncate(frames);
+        add_episode(&mut writer, ep).unwrap();
     }
     writer.finish().unwrap();
     dir.to_path_buf()
