@@ -16,10 +16,8 @@ use avavla_sim::reach::reach_scene;
 use avavla_sim::world::World;
 use avavla_sim::{observe_world, Env, Goal, SimConfig, Suite};
 use avavla_train::probe::{ProbeBatch, Scene};
-use avavla_train::Result;
 
 use crate::closed_loop::camera_images;
-use candle_core::{Device, Tensor};
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
@@ -74,24 +72,18 @@ impl Scene for SimScenes {
         crate::ablation::sim_colours()
     }
 
-    fn draw(
-        &mut self,
-        rng: &mut ChaCha8Rng,
-        cfg: &VlaConfig,
-        batch: usize,
-        dev: &Device,
-    ) -> Result<ProbeBatch> {
+    fn draw(&mut self, rng: &mut ChaCha8Rng, cfg: &VlaConfig, batch: usize) -> ProbeBatch {
         let sim = SimConfig {
             image_size: cfg.image_size,
             target_only: *self == SimScenes::MdpTargetOnly,
             ..SimConfig::default()
         };
         let mut observations = Vec::with_capacity(batch);
-        let mut targets = Vec::with_capacity(batch * 2);
+        let mut targets = Vec::with_capacity(batch);
         for _ in 0..batch {
             let (world, instruction, named) = self.sample(rng, &sim);
             let (obj, tip) = (world.objects[named].pos, world.gripper.pos);
-            targets.extend([(obj[0] - tip[0]) / SCALE, (obj[1] - tip[1]) / SCALE]);
+            targets.push([(obj[0] - tip[0]) / SCALE, (obj[1] - tip[1]) / SCALE]);
             let o = observe_world(&world, &sim);
             observations.push(Observation {
                 images: camera_images(&o),
@@ -99,10 +91,10 @@ impl Scene for SimScenes {
                 instruction,
             });
         }
-        Ok(ProbeBatch {
+        ProbeBatch {
             observations,
-            targets: Tensor::from_vec(targets, (batch, 2), dev)?,
+            targets,
             target_token: None,
-        })
+        }
     }
 }

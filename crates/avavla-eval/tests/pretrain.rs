@@ -51,10 +51,8 @@ fn pretrain_writes_a_loadable_checkpoint_and_learns_on_reaching_scenes() {
 fn reach_scene_targets_are_offsets_to_the_named_object() {
     let cfg = base_config().unwrap();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
-    let b = SimScenes::Reach
-        .draw(&mut rng, &cfg, 8, &Device::Cpu)
-        .unwrap();
-    let t = b.targets.to_vec2::<f32>().unwrap();
+    let b = SimScenes::Reach.draw(&mut rng, &cfg, 8);
+    let t = &b.targets;
     assert!(t.iter().flatten().all(|v| v.abs() <= 2.0), "{t:?}");
     assert!(
         t.iter().any(|r| r[0] < 0.0) && t.iter().any(|r| r[0] > 0.0),

@@ -28,11 +28,8 @@ const LN_EPS: f64 = 1e-6;
 struct RotaryAttention {
     norm_q: LayerNorm,
     norm_kv: LayerNorm,
-    q_proj: Linear,
-    k_proj: Linear,
-    v_proj: Linear,
+    qkv: ops::RotaryQkv,
     o_proj: Linear,
-    heads: usize,
 }
 
 impl RotaryAttention {
@@ -40,11 +37,8 @@ impl RotaryAttention {
         Ok(Self {
             norm_q: LayerNorm::new(vb.pp("norm_q"), dim, LN_EPS)?,
             norm_kv: LayerNorm::new(vb.pp("norm_kv"), dim, LN_EPS)?,
-            q_proj: Linear::new(vb.pp("q_proj"), dim, dim, true)?,
-            k_proj: Linear::new(vb.pp("k_proj"), dim, dim, true)?,
-            v_proj: Linear::new(vb.pp("v_proj"), dim, dim, true)?,
+            qkv: ops::RotaryQkv::new(&vb, dim, (heads, heads, dim / heads), true)?,
             o_proj: Linear::new(vb.pp("o_proj"), dim, dim, true)?,
-            heads,
         })
     }
 
@@ -58,11 +52,7 @@ impl RotaryAttention {
     ) -> Result<Tensor> {
         let q_in = self.norm_q.forward(query)?;
         let kv_in = self.norm_kv.forward(context)?;
-        let q = ops::split_heads(&self.q_proj.forward(&q_in)?, self.heads)?;
-        let k = ops::split_heads(&self.k_proj.forward(&kv_in)?, self.heads)?;
-        let v = ops::split_heads(&self.v_proj.forward(&kv_in)?, self.heads)?;
-        let q = ops::apply_rope(&q, &q_rope.0, &q_rope.1)?;
-        let k = ops::apply_rope(&k, &k_rope.0, &k_rope.1)?;
+        let (q, k, v) = self.qkv.forward(&q_in, &kv_in, q_rope, k_rope)?;
         let out = ops::attention(&q, &k, &v, None)?;
         query + self.o_proj.forward(&ops::merge_heads(&out)?)?
     }

@@ -186,15 +186,10 @@ impl VlaConfig {
     }
 
     pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
-        let cfg: Self = toml::from_str(text).map_err(|e| ModelError::Config {
-            origin: origin.to_string(),
-            message: e.to_string(),
-        })?;
-        cfg.validate().map_err(|message| ModelError::Config {
+        parse_toml(text, Self::validate).map_err(|message| ModelError::Config {
             origin: origin.to_string(),
             message,
-        })?;
-        Ok(cfg)
+        })
     }
 
     pub fn to_toml(&self) -> String {
@@ -305,4 +300,16 @@ impl VlaConfig {
             Err(problems.join("; "))
         }
     }
+}
+
+/// Parses a TOML document into a config and checks it with `validate`; the message says
+/// what does not parse or which settings are wrong (every config type of avavla reads its
+/// files this way).
+pub fn parse_toml<T: serde::de::DeserializeOwned>(
+    text: &str,
+    validate: impl FnOnce(&T) -> std::result::Result<(), String>,
+) -> std::result::Result<T, String> {
+    let cfg: T = toml::from_str(text).map_err(|e| e.to_string())?;
+    validate(&cfg)?;
+    Ok(cfg)
 }

@@ -16,17 +16,13 @@ use crate::ops::{self, Linear, RmsNorm};
 
 #[derive(Debug, Clone)]
 struct DecoderLayer {
-    q_proj: Linear,
-    k_proj: Linear,
-    v_proj: Linear,
+    qkv: ops::RotaryQkv,
     o_proj: Linear,
     gate_proj: Linear,
     up_proj: Linear,
     down_proj: Linear,
     input_layernorm: RmsNorm,
     post_attention_layernorm: RmsNorm,
-    heads: usize,
-    kv_heads: usize,
 }
 
 impl DecoderLayer {
@@ -35,9 +31,7 @@ impl DecoderLayer {
         let att = vb.pp("self_attn");
         let mlp = vb.pp("mlp");
         Ok(Self {
-            q_proj: Linear::new(att.pp("q_proj"), d, cfg.heads * hd, cfg.qkv_bias)?,
-            k_proj: Linear::new(att.pp("k_proj"), d, cfg.kv_heads * hd, cfg.qkv_bias)?,
-            v_proj: Linear::new(att.pp("v_proj"), d, cfg.kv_heads * hd, cfg.qkv_bias)?,
+            qkv: ops::RotaryQkv::new(&att, d, (cfg.heads, cfg.kv_heads, hd), cfg.qkv_bias)?,
             o_proj: Linear::new(att.pp("o_proj"), cfg.heads * hd, d, false)?,
             gate_proj: Linear::new(mlp.pp("gate_proj"), d, cfg.mlp_hidden, false)?,
             up_proj: Linear::new(mlp.pp("up_proj"), d, cfg.mlp_hidden, false)?,
@@ -48,8 +42,6 @@ impl DecoderLayer {
                 d,
                 cfg.rms_eps,
             )?,
-            heads: cfg.heads,
-            kv_heads: cfg.kv_heads,
         })
     }
 
@@ -60,12 +52,9 @@ impl DecoderLayer {
         bias: Option<&Tensor>,
     ) -> Result<Tensor> {
         let h = self.input_layernorm.forward(x)?;
-        let q = ops::split_heads(&self.q_proj.forward(&h)?, self.heads)?;
-        let k = ops::split_heads(&self.k_proj.forward(&h)?, self.kv_heads)?;
-        let v = ops::split_heads(&self.v_proj.forward(&h)?, self.kv_heads)?;
-        let q = ops::apply_rope(&q, &rope.0, &rope.1)?;
-        let k = ops::apply_rope(&k, &rope.0, &rope.1)?;
-        let n_rep = self.heads / self.kv_heads;
+        let (q, k, v) = self.qkv.forward(&h, &h, rope, rope)?;
+        let (heads, kv_heads) = self.qkv.heads();
+        let n_rep = heads / kv_heads;
         let k = ops::repeat_kv(&k, n_rep)?;
         let v = ops::repeat_kv(&v, n_rep)?;
         let attn = ops::attention(&q, &k, &v, bias)?;

@@ -69,6 +69,57 @@ impl Linear {
     }
 }
 
+/// The query, key and value projections of an attention layer, split into heads, with the
+/// rotary embedding on queries and keys: the part the LLM's self-attention and the AVA
+/// module's attentions share (`kv_heads < heads` is grouped-query attention).
+#[derive(Debug, Clone)]
+pub struct RotaryQkv {
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    heads: usize,
+    kv_heads: usize,
+}
+
+impl RotaryQkv {
+    /// `q_proj`, `k_proj`, `v_proj` under `vb`, from width `dim` to heads of `head_dim`.
+    pub fn new(
+        vb: &VarBuilder,
+        dim: usize,
+        (heads, kv_heads, head_dim): (usize, usize, usize),
+        bias: bool,
+    ) -> Result<Self> {
+        Ok(Self {
+            q_proj: Linear::new(vb.pp("q_proj"), dim, heads * head_dim, bias)?,
+            k_proj: Linear::new(vb.pp("k_proj"), dim, kv_heads * head_dim, bias)?,
+            v_proj: Linear::new(vb.pp("v_proj"), dim, kv_heads * head_dim, bias)?,
+            heads,
+            kv_heads,
+        })
+    }
+
+    pub fn heads(&self) -> (usize, usize) {
+        (self.heads, self.kv_heads)
+    }
+
+    /// (q, k, v) of queries from `q_in` and keys and values from `kv_in`: (B, heads, Lq,
+    /// head_dim) and twice (B, kv_heads, Lk, head_dim).
+    pub fn forward(
+        &self,
+        q_in: &Tensor,
+        kv_in: &Tensor,
+        q_rope: &(Tensor, Tensor),
+        k_rope: &(Tensor, Tensor),
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let q = split_heads(&self.q_proj.forward(q_in)?, self.heads)?;
+        let k = split_heads(&self.k_proj.forward(kv_in)?, self.kv_heads)?;
+        let v = split_heads(&self.v_proj.forward(kv_in)?, self.kv_heads)?;
+        let q = apply_rope(&q, &q_rope.0, &q_rope.1)?;
+        let k = apply_rope(&k, &k_rope.0, &k_rope.1)?;
+        Ok((q, k, v))
+    }
+}
+
 impl Module for Linear {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
         let dims = x.dims();

@@ -220,9 +220,8 @@ impl Vla {
         prompt: &Tensor,
         prompt_mask: &Tensor,
     ) -> Result<Tensor> {
-        let cfg = &self.cfg;
         let (b, cams, c, h, w) = pixels.dims5()?;
-        let d = cfg.llm.hidden;
+        let (d, cfg) = (self.cfg.llm.hidden, &self.cfg);
         // FiLM's input: the mean embedding of the real prompt tokens, once per image.
         let language = if cfg.film {
             let sum = prompt.broadcast_mul(&prompt_mask.unsqueeze(2)?)?.sum(1)?;

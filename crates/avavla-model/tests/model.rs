@@ -67,6 +67,11 @@ fn to_tensor(m: &[Vec<f64>]) -> Tensor {
     Tensor::from_vec(flat, (1, 1, rows, cols), &Device::Cpu).unwrap()
 }
 
+/// The (rows, cols) matrix of a (1, 1, rows, cols) tensor, the inverse of [`to_tensor`].
+fn first_head(t: &Tensor) -> Vec<Vec<f32>> {
+    t.squeeze(0).unwrap().squeeze(0).unwrap().to_vec2().unwrap()
+}
+
 /// Layout used below: [BOS][keep visual][proprio][ls prompt][rest]; prompt of `n` real
 /// tokens left-padded to `ls`.
 fn check_modulated_attention(keep: usize, ls: usize, n: usize, rest: usize, seed: u64) {
@@ -88,14 +93,9 @@ fn check_modulated_attention(keep: usize, ls: usize, n: usize, rest: usize, seed
     let bias = attention_bias(Some(&omega_t), &[n], ls, keep, l, &Device::Cpu)
         .unwrap()
         .unwrap();
-    let got = ops::attention(&to_tensor(&q), &to_tensor(&k), &to_tensor(&v), Some(&bias))
-        .unwrap()
-        .squeeze(0)
-        .unwrap()
-        .squeeze(0)
-        .unwrap()
-        .to_vec2::<f32>()
-        .unwrap();
+    let got = first_head(
+        &ops::attention(&to_tensor(&q), &to_tensor(&k), &to_tensor(&v), Some(&bias)).unwrap(),
+    );
     let pad = 2 + keep..2 + keep + (ls - n);
     let want = naive_modulated_attention(
         &q,
@@ -149,13 +149,7 @@ fn diagonal_rule_matters() {
     let bias = attention_bias(Some(&omega), &[3], 3, keep, l, &Device::Cpu)
         .unwrap()
         .unwrap();
-    let bias = bias
-        .squeeze(0)
-        .unwrap()
-        .squeeze(0)
-        .unwrap()
-        .to_vec2::<f32>()
-        .unwrap();
+    let bias = first_head(&bias);
     for (i, row) in bias.iter().enumerate() {
         assert_eq!(row[i], 0.0, "diagonal of row {i} must stay unmodulated");
     }
@@ -625,17 +619,9 @@ fn every_trainable_parameter_gets_a_gradient() {
     let mut missing = Vec::new();
     for (name, var) in vars.iter() {
         let v: &Var = var;
-        let norm = grads
-            .get(v.as_tensor())
-            .map(|g| {
-                g.sqr()
-                    .unwrap()
-                    .sum_all()
-                    .unwrap()
-                    .to_scalar::<f32>()
-                    .unwrap()
-            })
-            .unwrap_or(0.0);
+        let norm: f32 = grads.get(v.as_tensor()).map_or(0.0, |g| {
+            g.sqr().unwrap().sum_all().unwrap().to_vec0().unwrap()
+        });
         if norm.is_nan() || norm <= 0.0 {
             missing.push(name.clone());
         }

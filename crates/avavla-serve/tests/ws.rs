@@ -190,11 +190,7 @@ async fn reset_and_episode_id_start_fresh_episodes() {
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn sessions_beyond_the_limit_are_refused() {
-    let cfg = ServerConfig {
-        max_sessions: 1,
-        ..ServerConfig::default()
-    };
-    let (srv, mut ws) = start_and_connect(cfg).await;
+    let (srv, mut ws) = start_and_connect(|c| c.max_sessions = 1).await;
     match tokio_tungstenite::connect_async(srv.url()).await {
         Err(tokio_tungstenite::tungstenite::Error::Http(resp)) => {
             assert_eq!(resp.status().as_u16(), 503);
@@ -281,11 +277,7 @@ async fn health_metrics_and_metadata_endpoints() {
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
 async fn shutdown_finishes_the_request_in_flight() {
     // A long window keeps the request inside the batcher while shutdown starts.
-    let cfg = ServerConfig {
-        batch_window_ms: 400.0,
-        ..ServerConfig::default()
-    };
-    let (srv, mut ws) = start_and_connect(cfg).await;
+    let (srv, mut ws) = start_and_connect(|c| c.batch_window_ms = 400.0).await;
     let seq = episode(8, 1, 32, "pick up the block");
     ws.send(Message::binary(obs_frame(&seq[0], vec![])))
         .await

@@ -12,6 +12,7 @@
 use std::path::{Path, PathBuf};
 
 use avavla_data::FeatureMap;
+use avavla_model::config::parse_toml;
 use avavla_model::VlaConfig;
 use serde::{Deserialize, Serialize};
 
@@ -105,7 +106,7 @@ pub enum LoraGroup {
     Vision,
 }
 
-/// Low-rank adaptation: W' = W + (alpha / rank) * B A on the linear layers of `groups`,
+/// Low-rank adaptation: W' = W + (alpha / rank) lora_B lora_A on the linear layers of `groups`,
 /// whose other parameters stay frozen. Everything outside those groups (AVA module,
 /// action head, projectors, B) is trained fully.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -128,68 +129,35 @@ impl Default for LoraConfig {
     }
 }
 
-fn d_one() -> usize {
-    1
+/// serde's `default = "..."` takes a function per default value; this writes them.
+macro_rules! default_fns {
+    ($($name:ident: $ty:ty = $value:expr;)*) => {
+        $(fn $name() -> $ty { $value })*
+    };
 }
-fn d_lr() -> f64 {
-    5e-4
-}
-fn d_weight_decay() -> f64 {
-    0.01
-}
-fn d_warmup_frac() -> f64 {
-    0.1
-}
-fn d_warmup_start() -> f64 {
-    0.1
-}
-fn d_lr_floor() -> f64 {
-    0.1
-}
-fn d_muon_lr() -> f64 {
-    crate::optim::DEFAULT_MUON_LR
-}
-fn d_muon_momentum() -> f64 {
-    0.95
-}
-fn d_betas() -> [f64; 2] {
-    [0.9, 0.999]
-}
-fn d_eps() -> f64 {
-    1e-8
-}
-fn d_max_grad_norm() -> f64 {
-    1.0
-}
-fn d_window() -> usize {
-    4
-}
-fn d_detach_after() -> usize {
-    2
-}
-fn d_lambda() -> f64 {
-    1.0
-}
-fn d_omega_target() -> f64 {
-    0.6
-}
-fn d_tau_start() -> f64 {
-    1.0
-}
-fn d_tau_end() -> f64 {
-    0.1
-}
-fn d_tau_frac() -> f64 {
-    0.8
-}
-fn d_checkpoint_every() -> usize {
-    1000
-}
-fn d_keep_last() -> usize {
-    3
-}
-fn d_log_every() -> usize {
-    10
+
+default_fns! {
+    d_one: usize = 1;
+    d_lr: f64 = 5e-4;
+    d_weight_decay: f64 = 0.01;
+    d_warmup_frac: f64 = 0.1;
+    d_warmup_start: f64 = 0.1;
+    d_lr_floor: f64 = 0.1;
+    d_muon_lr: f64 = crate::optim::DEFAULT_MUON_LR;
+    d_muon_momentum: f64 = 0.95;
+    d_betas: [f64; 2] = [0.9, 0.999];
+    d_eps: f64 = 1e-8;
+    d_max_grad_norm: f64 = 1.0;
+    d_window: usize = 4;
+    d_detach_after: usize = 2;
+    d_lambda: f64 = 1.0;
+    d_omega_target: f64 = 0.6;
+    d_tau_start: f64 = 1.0;
+    d_tau_end: f64 = 0.1;
+    d_tau_frac: f64 = 0.8;
+    d_checkpoint_every: usize = 1000;
+    d_keep_last: usize = 3;
+    d_log_every: usize = 10;
 }
 
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -297,15 +265,10 @@ impl TrainConfig {
 
     /// Parses and validates a TOML document; `origin` (a file name) names it in errors.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
-        let cfg: TrainConfig = toml::from_str(text).map_err(|e| TrainError::Config {
-            origin: origin.to_string(),
-            message: e.to_string(),
-        })?;
-        cfg.validate().map_err(|message| TrainError::Config {
+        parse_toml(text, Self::validate).map_err(|message| TrainError::Config {
             origin: origin.to_string(),
             message,
-        })?;
-        Ok(cfg)
+        })
     }
 
     /// Reads a config file; a relative `model.init_checkpoint` is resolved against the

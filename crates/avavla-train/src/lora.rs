@@ -177,30 +177,26 @@ mod tests {
 
     #[test]
     fn targets_are_the_linear_weights_of_the_two_groups() {
-        assert!(is_target(
-            "language_model.model.layers.3.self_attn.q_proj.weight"
-        ));
-        assert!(is_target(
-            "language_model.model.layers.0.mlp.down_proj.weight"
-        ));
-        assert!(!is_target(
-            "language_model.model.layers.0.self_attn.q_proj.bias"
-        ));
-        assert!(!is_target("language_model.model.embed_tokens.weight"));
-        assert!(!is_target(
-            "language_model.model.layers.0.input_layernorm.weight"
-        ));
-        assert!(is_target(
-            "vision_backbone.featurizer.blocks.1.attn.qkv.weight"
-        ));
-        assert!(is_target(
-            "vision_backbone.fused_featurizer.blocks.0.mlp.fc2.weight"
-        ));
-        assert!(!is_target(
-            "vision_backbone.featurizer.patch_embed.proj.weight"
-        ));
-        assert!(!is_target("projector.fc1.weight"));
-        assert!(!is_target("ava.cross_attn.q_proj.weight"));
+        let adapted = [
+            "language_model.model.layers.3.self_attn.q_proj.weight",
+            "language_model.model.layers.0.mlp.down_proj.weight",
+            "vision_backbone.featurizer.blocks.1.attn.qkv.weight",
+            "vision_backbone.fused_featurizer.blocks.0.mlp.fc2.weight",
+        ];
+        let not_adapted = [
+            "language_model.model.layers.0.self_attn.q_proj.bias",
+            "language_model.model.embed_tokens.weight",
+            "language_model.model.layers.0.input_layernorm.weight",
+            "vision_backbone.featurizer.patch_embed.proj.weight",
+            "projector.fc1.weight",
+            "ava.cross_attn.q_proj.weight",
+        ];
+        for name in adapted {
+            assert!(is_target(name), "{name}");
+        }
+        for name in not_adapted {
+            assert!(!is_target(name), "{name}");
+        }
         assert_eq!(
             adapter_names("projector.fc1.weight"),
             (

@@ -45,30 +45,24 @@ pub fn detached_before(t: usize, detach_after: usize) -> bool {
     detach_after > 0 && t > 0 && t.is_multiple_of(detach_after)
 }
 
-/// The loss terms of one policy step, as scalar tensors in the autodiff graph.
-#[derive(Debug, Clone)]
-pub struct StepLoss {
+/// The loss terms of one policy step: [`StepLoss`] as scalar tensors in the autodiff
+/// graph, [`StepValues`] as numbers.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct StepTerms<T> {
     /// L^t.
-    pub l1: Tensor,
+    pub l1: T,
     /// L_omega^t (AVA only).
-    pub l_omega: Option<Tensor>,
+    pub l_omega: Option<T>,
     /// Mean omega over tokens and valid items (AVA only; for logging).
-    pub omega_mean: Option<Tensor>,
+    pub omega_mean: Option<T>,
     /// The colour-word grounding loss (see [`crate::grounding`]), when trained.
-    pub grounding: Option<Tensor>,
+    pub grounding: Option<T>,
     /// L^t + lambda L_omega^t (+ the grounding loss times its weight).
-    pub total: Tensor,
+    pub total: T,
 }
 
-/// [`StepLoss`] as numbers.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct StepValues {
-    pub l1: f64,
-    pub l_omega: Option<f64>,
-    pub omega_mean: Option<f64>,
-    pub grounding: Option<f64>,
-    pub total: f64,
-}
+pub type StepLoss = StepTerms<Tensor>;
+pub type StepValues = StepTerms<f64>;
 
 impl StepLoss {
     pub fn values(&self) -> Result<StepValues> {

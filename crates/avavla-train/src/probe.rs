@@ -122,8 +122,8 @@ impl ProbeRow {
 /// One batch of a scene's observations.
 pub struct ProbeBatch {
     pub observations: Vec<Observation>,
-    /// (B, 2) the positions to read out, in about [-1, 1].
-    pub targets: Tensor,
+    /// The positions to read out, (x, y) in about [-1, 1] per item.
+    pub targets: Vec<[f32; 2]>,
     /// Index (camera 0, row-major) of the patch holding each target, where the scene
     /// knows it (the [`Readout::SquareToken`] read-out needs it).
     pub target_token: Option<Vec<usize>>,
@@ -137,13 +137,8 @@ pub trait Scene {
     fn vocabulary(&self) -> Vec<&'static str>;
     /// Instruction colour words and their sRGB colours, for the grounding loss.
     fn colours(&self) -> Vec<(&'static str, [u8; 3])>;
-    fn draw(
-        &mut self,
-        rng: &mut ChaCha8Rng,
-        cfg: &VlaConfig,
-        batch: usize,
-        dev: &Device,
-    ) -> Result<ProbeBatch>;
+    /// `batch` fresh observations for the preset `cfg`.
+    fn draw(&mut self, rng: &mut ChaCha8Rng, cfg: &VlaConfig, batch: usize) -> ProbeBatch;
 }
 
 /// One coloured square on grey in the first camera, the others grey; the target is the
@@ -181,24 +176,12 @@ impl Scene for Squares {
         COLOURS.to_vec()
     }
 
-    fn draw(
-        &mut self,
-        rng: &mut ChaCha8Rng,
-        cfg: &VlaConfig,
-        batch: usize,
-        dev: &Device,
-    ) -> Result<ProbeBatch> {
-        draw_squares(rng, cfg, batch, self.side, dev)
+    fn draw(&mut self, rng: &mut ChaCha8Rng, cfg: &VlaConfig, batch: usize) -> ProbeBatch {
+        draw_squares(rng, cfg, batch, self.side)
     }
 }
 
-fn draw_squares(
-    rng: &mut ChaCha8Rng,
-    cfg: &VlaConfig,
-    batch: usize,
-    square: usize,
-    dev: &Device,
-) -> Result<ProbeBatch> {
+fn draw_squares(rng: &mut ChaCha8Rng, cfg: &VlaConfig, batch: usize, square: usize) -> ProbeBatch {
     let s = cfg.image_size;
     let grid = s / cfg.patch_size;
     let blank = CameraImage {
@@ -208,7 +191,7 @@ fn draw_squares(
         pixels: vec![BACKGROUND; s * s * 3],
     };
     let mut observations = Vec::with_capacity(batch);
-    let mut targets = Vec::with_capacity(batch * 2);
+    let mut targets = Vec::with_capacity(batch);
     let mut square_token = Vec::with_capacity(batch);
     for _ in 0..batch {
         let (name, rgb) = COLOURS[rng.random_range(0..COLOURS.len())];
@@ -221,7 +204,7 @@ fn draw_squares(
             }
         }
         let centre = |p0: usize| (p0 as f32 + square as f32 / 2.0) / s as f32 * 2.0 - 1.0;
-        targets.extend([centre(x0), centre(y0)]);
+        targets.push([centre(x0), centre(y0)]);
         let (cx, cy) = (x0 + square / 2, y0 + square / 2);
         square_token.push((cy / cfg.patch_size) * grid + cx / cfg.patch_size);
         let mut images = vec![first];
@@ -232,11 +215,11 @@ fn draw_squares(
             instruction: format!("find the {name} square"),
         });
     }
-    Ok(ProbeBatch {
+    ProbeBatch {
         observations,
-        targets: Tensor::from_vec(targets, (batch, 2), dev)?,
+        targets,
         target_token: Some(square_token),
-    })
+    }
 }
 
 fn check_options(opts: &ProbeOptions) -> Result<()> {
@@ -469,8 +452,10 @@ impl ProbeModel {
     /// One optimiser step on a batch; returns the batch's L1.
     fn train_step(&mut self, batch: &ProbeBatch, scene: &dyn Scene, lr: f64) -> Result<f64> {
         let (prediction, aux) = self.predict(batch, scene)?;
+        let flat: Vec<f32> = batch.targets.iter().flatten().copied().collect();
+        let targets = Tensor::from_vec(flat, (batch.targets.len(), 2), prediction.device())?;
         let loss = prediction
-            .broadcast_sub(&batch.targets.unsqueeze(1)?)?
+            .broadcast_sub(&targets.unsqueeze(1)?)?
             .abs()?
             .mean_all()?;
         let total = match &aux {
@@ -504,16 +489,10 @@ pub fn run(
     let mut all_targets: [Vec<f32>; 2] = Default::default();
     let started = Instant::now();
     for _ in 0..opts.steps {
-        let batch = scene.draw(&mut rng, cfg, opts.batch, &opts.device)?;
+        let batch = scene.draw(&mut rng, cfg, opts.batch);
         losses.push(probe.train_step(&batch, scene, opts.lr)?);
         for (axis, column) in all_targets.iter_mut().enumerate() {
-            column.extend(
-                batch
-                    .targets
-                    .narrow(1, axis, 1)?
-                    .flatten_all()?
-                    .to_vec1::<f32>()?,
-            );
+            column.extend(batch.targets.iter().map(|t| t[axis]));
         }
         bar.inc(1);
     }
@@ -604,10 +583,10 @@ mod tests {
     fn targets_and_square_tokens_match_the_drawn_pixels() {
         let cfg = VlaConfig::preset("tiny").unwrap();
         let mut rng = ChaCha8Rng::seed_from_u64(3);
-        let b = draw_squares(&mut rng, &cfg, 4, 6, &Device::Cpu).unwrap();
+        let b = draw_squares(&mut rng, &cfg, 4, 6);
         let s = cfg.image_size;
         let grid = s / cfg.patch_size;
-        let targets = b.targets.to_vec2::<f32>().unwrap();
+        let targets = &b.targets;
         for (i, obs) in b.observations.iter().enumerate() {
             let lit: Vec<usize> = (0..s * s)
                 .filter(|&j| obs.images[0].pixels[j * 3..][..3] != [BACKGROUND; 3])

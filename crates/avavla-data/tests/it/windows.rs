@@ -13,6 +13,14 @@ fn action(e: usize, f: usize) -> Vec<f32> {
 
 /// Episodes of 30 and 20 frames, one 4x4 camera whose pixel (0, 0) red holds the frame,
 /// written to a new temporary folder (deleted when the returned guard drops).
+/// The default window config with `allow_partial`.
+fn partial() -> WindowConfig {
+    WindowConfig {
+        allow_partial: true,
+        ..WindowConfig::default()
+    }
+}
+
 fn windows_dataset() -> (tempfile::TempDir, Dataset) {
     let dir = tempfile::tempdir().unwrap();
     let cams = [CameraSpec::new("observation.images.image", 4, 4)];
@@ -110,11 +118,7 @@ fn full_windows_have_spaced_steps_and_padded_masked_targets() {
 #[test]
 fn partial_windows_mask_steps_past_the_end() {
     let (_dir, ds) = windows_dataset();
-    let cfg = WindowConfig {
-        allow_partial: true,
-        ..WindowConfig::default()
-    };
-    let s = WindowSampler::new(&ds, cfg).unwrap();
+    let s = WindowSampler::new(&ds, partial()).unwrap();
     assert_eq!(s.len(), 30 + 20);
     let w = load(&s, 1, 10);
     assert_eq!(w.episode_index, 1);
@@ -141,10 +145,9 @@ fn partial_windows_mask_steps_past_the_end() {
 fn max_start_caps_where_windows_start() {
     let (_dir, ds) = windows_dataset();
     let cfg = |start_stride| WindowConfig {
-        allow_partial: true,
         start_stride,
         max_start: Some(7),
-        ..WindowConfig::default()
+        ..partial()
     };
     let starts = |s: &WindowSampler| {
         s.windows()
@@ -167,11 +170,7 @@ fn max_start_caps_where_windows_start() {
 #[test]
 fn shuffle_is_deterministic_per_seed_and_epoch() {
     let (_dir, ds) = windows_dataset();
-    let cfg = |seed| WindowConfig {
-        allow_partial: true,
-        seed,
-        ..WindowConfig::default()
-    };
+    let cfg = |seed| WindowConfig { seed, ..partial() };
     let a = WindowSampler::new(&ds, cfg(42)).unwrap();
     let b = WindowSampler::new(&ds, cfg(42)).unwrap();
     let c = WindowSampler::new(&ds, cfg(43)).unwrap();

@@ -109,8 +109,11 @@ pub async fn start_with_stats(
     (model, stats, srv)
 }
 
-/// A server on the `tiny` model without statistics, and a websocket session on it.
-pub async fn start_and_connect(config: ServerConfig) -> (TestServer, Ws) {
+/// A server on the `tiny` model without statistics, with the default config as `edit`
+/// changes it, and a websocket session on it.
+pub async fn start_and_connect(edit: impl FnOnce(&mut ServerConfig)) -> (TestServer, Ws) {
+    let mut config = ServerConfig::default();
+    edit(&mut config);
     let srv = TestServer::start(tiny_model(), None, config).await;
     let (ws, _) = connect(&srv.url()).await;
     (srv, ws)
