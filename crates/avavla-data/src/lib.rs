@@ -7,11 +7,14 @@
 //!   each with its chunk target and padding mask; deterministic shuffling and batching.
 //! - [`stats`]: q01/q99 (and min/max/mean/std) statistics in OpenVLA's
 //!   `dataset_statistics.json` layout, and the q01/q99 normalisation of OpenVLA-OFT.
+//! - `summary` (crate-private): the per-feature statistics LeRobot records about a
+//!   dataset (`meta/stats.json`), and the quantiles both use.
 //! - [`error`]: the error type; every message names the file and the field.
 
 pub mod error;
 pub mod lerobot;
 pub mod stats;
+pub(crate) mod summary;
 pub mod windows;
 
 pub use error::{DataError, Result};

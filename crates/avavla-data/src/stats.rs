@@ -11,9 +11,7 @@
 //!
 //! The statistics a LeRobot dataset records about itself (`meta/stats.json` and the
 //! per-episode `stats/...` columns of `meta/episodes`, written by the dataset writer) are
-//! computed in the crate-private submodule `stats::meta`.
-
-pub(crate) mod meta;
+//! computed in [`crate::summary`], with the same quantiles.
 
 use std::collections::BTreeMap;
 use std::path::Path;
@@ -23,31 +21,13 @@ use serde::{Deserialize, Serialize};
 use crate::error::missing_or_io;
 use crate::error::{DataError, Result};
 use crate::lerobot::reader::Dataset;
+pub use crate::summary::quantile_sorted;
 
 /// The `1e-8` OpenVLA adds to `q99 - q01` so that constant dimensions do not divide by 0.
 pub const NORM_EPS: f64 = 1e-8;
 
 /// The statistics' file name, next to a trained checkpoint (OpenVLA's name).
 pub const STATISTICS_FILE: &str = "dataset_statistics.json";
-
-/// The `q`-quantile (`0 <= q <= 1`) of ascending `sorted` values, with numpy's default
-/// linear interpolation. Returns NaN for an empty slice.
-pub fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
-    if sorted.is_empty() {
-        return f64::NAN;
-    }
-    let h = (sorted.len() - 1) as f64 * q.clamp(0.0, 1.0);
-    let lo = h.floor() as usize;
-    let hi = (lo + 1).min(sorted.len() - 1);
-    let t = h - lo as f64;
-    let (a, b) = (sorted[lo], sorted[hi]);
-    // numpy's _lerp: interpolate from the nearer end, which keeps q = 1 exact.
-    if t >= 0.5 {
-        b - (b - a) * (1.0 - t)
-    } else {
-        a + (b - a) * t
-    }
-}
 
 /// Statistics of one vector feature (`action` or `proprio`), one entry per dimension.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

@@ -4,8 +4,8 @@
 
 use std::path::Path;
 
+use avavla_train::config::OptimizerKind;
 use avavla_train::grounding::GroundingConfig;
-use avavla_train::optim::OptimizerKind;
 use avavla_train::TrainConfig;
 use serde::Serialize;
 

@@ -21,7 +21,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use avavla_model::VlaConfig;
-use avavla_train::optim::{OptimizerKind, DEFAULT_MUON_LR};
+use avavla_train::config::{OptimizerKind, DEFAULT_MUON_LR};
 use avavla_train::probe::{self, ProbeOptions, ProbeRow, Readout};
 use candle_core::Device;
 

@@ -24,7 +24,7 @@
 //! - [`world`]: kinematic state (gripper, objects) and the contact rules.
 //! - [`render`]: the rasteriser, the scene built from a world, the two cameras.
 //! - [`tasks`]: suites, task specs, scene sampling from a seed, the cue schedule,
-//!   instructions, the vocabulary and the success/failure check.
+//!   instructions and the success/failure check ([`vocabulary`] collects every word).
 //! - [`expert`]: the scripted expert (privileged state, no internal state).
 //! - [`reach`]: reaching scenes for pretraining (not an evaluation task).
 //! - `env` (re-exported here): [`Env`], observations, and demonstration recording.
@@ -51,6 +51,19 @@ pub use env::{
     record_expert_episode_with_answer, Env, Episode, Frame, Observation, SimConfig, StepInfo,
     CAMERA_NAMES,
 };
-pub use tasks::{
-    task_by_name, vocabulary, Goal, Suite, TaskKind, TaskSpec, UnknownSuite, CUE_FRAMES, TASKS,
-};
+pub use tasks::{task_by_name, Goal, Suite, TaskKind, TaskSpec, UnknownSuite, CUE_FRAMES, TASKS};
+
+/// Every word any instruction can contain (the reaching scenes' too), sorted and without
+/// duplicates.
+pub fn vocabulary() -> Vec<&'static str> {
+    let mut v: Vec<&'static str> = tasks::TASKS
+        .iter()
+        .flat_map(|t| t.kind.template().split_whitespace())
+        .filter(|w| *w != "{}")
+        .chain(tasks::PALETTE.iter().map(|(n, _)| *n))
+        .chain([reach::VERB])
+        .collect();
+    v.sort_unstable();
+    v.dedup();
+    v
+}

@@ -206,21 +206,6 @@ pub fn task_by_name(name: &str) -> Option<TaskSpec> {
     TASKS.iter().find(|t| t.name == name).copied()
 }
 
-/// Every word any instruction can contain (the reaching scenes' too), sorted and without
-/// duplicates.
-pub fn vocabulary() -> Vec<&'static str> {
-    let mut v: Vec<&'static str> = TASKS
-        .iter()
-        .flat_map(|t| t.kind.template().split_whitespace())
-        .filter(|w| *w != "{}")
-        .chain(PALETTE.iter().map(|(n, _)| *n))
-        .chain([crate::reach::VERB])
-        .collect();
-    v.sort_unstable();
-    v.dedup();
-    v
-}
-
 /// What has to happen for success, in indices into `World::objects`.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum Goal {

@@ -18,7 +18,6 @@ use serde::{Deserialize, Serialize};
 
 use crate::error::{Result, TrainError};
 use crate::grounding::GroundingConfig;
-use crate::optim::OptimizerKind;
 
 /// Where the model comes from, plus the two switches that turn AVA-VLA into the
 /// OpenVLA-OFT baseline (`use_ava = false`, `state_init = false`).
@@ -129,6 +128,32 @@ impl Default for LoraConfig {
     }
 }
 
+/// Which optimiser updates the hidden weight matrices.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum OptimizerKind {
+    /// AdamW for every parameter (OpenVLA-OFT's recipe for fine-tuning a pretrained VLA).
+    Adamw,
+    /// Muon for the hidden weight matrices, AdamW for the rest (see [`crate::optim::muon_owns`]): the
+    /// recipe under which the from-scratch presets learn to use their images.
+    Muon,
+}
+
+/// Muon's default peak learning rate: the best of those measured with the probe (2e-3 vs
+/// 5e-3 and 2e-2, PyTorch replica, README).
+pub const DEFAULT_MUON_LR: f64 = 2e-3;
+
+impl OptimizerKind {
+    pub const ALL: [OptimizerKind; 2] = [OptimizerKind::Adamw, OptimizerKind::Muon];
+
+    pub fn name(&self) -> &'static str {
+        match self {
+            OptimizerKind::Adamw => "adamw",
+            OptimizerKind::Muon => "muon",
+        }
+    }
+}
+
 /// serde's `default = "..."` takes a function per default value; this writes them.
 macro_rules! default_fns {
     ($($name:ident: $ty:ty = $value:expr;)*) => {
@@ -143,7 +168,7 @@ default_fns! {
     d_warmup_frac: f64 = 0.1;
     d_warmup_start: f64 = 0.1;
     d_lr_floor: f64 = 0.1;
-    d_muon_lr: f64 = crate::optim::DEFAULT_MUON_LR;
+    d_muon_lr: f64 = DEFAULT_MUON_LR;
     d_muon_momentum: f64 = 0.95;
     d_betas: [f64; 2] = [0.9, 0.999];
     d_eps: f64 = 1e-8;

@@ -44,10 +44,11 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
+use crate::config::OptimizerKind;
 use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
 use crate::grounding::{self, GroundingConfig, GroundingHead, GroundingTargets, PatchLabeller};
-use crate::optim::{Optimizer, OptimizerKind};
+use crate::optim::Optimizer;
 
 const COLOURS: [(&str, [u8; 3]); 3] = [
     ("red", [219, 26, 20]),

@@ -375,7 +375,7 @@ pub struct ProbeArgs {
     #[arg(long, default_value_t = 1e-3)]
     lr: f64,
     /// Muon's learning rate.
-    #[arg(long, default_value_t = avavla_train::optim::DEFAULT_MUON_LR)]
+    #[arg(long, default_value_t = avavla_train::config::DEFAULT_MUON_LR)]
     muon_lr: f64,
     /// Seed of the model init and of the images.
     #[arg(long, default_value_t = 0)]
@@ -413,7 +413,7 @@ pub fn probe(args: ProbeArgs) -> anyhow::Result<()> {
     let mut cfg = VlaConfig::preset(&args.preset)?;
     (cfg.use_ava, cfg.state_init) = variant_flags(&args.variant)?;
     let readouts = parse_readouts(&args.readouts)?;
-    let optimizer = avavla_train::optim::OptimizerKind::ALL
+    let optimizer = avavla_train::config::OptimizerKind::ALL
         .into_iter()
         .find(|k| k.name() == args.optimizer)
         .with_context(|| {

@@ -36,7 +36,7 @@ use super::{
     DEFAULT_EPISODES_PATH, INDEX_COLUMNS, INFO_PATH, STATS_PATH, TASKS_PATH,
 };
 use crate::error::{arrow_error, parquet_error, DataError, Result};
-use crate::stats::meta::{PixelStats, VectorStats};
+use crate::summary::{PixelStats, VectorStats};
 use avavla_fs::{create_parent, rename, temp_path};
 
 /// One camera of the dataset: its feature key and image size.

@@ -10,39 +10,12 @@ mod muon;
 use std::collections::{BTreeMap, HashMap};
 
 use candle_core::{Tensor, Var};
-use serde::{Deserialize, Serialize};
 
 pub use adamw::AdamW;
 pub use muon::Muon;
 
-use crate::config::TrainConfig;
+use crate::config::{OptimizerKind, TrainConfig};
 use crate::error::{Result, TrainError};
-
-/// Which optimiser updates the hidden weight matrices.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum OptimizerKind {
-    /// AdamW for every parameter (OpenVLA-OFT's recipe for fine-tuning a pretrained VLA).
-    Adamw,
-    /// Muon for the hidden weight matrices, AdamW for the rest (see [`muon_owns`]): the
-    /// recipe under which the from-scratch presets learn to use their images.
-    Muon,
-}
-
-/// Muon's default peak learning rate: the best of those measured with the probe (2e-3 vs
-/// 5e-3 and 2e-2, PyTorch replica, README).
-pub const DEFAULT_MUON_LR: f64 = 2e-3;
-
-impl OptimizerKind {
-    pub const ALL: [OptimizerKind; 2] = [OptimizerKind::Adamw, OptimizerKind::Muon];
-
-    pub fn name(&self) -> &'static str {
-        match self {
-            OptimizerKind::Adamw => "adamw",
-            OptimizerKind::Muon => "muon",
-        }
-    }
-}
 
 /// Weight matrices that stay with AdamW under Muon, as the Muon recipe prescribes for
 /// input embeddings and output layers: the token table and the layers that produce the

@@ -4,7 +4,24 @@
 
 use serde_json::{json, Map, Value};
 
-use super::quantile_sorted;
+/// The `q`-quantile (`0 <= q <= 1`) of ascending `sorted` values, with numpy's default
+/// linear interpolation. Returns NaN for an empty slice.
+pub fn quantile_sorted(sorted: &[f64], q: f64) -> f64 {
+    if sorted.is_empty() {
+        return f64::NAN;
+    }
+    let h = (sorted.len() - 1) as f64 * q.clamp(0.0, 1.0);
+    let lo = h.floor() as usize;
+    let hi = (lo + 1).min(sorted.len() - 1);
+    let t = h - lo as f64;
+    let (a, b) = (sorted[lo], sorted[hi]);
+    // numpy's _lerp: interpolate from the nearer end, which keeps q = 1 exact.
+    if t >= 0.5 {
+        b - (b - a) * (1.0 - t)
+    } else {
+        a + (b - a) * t
+    }
+}
 
 /// Per-channel pixel statistics of one camera; u8 values make exact quantiles cheap
 /// through a 256-bin histogram.
