@@ -19,7 +19,7 @@ use candle_core::{Device, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use crate::config::{AvaConfig, VlaConfig};
-use crate::ops::{self, LayerNorm, Linear, SiluMlp};
+use crate::ops::{self, Activation, LayerNorm, Linear, SiluMlp};
 
 const LN_EPS: f64 = 1e-6;
 
@@ -131,10 +131,10 @@ impl AvaModule {
     ) -> Result<AvaOutput> {
         let b = visual.dim(0)?;
         let dev = visual.device();
-        let z_img = self
-            .image_encoder
-            .forward(visual)?
-            .broadcast_add(&self.pos_embed.unsqueeze(0)?)?;
+        let z_img = ops::broadcast_add(
+            &self.image_encoder.forward(visual)?,
+            &self.pos_embed.unsqueeze(0)?,
+        )?;
         // Mean of the encoded instruction over its real tokens.
         let z_txt = self.text_encoder.forward(text)?;
         let mask = text_mask.unsqueeze(2)?;
@@ -142,15 +142,17 @@ impl AvaModule {
             .broadcast_mul(&mask)?
             .sum(1)?
             .broadcast_div(&mask.sum(1)?)?;
-        let film = self
-            .film_out
-            .forward(&self.film_in.forward(&txt_mean)?.silu()?)?;
+        let film = self.film_out.forward(&ops::activation(
+            &self.film_in.forward(&txt_mean)?,
+            Activation::Silu,
+        )?)?;
         let dp = self.cfg.dim;
         let film_scale = film.narrow(D::Minus1, 0, dp)?.unsqueeze(1)?;
         let film_shift = film.narrow(D::Minus1, dp, dp)?.unsqueeze(1)?;
-        let x = z_img
-            .broadcast_mul(&(film_scale + 1.0)?)?
-            .broadcast_add(&film_shift)?;
+        let x = ops::broadcast_add(
+            &ops::broadcast_mul(&z_img, &(film_scale + 1.0)?)?,
+            &film_shift,
+        )?;
         let r_encoded = self.state_encoder.forward(r_prev)?;
 
         let head_dim = dp / self.cfg.heads;
@@ -167,10 +169,10 @@ impl AvaModule {
             .cross_attn
             .forward(&x, &r_encoded, &img_rope, &state_rope)?;
         let x = self.self_attn.forward(&x, &z_img, &img_rope, &img_rope)?;
-        let h = self
-            .ffn_fc1
-            .forward(&self.ffn_norm.forward(&x)?)?
-            .gelu_erf()?;
+        let h = ops::activation(
+            &self.ffn_fc1.forward(&self.ffn_norm.forward(&x)?)?,
+            Activation::GeluErf,
+        )?;
         let x = (x + self.ffn_fc2.forward(&h)?)?;
         let logits = self.score_proj.forward(&self.score_norm.forward(&x)?)?;
         let rho = ops::softmax_last_dim(&(logits / tau)?)?;

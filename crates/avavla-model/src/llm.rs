@@ -12,7 +12,7 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::{Embedding, VarBuilder};
 
 use crate::config::LlmConfig;
-use crate::ops::{self, Linear, RmsNorm};
+use crate::ops::{self, Activation, Linear, RmsNorm};
 
 #[derive(Debug, Clone)]
 struct DecoderLayer {
@@ -60,7 +60,8 @@ impl DecoderLayer {
         let attn = ops::attention(&q, &k, &v, bias)?;
         let x = (x + self.o_proj.forward(&ops::merge_heads(&attn)?)?)?;
         let h = self.post_attention_layernorm.forward(&x)?;
-        let mlp = (self.gate_proj.forward(&h)?.silu()? * self.up_proj.forward(&h)?)?;
+        let gate = ops::activation(&self.gate_proj.forward(&h)?, Activation::Silu)?;
+        let mlp = (gate * self.up_proj.forward(&h)?)?;
         x + self.down_proj.forward(&mlp)?
     }
 }

@@ -6,7 +6,7 @@
 use candle_core::{Module, Result, Tensor};
 use candle_nn::VarBuilder;
 
-use crate::ops::Linear;
+use crate::ops::{self, Activation, Linear};
 
 /// fc1 vision_dim -> hidden, GELU, fc2 hidden -> d, GELU, fc3 d -> d.
 #[derive(Debug, Clone)]
@@ -28,8 +28,8 @@ impl VisionProjector {
 
 impl Module for VisionProjector {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        let x = self.fc1.forward(x)?.gelu_erf()?;
-        let x = self.fc2.forward(&x)?.gelu_erf()?;
+        let x = ops::activation(&self.fc1.forward(x)?, Activation::GeluErf)?;
+        let x = ops::activation(&self.fc2.forward(&x)?, Activation::GeluErf)?;
         self.fc3.forward(&x)
     }
 }
@@ -52,6 +52,9 @@ impl ProprioProjector {
 
 impl Module for ProprioProjector {
     fn forward(&self, x: &Tensor) -> Result<Tensor> {
-        self.fc2.forward(&self.fc1.forward(x)?.gelu_erf()?)
+        self.fc2.forward(&ops::activation(
+            &self.fc1.forward(x)?,
+            Activation::GeluErf,
+        )?)
     }
 }

@@ -16,7 +16,7 @@ use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use crate::config::{VitConfig, VitKind, VlaConfig};
-use crate::ops::{self, LayerNorm, Linear};
+use crate::ops::{self, Activation, LayerNorm, Linear};
 
 /// Checkpoint names of the vision branches, in branch order.
 pub const BRANCH_PREFIXES: [&str; 2] = [
@@ -97,12 +97,12 @@ impl Block {
         if let (Some((scale, shift)), Some(e)) = (&self.film, language) {
             let gamma = (scale.forward(e)? + 1.0)?.unsqueeze(1)?;
             let beta = shift.forward(e)?.unsqueeze(1)?;
-            x = x.broadcast_mul(&gamma)?.broadcast_add(&beta)?;
+            x = ops::broadcast_add(&ops::broadcast_mul(&x, &gamma)?, &beta)?;
         }
         let h = self.fc1.forward(&self.norm2.forward(&x)?)?;
         let h = match self.kind {
-            VitKind::Dinov2 => h.gelu_erf()?,
-            VitKind::Siglip => h.gelu()?,
+            VitKind::Dinov2 => ops::activation(&h, Activation::GeluErf)?,
+            VitKind::Siglip => ops::activation(&h, Activation::GeluTanh)?,
         };
         let h = self.fc2.forward(&h)?;
         x + scale(h, &self.ls2)?
@@ -111,7 +111,7 @@ impl Block {
 
 fn scale(x: Tensor, gamma: &Option<Tensor>) -> Result<Tensor> {
     match gamma {
-        Some(g) => x.broadcast_mul(g),
+        Some(g) => ops::broadcast_mul(&x, g),
         None => Ok(x),
     }
 }
@@ -198,8 +198,8 @@ impl Vit {
             .permute((0, 2, 4, 1, 3, 5))?
             .reshape((n, gh * gw, c * p * p))?;
         let w = self.patch_weight.reshape((self.cfg.hidden, c * p * p))?;
-        let x = ops::matmul(&x, &w.t()?)?.broadcast_add(&self.patch_bias)?;
-        let x = x.broadcast_add(&self.pos_embed)?;
+        let x = ops::broadcast_add(&ops::matmul(&x, &w.t()?)?, &self.patch_bias)?;
+        let x = ops::broadcast_add(&x, &self.pos_embed)?;
         let mut x = match &self.prefix {
             Some(prefix) => {
                 let prefix = prefix.broadcast_as((n, prefix.dim(1)?, self.cfg.hidden))?;

@@ -19,7 +19,7 @@ use crate::ava::AvaModule;
 use crate::config::VlaConfig;
 use crate::error::ModelError;
 use crate::llm::Llm;
-use crate::ops::SiluMlp;
+use crate::ops::{self, SiluMlp};
 use crate::projector::{ProprioProjector, VisionProjector};
 use crate::vit::VisionBackbone;
 
@@ -411,7 +411,8 @@ pub fn attention_bias(
         )?;
         let off_diagonal = (Tensor::ones((seq_len, seq_len), DType::F32, dev)?
             - Tensor::eye(seq_len, DType::F32, dev)?)?;
-        bias = cols.unsqueeze(1)?.broadcast_mul(&off_diagonal)?;
+        let off_diagonal = off_diagonal.broadcast_as((b, seq_len, seq_len))?;
+        bias = ops::broadcast_mul(&off_diagonal, &cols.unsqueeze(1)?)?;
     }
     if padded {
         let mask: Vec<f32> = prompt_lens

@@ -1,0 +1,607 @@
+//! CPU f32 kernels with a backward of their own, used by the ops of the parent module
+//! when they run inside an autodiff graph (training) on the CPU.
+//!
+//! Why by hand: candle 0.11's fused softmax and norm kernels have no backward, and its
+//! composite forms cost one graph node per elementary op, each with a zero-filled
+//! gradient buffer, and a backward of every broadcast that reduces over leading
+//! dimensions element by element with two integer divisions per element (measured: the
+//! largest non-GEMM share of the quickstart's training step). Each kernel here is one
+//! node whose backward is one or two passes over the data. The backward passes are
+//! themselves kernels without a backward (no second derivatives are taken anywhere).
+//! Tests compare values and gradients against the composite forms.
+
+use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape};
+use candle_core::{DType, Tensor};
+
+/// Whether the kernels here can run on all of `ts`: f32 tensors on the CPU.
+pub fn supported(ts: &[&Tensor]) -> bool {
+    ts.iter()
+        .all(|t| t.device().is_cpu() && t.dtype() == DType::F32)
+}
+
+fn data<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
+    let all = s.as_slice::<f32>()?;
+    match l.contiguous_offsets() {
+        Some((a, b)) => Ok(&all[a..b]),
+        None => bail!("{op}: expects a contiguous input"),
+    }
+}
+
+fn last_dim(l: &Layout) -> usize {
+    l.dims().last().copied().unwrap_or(1).max(1)
+}
+
+fn out(v: Vec<f32>, shape: &Shape) -> (CpuStorage, Shape) {
+    (CpuStorage::F32(v), shape.clone())
+}
+
+// ---------------------------------------------------------------- softmax
+
+/// Softmax over the last dimension of `x`.
+pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(Softmax)
+}
+
+struct Softmax;
+
+impl CustomOp1 for Softmax {
+    fn name(&self) -> &'static str {
+        "avavla-softmax"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = data(s, l, self.name())?;
+        let mut y = x.to_vec();
+        for row in y.chunks_mut(last_dim(l)) {
+            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+            let mut sum = 0.0;
+            for v in row.iter_mut() {
+                *v = (*v - max).exp();
+                sum += *v;
+            }
+            let inv = 1.0 / sum;
+            row.iter_mut().for_each(|v| *v *= inv);
+        }
+        Ok(out(y, l.shape()))
+    }
+
+    fn bwd(&self, _x: &Tensor, y: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(y.apply_op2_no_bwd(&g.contiguous()?, &SoftmaxGrad)?))
+    }
+}
+
+/// dx = y * (g - <g, y>) per row.
+struct SoftmaxGrad;
+
+impl CustomOp2 for SoftmaxGrad {
+    fn name(&self) -> &'static str {
+        "avavla-softmax-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (y, g) = (data(s1, l1, self.name())?, data(s2, l2, self.name())?);
+        let n = last_dim(l1);
+        let mut dx = vec![0f32; y.len()];
+        for ((dx, y), g) in dx.chunks_mut(n).zip(y.chunks(n)).zip(g.chunks(n)) {
+            let dot: f32 = y.iter().zip(g).map(|(a, b)| a * b).sum();
+            for ((d, y), g) in dx.iter_mut().zip(y).zip(g) {
+                *d = y * (g - dot);
+            }
+        }
+        Ok(out(dx, l1.shape()))
+    }
+}
+
+// ---------------------------------------------------------------- norms
+
+/// RMSNorm over the last dimension: `x / sqrt(mean(x^2) + eps) * weight`.
+pub fn rms_norm(x: &Tensor, weight: &Tensor, eps: f64) -> Result<Tensor> {
+    x.contiguous()?.apply_op2(
+        &weight.contiguous()?,
+        Norm {
+            eps,
+            centred: false,
+        },
+    )
+}
+
+/// LayerNorm over the last dimension: `(x - mean) / sqrt(var + eps) * weight + bias`.
+pub fn layer_norm(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+    let normed = x
+        .contiguous()?
+        .apply_op2(&weight.contiguous()?, Norm { eps, centred: true })?;
+    broadcast_add(&normed, bias)
+}
+
+/// The normalisation and its scale: LayerNorm without its bias (`centred`) or RMSNorm.
+#[derive(Clone, Copy)]
+struct Norm {
+    eps: f64,
+    centred: bool,
+}
+
+impl Norm {
+    /// (mean, 1 / sqrt(var + eps)) of one row; the mean is 0 for RMSNorm.
+    fn stats(&self, row: &[f32]) -> (f32, f32) {
+        let n = row.len() as f32;
+        let mean = if self.centred {
+            row.iter().sum::<f32>() / n
+        } else {
+            0.0
+        };
+        let var = row.iter().map(|v| (v - mean) * (v - mean)).sum::<f32>() / n;
+        (mean, 1.0 / (var + self.eps as f32).sqrt())
+    }
+}
+
+impl CustomOp2 for Norm {
+    fn name(&self) -> &'static str {
+        "avavla-norm"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, w) = (data(s1, l1, self.name())?, data(s2, l2, self.name())?);
+        let n = last_dim(l1);
+        if w.len() != n {
+            bail!("{}: weight of {} for rows of {n}", self.name(), w.len());
+        }
+        let mut y = vec![0f32; x.len()];
+        for (y, x) in y.chunks_mut(n).zip(x.chunks(n)) {
+            let (mean, r) = self.stats(x);
+            for ((y, x), w) in y.iter_mut().zip(x).zip(w) {
+                *y = (x - mean) * r * w;
+            }
+        }
+        Ok(out(y, l1.shape()))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _y: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = g.contiguous()?;
+        let dx = x.apply_op3_no_bwd(w, &g, &NormGradX(*self))?;
+        let dw = x.apply_op2_no_bwd(&g, &NormGradW(*self))?;
+        Ok((Some(dx), Some(dw)))
+    }
+}
+
+/// With xh = (x - mean) r and gw = g * w: dx = r (gw - mean(gw) [centred only] -
+/// xh mean(gw xh)).
+struct NormGradX(Norm);
+
+impl CustomOp3 for NormGradX {
+    fn name(&self) -> &'static str {
+        "avavla-norm-grad-x"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let name = self.name();
+        let (x, w, g) = (
+            data(s1, l1, name)?,
+            data(s2, l2, name)?,
+            data(s3, l3, name)?,
+        );
+        let n = last_dim(l1);
+        let nf = n as f32;
+        let mut dx = vec![0f32; x.len()];
+        let mut gw = vec![0f32; n];
+        for ((dx, x), g) in dx.chunks_mut(n).zip(x.chunks(n)).zip(g.chunks(n)) {
+            let (mean, r) = self.0.stats(x);
+            let (mut sum_gw, mut sum_gw_xh) = (0f32, 0f32);
+            for (((gw, g), w), x) in gw.iter_mut().zip(g).zip(w).zip(x) {
+                *gw = g * w;
+                sum_gw += *gw;
+                sum_gw_xh += *gw * (x - mean) * r;
+            }
+            let mean_gw = if self.0.centred { sum_gw / nf } else { 0.0 };
+            let mean_gw_xh = sum_gw_xh / nf;
+            for ((dx, gw), x) in dx.iter_mut().zip(&gw).zip(x) {
+                *dx = r * (gw - mean_gw - (x - mean) * r * mean_gw_xh);
+            }
+        }
+        Ok(out(dx, l1.shape()))
+    }
+}
+
+/// dw = sum over rows of g * xh.
+struct NormGradW(Norm);
+
+impl CustomOp2 for NormGradW {
+    fn name(&self) -> &'static str {
+        "avavla-norm-grad-w"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, g) = (data(s1, l1, self.name())?, data(s2, l2, self.name())?);
+        let n = last_dim(l1);
+        let mut dw = vec![0f32; n];
+        for (x, g) in x.chunks(n).zip(g.chunks(n)) {
+            let (mean, r) = self.0.stats(x);
+            for ((dw, x), g) in dw.iter_mut().zip(x).zip(g) {
+                *dw += g * (x - mean) * r;
+            }
+        }
+        Ok(out(dw, &Shape::from(n)))
+    }
+}
+
+// ---------------------------------------------------------------- rotary embedding
+
+/// Rotary embedding ("rotate half") of `x` (B, H, L, d) with tables (B, L, d / 2).
+pub fn rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+    x.contiguous()?.apply_op3(
+        &cos.contiguous()?,
+        &sin.contiguous()?,
+        Rope { inverse: false },
+    )
+}
+
+/// The rotation by the tables' angles, or by their negatives (`inverse`, the backward).
+struct Rope {
+    inverse: bool,
+}
+
+impl CustomOp3 for Rope {
+    fn name(&self) -> &'static str {
+        "avavla-rope"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let name = self.name();
+        let (x, cos, sin) = (
+            data(s1, l1, name)?,
+            data(s2, l2, name)?,
+            data(s3, l3, name)?,
+        );
+        let [b, h, l, d] = l1.dims() else {
+            bail!("{name}: expects (B, H, L, d), got {:?}", l1.dims());
+        };
+        let (b, h, l, d) = (*b, *h, *l, *d);
+        let half = d / 2;
+        if cos.len() != b * l * half || sin.len() != cos.len() {
+            bail!(
+                "{name}: tables of {} for (B, L, d / 2) = ({b}, {l}, {half})",
+                cos.len()
+            );
+        }
+        let sign = if self.inverse { -1.0 } else { 1.0 };
+        let mut y = vec![0f32; x.len()];
+        for (i, (y, x)) in y.chunks_mut(d).zip(x.chunks(d)).enumerate() {
+            let (bi, li) = (i / (h * l), i % l);
+            let t = (bi * l + li) * half;
+            for k in 0..half {
+                let (c, s) = (cos[t + k], sign * sin[t + k]);
+                y[k] = x[k] * c - x[k + half] * s;
+                y[k + half] = x[k + half] * c + x[k] * s;
+            }
+        }
+        Ok(out(y, l1.shape()))
+    }
+
+    fn bwd(
+        &self,
+        _x: &Tensor,
+        cos: &Tensor,
+        sin: &Tensor,
+        _y: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let inverse = Rope {
+            inverse: !self.inverse,
+        };
+        let dx = g.contiguous()?.apply_op3_no_bwd(cos, sin, &inverse)?;
+        Ok((Some(dx), None, None))
+    }
+}
+
+// ---------------------------------------------------------------- broadcasts
+
+/// `a + b` where `b` broadcasts to `a`'s shape.
+pub fn broadcast_add(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let op = Broadcast::new(a, b, false)?;
+    a.contiguous()?.apply_op2(&b.contiguous()?, op)
+}
+
+/// `a * b` where `b` broadcasts to `a`'s shape.
+pub fn broadcast_mul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let op = Broadcast::new(a, b, true)?;
+    a.contiguous()?.apply_op2(&b.contiguous()?, op)
+}
+
+/// Whether `b` broadcasts to exactly `a`'s shape (the kernels' precondition).
+pub fn broadcasts_to(a: &Tensor, b: &Tensor) -> bool {
+    let (ad, bd) = (a.dims(), b.dims());
+    bd.len() <= ad.len()
+        && bd
+            .iter()
+            .rev()
+            .zip(ad.iter().rev())
+            .all(|(&bn, &an)| bn == an || bn == 1)
+}
+
+/// An elementwise op of a full-shape `a` and a broadcast `b`. `strides` are `b`'s strides
+/// over `a`'s dimensions (0 where `b` is broadcast); the inner loop runs over `a`'s last
+/// dimension, where `b` either varies (stride 1) or is constant (stride 0).
+#[derive(Clone)]
+struct Broadcast {
+    mul: bool,
+    dims: Vec<usize>,
+    strides: Vec<usize>,
+    b_shape: Shape,
+}
+
+impl Broadcast {
+    fn new(a: &Tensor, b: &Tensor, mul: bool) -> Result<Self> {
+        if !broadcasts_to(a, b) {
+            bail!("broadcast of {:?} to {:?}", b.dims(), a.dims());
+        }
+        let dims = a.dims().to_vec();
+        let lead = dims.len() - b.rank();
+        let mut strides = vec![0; dims.len()];
+        let mut stride = 1;
+        for (i, &bn) in b.dims().iter().enumerate().rev() {
+            if bn != 1 {
+                strides[lead + i] = stride;
+            }
+            stride *= bn;
+        }
+        Ok(Self {
+            mul,
+            dims,
+            strides,
+            b_shape: b.shape().clone(),
+        })
+    }
+
+    /// Calls `f(row, b_offset, b_stride)` for every row (last dimension) of `a`.
+    fn for_rows(&self, mut f: impl FnMut(usize, usize, usize)) {
+        let rank = self.dims.len();
+        let n = self.dims[rank - 1];
+        let rows = self.dims.iter().product::<usize>() / n.max(1);
+        let mut index = vec![0usize; rank];
+        let mut offset = 0usize;
+        for row in 0..rows {
+            f(row, offset, self.strides[rank - 1]);
+            // Advance the multi-index over the leading dimensions.
+            for d in (0..rank - 1).rev() {
+                index[d] += 1;
+                offset += self.strides[d];
+                if index[d] < self.dims[d] {
+                    break;
+                }
+                offset -= self.strides[d] * index[d];
+                index[d] = 0;
+            }
+        }
+    }
+
+    fn last(&self) -> usize {
+        *self.dims.last().unwrap_or(&1)
+    }
+}
+
+impl CustomOp2 for Broadcast {
+    fn name(&self) -> &'static str {
+        if self.mul {
+            "avavla-broadcast-mul"
+        } else {
+            "avavla-broadcast-add"
+        }
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (a, b) = (data(s1, l1, self.name())?, data(s2, l2, self.name())?);
+        let n = self.last();
+        let mut y = a.to_vec();
+        self.for_rows(|row, off, stride| {
+            let y = &mut y[row * n..(row + 1) * n];
+            match (self.mul, stride) {
+                (false, 0) => y.iter_mut().for_each(|v| *v += b[off]),
+                (true, 0) => y.iter_mut().for_each(|v| *v *= b[off]),
+                (false, _) => y
+                    .iter_mut()
+                    .zip(&b[off..off + n])
+                    .for_each(|(v, b)| *v += b),
+                (true, _) => y
+                    .iter_mut()
+                    .zip(&b[off..off + n])
+                    .for_each(|(v, b)| *v *= b),
+            }
+        });
+        Ok(out(y, l1.shape()))
+    }
+
+    fn bwd(
+        &self,
+        a: &Tensor,
+        b: &Tensor,
+        _y: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = g.contiguous()?;
+        if self.mul {
+            let da = g.apply_op2_no_bwd(b, self)?;
+            let db = g.apply_op2_no_bwd(a, &SumToB(self.clone()))?;
+            Ok((Some(da), Some(db)))
+        } else {
+            let db = g.apply_op2_no_bwd(a, &SumToB(self.clone()))?;
+            Ok((Some(g), Some(db)))
+        }
+    }
+}
+
+/// The gradient of the broadcast operand: sum over the broadcast positions of `g`
+/// (addition) or of `g * a` (multiplication).
+struct SumToB(Broadcast);
+
+impl CustomOp2 for SumToB {
+    fn name(&self) -> &'static str {
+        "avavla-broadcast-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (g, a) = (data(s1, l1, self.name())?, data(s2, l2, self.name())?);
+        let n = self.0.last();
+        let mut db = vec![0f32; self.0.b_shape.elem_count()];
+        let mul = self.0.mul;
+        self.0.for_rows(|row, off, stride| {
+            let g = &g[row * n..(row + 1) * n];
+            let a = &a[row * n..(row + 1) * n];
+            match (mul, stride) {
+                (false, 0) => db[off] += g.iter().sum::<f32>(),
+                (true, 0) => db[off] += g.iter().zip(a).map(|(g, a)| g * a).sum::<f32>(),
+                (false, _) => db[off..off + n]
+                    .iter_mut()
+                    .zip(g)
+                    .for_each(|(d, g)| *d += g),
+                (true, _) => db[off..off + n]
+                    .iter_mut()
+                    .zip(g.iter().zip(a))
+                    .for_each(|(d, (g, a))| *d += g * a),
+            }
+        });
+        Ok(out(db, &self.0.b_shape))
+    }
+}
+
+// ---------------------------------------------------------------- activations
+
+/// The elementwise activations of the model.
+#[derive(Clone, Copy, Debug, PartialEq)]
+pub enum Activation {
+    Silu,
+    /// GELU with the exact erf form.
+    GeluErf,
+    /// GELU with the tanh approximation.
+    GeluTanh,
+}
+
+/// `act(x)` elementwise.
+pub fn activation(x: &Tensor, act: Activation) -> Result<Tensor> {
+    x.contiguous()?.apply_op1(Act(act))
+}
+
+const SQRT_2_OVER_PI: f32 = 0.797_884_6;
+
+impl Activation {
+    /// (value, derivative) at `x`.
+    fn eval(self, x: f32) -> (f32, f32) {
+        match self {
+            Activation::Silu => {
+                let s = 1.0 / (1.0 + (-x).exp());
+                (x * s, s * (1.0 + x * (1.0 - s)))
+            }
+            Activation::GeluErf => {
+                let cdf = 0.5 * (1.0 + libm::erff(x / std::f32::consts::SQRT_2));
+                let pdf = (-0.5 * x * x).exp() / (2.0 * std::f32::consts::PI).sqrt();
+                (x * cdf, cdf + x * pdf)
+            }
+            Activation::GeluTanh => {
+                let inner = SQRT_2_OVER_PI * (x + 0.044715 * x * x * x);
+                let t = inner.tanh();
+                let d_inner = SQRT_2_OVER_PI * (1.0 + 3.0 * 0.044715 * x * x);
+                (
+                    0.5 * x * (1.0 + t),
+                    0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * d_inner,
+                )
+            }
+        }
+    }
+}
+
+struct Act(Activation);
+
+impl CustomOp1 for Act {
+    fn name(&self) -> &'static str {
+        "avavla-activation"
+    }
+
+    fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
+        let x = data(s, l, self.name())?;
+        Ok(out(
+            x.iter().map(|&v| self.0.eval(v).0).collect(),
+            l.shape(),
+        ))
+    }
+
+    fn bwd(&self, x: &Tensor, _y: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
+        Ok(Some(
+            x.apply_op2_no_bwd(&g.contiguous()?, &ActGrad(self.0))?,
+        ))
+    }
+}
+
+/// dx = g * act'(x).
+struct ActGrad(Activation);
+
+impl CustomOp2 for ActGrad {
+    fn name(&self) -> &'static str {
+        "avavla-activation-grad"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, g) = (data(s1, l1, self.name())?, data(s2, l2, self.name())?);
+        let dx = x
+            .iter()
+            .zip(g)
+            .map(|(&x, g)| g * self.0.eval(x).1)
+            .collect();
+        Ok(out(dx, l1.shape()))
+    }
+}

@@ -1,0 +1,571 @@
+//! Numeric building blocks shared by every component: linear layers, norms, softmax,
+//! rotary embeddings, attention, activations and broadcasts, plus a FLOP counter.
+//!
+//! Why not candle-nn's versions directly: in candle 0.11 the fused `softmax_last_dim`,
+//! `layer_norm`, `rms_norm` and `rope` kernels have no backward pass and silently drop
+//! gradients. Each op here picks, per call, from `Tensor::track_op` (so there is one model
+//! code path for both): outside an autodiff graph (inference) candle's fused kernel; inside
+//! one on the CPU in f32 (training here) a kernel of [`kernels`] with a backward of its
+//! own; inside one elsewhere (CUDA) the composite, differentiable form. Every matrix product goes through [`matmul`], which adds its
+//! 2*m*n*k FLOPs to a process-wide counter: `bench` reports FLOPs measured from the
+//! shapes actually run (pruned sequences included), not from a separate formula.
+
+use std::sync::atomic::{AtomicU64, Ordering};
+
+use candle_core::{DType, Module, Result, Tensor, D};
+use candle_nn::{Init, VarBuilder};
+
+pub mod kernels;
+pub use kernels::Activation;
+
+static FLOPS: AtomicU64 = AtomicU64::new(0);
+
+/// FLOPs of all matrix products since the process started (see [`matmul`]).
+pub fn flops_so_far() -> u64 {
+    FLOPS.load(Ordering::Relaxed)
+}
+
+/// Batched matrix product `a @ b` over matching (or broadcast) leading dimensions.
+pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    let out = a.broadcast_matmul(b)?;
+    let k = a.dim(D::Minus1)? as u64;
+    FLOPS.fetch_add(2 * out.elem_count() as u64 * k, Ordering::Relaxed);
+    Ok(out)
+}
+
+/// Init of freshly created embedding tables and prefix tokens: N(0, 0.02), as HF/timm.
+pub const EMBEDDING_INIT: Init = Init::Randn {
+    mean: 0.0,
+    stdev: 0.02,
+};
+
+/// Init of a freshly created linear or convolution weight with `fan_in` inputs:
+/// U(-1/sqrt(fan_in), 1/sqrt(fan_in)), PyTorch's default for `nn.Linear` / `nn.Conv2d`
+/// (kaiming_uniform with a = sqrt 5). A fixed N(0, 0.02) shrinks the signal of narrow
+/// from-scratch models at every layer (std 0.02 * sqrt(128) = 0.23 per layer at width
+/// 128), which left the projector's output far below the RMSNorm epsilon and the
+/// quickstart's policies blind to the image for hundreds of steps.
+pub fn fan_in_init(fan_in: usize) -> Init {
+    let bound = 1.0 / (fan_in.max(1) as f64).sqrt();
+    Init::Uniform {
+        lo: -bound,
+        up: bound,
+    }
+}
+
+/// `y = x W^T + b`, the PyTorch `nn.Linear` layout (`weight`: out x in).
+#[derive(Debug, Clone)]
+pub struct Linear {
+    pub weight: Tensor,
+    pub bias: Option<Tensor>,
+}
+
+impl Linear {
+    pub fn new(vb: VarBuilder, in_dim: usize, out_dim: usize, bias: bool) -> Result<Self> {
+        let weight = vb.get_with_hints((out_dim, in_dim), "weight", fan_in_init(in_dim))?;
+        let bias = if bias {
+            Some(vb.get_with_hints(out_dim, "bias", Init::Const(0.0))?)
+        } else {
+            None
+        };
+        Ok(Self { weight, bias })
+    }
+}
+
+/// The query, key and value projections of an attention layer, split into heads, with the
+/// rotary embedding on queries and keys: the part the LLM's self-attention and the AVA
+/// module's attentions share (`kv_heads < heads` is grouped-query attention).
+#[derive(Debug, Clone)]
+pub struct RotaryQkv {
+    q_proj: Linear,
+    k_proj: Linear,
+    v_proj: Linear,
+    heads: usize,
+    kv_heads: usize,
+}
+
+impl RotaryQkv {
+    /// `q_proj`, `k_proj`, `v_proj` under `vb`, from width `dim` to heads of `head_dim`.
+    pub fn new(
+        vb: &VarBuilder,
+        dim: usize,
+        (heads, kv_heads, head_dim): (usize, usize, usize),
+        bias: bool,
+    ) -> Result<Self> {
+        Ok(Self {
+            q_proj: Linear::new(vb.pp("q_proj"), dim, heads * head_dim, bias)?,
+            k_proj: Linear::new(vb.pp("k_proj"), dim, kv_heads * head_dim, bias)?,
+            v_proj: Linear::new(vb.pp("v_proj"), dim, kv_heads * head_dim, bias)?,
+            heads,
+            kv_heads,
+        })
+    }
+
+    pub fn heads(&self) -> (usize, usize) {
+        (self.heads, self.kv_heads)
+    }
+
+    /// (q, k, v) of queries from `q_in` and keys and values from `kv_in`: (B, heads, Lq,
+    /// head_dim) and twice (B, kv_heads, Lk, head_dim).
+    pub fn forward(
+        &self,
+        q_in: &Tensor,
+        kv_in: &Tensor,
+        q_rope: &(Tensor, Tensor),
+        k_rope: &(Tensor, Tensor),
+    ) -> Result<(Tensor, Tensor, Tensor)> {
+        let q = split_heads(&self.q_proj.forward(q_in)?, self.heads)?;
+        let k = split_heads(&self.k_proj.forward(kv_in)?, self.kv_heads)?;
+        let v = split_heads(&self.v_proj.forward(kv_in)?, self.kv_heads)?;
+        let q = apply_rope(&q, &q_rope.0, &q_rope.1)?;
+        let k = apply_rope(&k, &k_rope.0, &k_rope.1)?;
+        Ok((q, k, v))
+    }
+}
+
+impl Module for Linear {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let dims = x.dims();
+        let in_dim = dims[dims.len() - 1];
+        let rows: usize = dims[..dims.len() - 1].iter().product();
+        let x2 = x.reshape((rows, in_dim))?;
+        let y = matmul(&x2, &self.weight.t()?)?;
+        let y = match &self.bias {
+            Some(b) => broadcast_add(&y, b)?,
+            None => y,
+        };
+        let mut out_dims = dims[..dims.len() - 1].to_vec();
+        out_dims.push(self.weight.dim(0)?);
+        y.reshape(out_dims)
+    }
+}
+
+/// LayerNorm over the last dimension (`weight`, `bias`).
+#[derive(Debug, Clone)]
+pub struct LayerNorm {
+    weight: Tensor,
+    bias: Tensor,
+    eps: f64,
+}
+
+impl LayerNorm {
+    pub fn new(vb: VarBuilder, dim: usize, eps: f64) -> Result<Self> {
+        Ok(Self {
+            weight: vb.get_with_hints(dim, "weight", Init::Const(1.0))?,
+            bias: vb.get_with_hints(dim, "bias", Init::Const(0.0))?,
+            eps,
+        })
+    }
+}
+
+impl Module for LayerNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if !differentiable(x, &self.weight) && x.is_contiguous() {
+            return candle_nn::ops::layer_norm(x, &self.weight, &self.bias, self.eps as f32);
+        }
+        if kernels::supported(&[x, &self.weight, &self.bias]) {
+            return kernels::layer_norm(x, &self.weight, &self.bias, self.eps);
+        }
+        layer_norm_composite(x, &self.weight, &self.bias, self.eps)
+    }
+}
+
+/// LayerNorm written with candle's differentiable elementary ops.
+fn layer_norm_composite(x: &Tensor, weight: &Tensor, bias: &Tensor, eps: f64) -> Result<Tensor> {
+    let dim = x.dim(D::Minus1)? as f64;
+    let centred = x.broadcast_sub(&(x.sum_keepdim(D::Minus1)? / dim)?)?;
+    let var = (centred.sqr()?.sum_keepdim(D::Minus1)? / dim)?;
+    centred
+        .broadcast_div(&(var + eps)?.sqrt()?)?
+        .broadcast_mul(weight)?
+        .broadcast_add(bias)
+}
+
+/// RMSNorm over the last dimension (`weight` only), Llama / Qwen2.
+#[derive(Debug, Clone)]
+pub struct RmsNorm {
+    weight: Tensor,
+    eps: f64,
+}
+
+impl RmsNorm {
+    pub fn new(vb: VarBuilder, dim: usize, eps: f64) -> Result<Self> {
+        Ok(Self {
+            weight: vb.get_with_hints(dim, "weight", Init::Const(1.0))?,
+            eps,
+        })
+    }
+}
+
+impl Module for RmsNorm {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        if !differentiable(x, &self.weight) && x.is_contiguous() {
+            return candle_nn::ops::rms_norm(x, &self.weight, self.eps as f32);
+        }
+        if kernels::supported(&[x, &self.weight]) {
+            return kernels::rms_norm(x, &self.weight, self.eps);
+        }
+        rms_norm_composite(x, &self.weight, self.eps)
+    }
+}
+
+/// RMSNorm written with candle's differentiable elementary ops.
+fn rms_norm_composite(x: &Tensor, weight: &Tensor, eps: f64) -> Result<Tensor> {
+    let dim = x.dim(D::Minus1)? as f64;
+    let ms = (x.sqr()?.sum_keepdim(D::Minus1)? / dim)?;
+    x.broadcast_div(&(ms + eps)?.sqrt()?)?.broadcast_mul(weight)
+}
+
+fn differentiable(x: &Tensor, weight: &Tensor) -> bool {
+    x.track_op() || weight.track_op()
+}
+
+/// Softmax over the last dimension.
+pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
+    if !x.track_op() {
+        candle_nn::ops::softmax_last_dim(x)
+    } else if kernels::supported(&[x]) {
+        kernels::softmax_last_dim(x)
+    } else {
+        candle_nn::ops::softmax(x, D::Minus1)
+    }
+}
+
+/// `act(x)` elementwise.
+pub fn activation(x: &Tensor, act: Activation) -> Result<Tensor> {
+    if x.track_op() && kernels::supported(&[x]) {
+        return kernels::activation(x, act);
+    }
+    match act {
+        Activation::Silu => x.silu(),
+        Activation::GeluErf => x.gelu_erf(),
+        Activation::GeluTanh => x.gelu(),
+    }
+}
+
+/// Whether a broadcast of `a` and `b` runs as a kernel of [`kernels`]: in a graph, on the
+/// CPU in f32, `b` broadcast to `a`'s shape.
+fn broadcast_kernel(a: &Tensor, b: &Tensor) -> bool {
+    (a.track_op() || b.track_op()) && kernels::supported(&[a, b]) && kernels::broadcasts_to(a, b)
+}
+
+/// `a + b`, `b` broadcast (candle's `broadcast_add`).
+pub fn broadcast_add(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if broadcast_kernel(a, b) {
+        kernels::broadcast_add(a, b)
+    } else {
+        a.broadcast_add(b)
+    }
+}
+
+/// `a * b`, `b` broadcast (candle's `broadcast_mul`).
+pub fn broadcast_mul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if broadcast_kernel(a, b) {
+        kernels::broadcast_mul(a, b)
+    } else {
+        a.broadcast_mul(b)
+    }
+}
+
+/// Rotary position tables for arbitrary (per-sequence) positions.
+///
+/// `positions`: (B, L) u32. Returns `(cos, sin)` each (B, L, head_dim / 2), the
+/// non-interleaved ("rotate half") convention of HF Llama / Qwen2.
+pub fn rope_tables(positions: &Tensor, head_dim: usize, theta: f64) -> Result<(Tensor, Tensor)> {
+    let half = head_dim / 2;
+    let inv_freq: Vec<f32> = (0..half)
+        .map(|i| (1.0 / theta.powf(2.0 * i as f64 / head_dim as f64)) as f32)
+        .collect();
+    let inv_freq = Tensor::from_vec(inv_freq, (1, 1, half), positions.device())?;
+    let pos = positions.to_dtype(DType::F32)?.unsqueeze(2)?;
+    let angles = pos.broadcast_mul(&inv_freq)?;
+    Ok((angles.cos()?, angles.sin()?))
+}
+
+/// Applies rotary embeddings to `x` (B, H, L, head_dim) with tables from [`rope_tables`].
+pub fn apply_rope(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+    if !x.track_op() {
+        return candle_nn::rotary_emb::rope(&x.contiguous()?, cos, sin);
+    }
+    if kernels::supported(&[x, cos, sin]) {
+        return kernels::rope(x, cos, sin);
+    }
+    rope_composite(x, cos, sin)
+}
+
+/// The rotary embedding written with candle's differentiable elementary ops.
+fn rope_composite(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
+    let cos = Tensor::cat(&[cos, cos], D::Minus1)?.unsqueeze(1)?;
+    let sin = Tensor::cat(&[sin, sin], D::Minus1)?.unsqueeze(1)?;
+    let half = x.dim(D::Minus1)? / 2;
+    let x1 = x.narrow(D::Minus1, 0, half)?;
+    let x2 = x.narrow(D::Minus1, half, half)?;
+    let rotated = Tensor::cat(&[&x2.neg()?, &x1], D::Minus1)?;
+    x.broadcast_mul(&cos)? + rotated.broadcast_mul(&sin)?
+}
+
+/// Scaled dot-product attention, `softmax(q k^T / sqrt(d) + bias) v`, no causal mask.
+///
+/// `q`: (B, H, Lq, d); `k`, `v`: (B, H, Lk, d); `bias`: broadcastable to (B, H, Lq, Lk).
+pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
+    let scale = 1.0 / (q.dim(D::Minus1)? as f64).sqrt();
+    let scores = (matmul(&q.contiguous()?, &k.t()?.contiguous()?)? * scale)?;
+    let scores = match bias {
+        Some(b) => broadcast_add(&scores, b)?,
+        None => scores,
+    };
+    matmul(&softmax_last_dim(&scores)?, &v.contiguous()?)
+}
+
+/// Splits (B, L, H * d) into (B, H, L, d).
+pub fn split_heads(x: &Tensor, heads: usize) -> Result<Tensor> {
+    let (b, l, hd) = x.dims3()?;
+    x.reshape((b, l, heads, hd / heads))?.transpose(1, 2)
+}
+
+/// Inverse of [`split_heads`].
+pub fn merge_heads(x: &Tensor) -> Result<Tensor> {
+    let (b, h, l, d) = x.dims4()?;
+    x.transpose(1, 2)?.reshape((b, l, h * d))
+}
+
+/// Repeats each of `kv_heads` key/value heads `n_rep` times (grouped-query attention).
+pub fn repeat_kv(x: &Tensor, n_rep: usize) -> Result<Tensor> {
+    if n_rep == 1 {
+        return Ok(x.clone());
+    }
+    let (b, h, l, d) = x.dims4()?;
+    x.unsqueeze(2)?
+        .broadcast_as((b, h, n_rep, l, d))?
+        .reshape((b, h * n_rep, l, d))
+}
+
+/// Two-layer MLP `Linear -> SiLU -> Dropout -> Linear` with the released AVA code's
+/// parameter indices (`.0`, `.3`); `silu_out` adds the SiLU on the output that the text
+/// and state encoders have. Dropout is the identity at inference and in our training.
+#[derive(Debug, Clone)]
+pub struct SiluMlp {
+    fc_in: Linear,
+    fc_out: Linear,
+    silu_out: bool,
+}
+
+impl SiluMlp {
+    pub fn new(vb: VarBuilder, dims: (usize, usize, usize), silu_out: bool) -> Result<Self> {
+        Ok(Self {
+            fc_in: Linear::new(vb.pp("0"), dims.0, dims.1, true)?,
+            fc_out: Linear::new(vb.pp("3"), dims.1, dims.2, true)?,
+            silu_out,
+        })
+    }
+}
+
+impl Module for SiluMlp {
+    fn forward(&self, x: &Tensor) -> Result<Tensor> {
+        let h = activation(&self.fc_in.forward(x)?, Activation::Silu)?;
+        let y = self.fc_out.forward(&h)?;
+        if self.silu_out {
+            activation(&y, Activation::Silu)
+        } else {
+            Ok(y)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    //! The kernels with a backward against candle's composite, differentiable forms on
+    //! random inputs: values and the gradients of every input.
+    use super::*;
+    use candle_core::{Device, Var};
+
+    /// Random tensor of `shape` as a variable.
+    fn var(shape: &[usize], seed: u64) -> Var {
+        let n: usize = shape.iter().product();
+        let mut state = seed
+            .wrapping_mul(6364136223846793005)
+            .wrapping_add(1442695040888963407);
+        let v: Vec<f32> = (0..n)
+            .map(|_| {
+                state = state
+                    .wrapping_mul(6364136223846793005)
+                    .wrapping_add(1442695040888963407);
+                ((state >> 33) as f32 / (1u64 << 31) as f32) * 4.0 - 2.0
+            })
+            .collect();
+        Var::from_tensor(&Tensor::from_vec(v, shape, &Device::Cpu).unwrap()).unwrap()
+    }
+
+    fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
+        assert_eq!(a.dims(), b.dims());
+        (a - b)
+            .unwrap()
+            .abs()
+            .unwrap()
+            .flatten_all()
+            .unwrap()
+            .max(0)
+            .unwrap()
+            .to_scalar()
+            .unwrap()
+    }
+
+    /// Checks `kernel` against `composite` on the variables `inputs`: values, and the
+    /// gradients of `sum(y * r)` for a random `r`, within `tol`.
+    fn check(
+        inputs: &[Var],
+        kernel: impl Fn(&[&Tensor]) -> Result<Tensor>,
+        composite: impl Fn(&[&Tensor]) -> Result<Tensor>,
+        tol: f32,
+    ) {
+        let ts: Vec<&Tensor> = inputs.iter().map(|v| v.as_tensor()).collect();
+        let (yk, yc) = (kernel(&ts).unwrap(), composite(&ts).unwrap());
+        assert!(
+            max_abs_diff(&yk, &yc) < tol,
+            "values differ by {}",
+            max_abs_diff(&yk, &yc)
+        );
+        let r = var(yk.dims(), 99);
+        let gk = (&yk * r.as_tensor())
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        let gc = (&yc * r.as_tensor())
+            .unwrap()
+            .sum_all()
+            .unwrap()
+            .backward()
+            .unwrap();
+        for (i, t) in ts.iter().enumerate() {
+            let (a, b) = (
+                gk.get(t).expect("kernel gradient"),
+                gc.get(t).expect("gradient"),
+            );
+            let d = max_abs_diff(a, b);
+            assert!(d < tol, "gradient of input {i} differs by {d}");
+        }
+    }
+
+    #[test]
+    fn softmax_matches_the_composite() {
+        check(
+            &[var(&[2, 3, 5, 7], 1)],
+            |t| kernels::softmax_last_dim(t[0]),
+            |t| candle_nn::ops::softmax(t[0], D::Minus1),
+            1e-5,
+        );
+    }
+
+    #[test]
+    fn norms_match_the_composites() {
+        let (x, w, b) = (var(&[3, 4, 16], 2), var(&[16], 3), var(&[16], 4));
+        check(
+            &[x.clone(), w.clone()],
+            |t| kernels::rms_norm(t[0], t[1], 1e-6),
+            |t| rms_norm_composite(t[0], t[1], 1e-6),
+            1e-4,
+        );
+        check(
+            &[x, w, b],
+            |t| kernels::layer_norm(t[0], t[1], t[2], 1e-5),
+            |t| layer_norm_composite(t[0], t[1], t[2], 1e-5),
+            1e-4,
+        );
+    }
+
+    #[test]
+    fn rope_matches_the_composite() {
+        let pos = Tensor::new(&[[0u32, 3, 1, 7, 2], [5, 5, 6, 0, 9]], &Device::Cpu).unwrap();
+        let (cos, sin) = rope_tables(&pos, 8, 10000.0).unwrap();
+        check(
+            &[var(&[2, 3, 5, 8], 5)],
+            |t| kernels::rope(t[0], &cos, &sin),
+            |t| rope_composite(t[0], &cos, &sin),
+            1e-5,
+        );
+    }
+
+    #[test]
+    fn broadcasts_match_candle() {
+        // b broadcast over leading dims, over a middle dim, over the last dim, and equal.
+        for (a, b) in [
+            (vec![2, 3, 4, 5], vec![5]),
+            (vec![2, 3, 4, 5], vec![2, 1, 4, 5]),
+            (vec![2, 3, 4, 5], vec![3, 1, 1]),
+            (vec![2, 3, 4], vec![2, 3, 4]),
+        ] {
+            let inputs = [var(&a, 6), var(&b, 7)];
+            check(
+                &inputs,
+                |t| kernels::broadcast_add(t[0], t[1]),
+                |t| t[0].broadcast_add(t[1]),
+                1e-5,
+            );
+            check(
+                &inputs,
+                |t| kernels::broadcast_mul(t[0], t[1]),
+                |t| t[0].broadcast_mul(t[1]),
+                1e-5,
+            );
+        }
+    }
+
+    #[test]
+    fn activations_match_candle() {
+        for (act, tol) in [
+            (Activation::Silu, 1e-5),
+            (Activation::GeluErf, 1e-5),
+            (Activation::GeluTanh, 1e-5),
+        ] {
+            check(
+                &[var(&[4, 33], 8)],
+                |t| kernels::activation(t[0], act),
+                |t| match act {
+                    Activation::Silu => t[0].silu(),
+                    Activation::GeluErf => t[0].gelu_erf(),
+                    Activation::GeluTanh => t[0].gelu(),
+                },
+                tol,
+            );
+        }
+    }
+
+    #[test]
+    fn training_forms_match_the_inference_kernels() {
+        // The same op on a variable (training: kernels here) and on a plain tensor
+        // (inference: candle's fused kernels) gives the same values.
+        let x = var(&[2, 3, 5, 8], 9);
+        let (xt, xd) = (x.as_tensor(), x.as_tensor().detach());
+        let w = var(&[8], 10).as_tensor().detach();
+        let b = var(&[8], 11).as_tensor().detach();
+        let rms = RmsNorm {
+            weight: w.clone(),
+            eps: 1e-6,
+        };
+        let ln = LayerNorm {
+            weight: w,
+            bias: b,
+            eps: 1e-5,
+        };
+        let pos = Tensor::new(&[[0u32, 3, 1, 7, 2], [5, 5, 6, 0, 9]], &Device::Cpu).unwrap();
+        let (cos, sin) = rope_tables(&pos, 8, 10000.0).unwrap();
+        let pairs = [
+            (rms.forward(xt).unwrap(), rms.forward(&xd).unwrap()),
+            (ln.forward(xt).unwrap(), ln.forward(&xd).unwrap()),
+            (
+                softmax_last_dim(xt).unwrap(),
+                softmax_last_dim(&xd).unwrap(),
+            ),
+            (
+                apply_rope(xt, &cos, &sin).unwrap(),
+                apply_rope(&xd, &cos, &sin).unwrap(),
+            ),
+        ];
+        for (i, (train, infer)) in pairs.iter().enumerate() {
+            assert!(train.track_op() && !infer.track_op());
+            assert!(max_abs_diff(train, infer) < 1e-5, "op {i}");
+        }
+    }
+}
