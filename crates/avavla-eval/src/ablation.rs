@@ -43,13 +43,15 @@ impl Plan {
             }
         } else {
             // Sized for the budget on 2 cores: two variants train side by side at about
-            // 2.0 (full) to 2.8 (OFT) steps per second each under Muon. 4,000 episodes
-            // (about 100,000 frames, written in 10 s): fine-tuned from an experimental
-            // base (pretrained on the mdp tasks' own scenes) on 700 episodes the OFT
-            // variant reached mdp 16.7 %, on 4,000 31.7 % (one run each; README).
+            // 3.6 (full) to 4.0 (OFT) steps per second each under Muon with the training
+            // kernels of `avavla_model::ops::kernels` (2.0 to 2.8 before them). 4,000
+            // episodes (about 100,000 frames, written in 10 s): fine-tuned from an
+            // experimental base on 700 episodes the OFT variant reached mdp 16.7 %, on
+            // 4,000 31.7 %; from the committed base, 1,600 steps instead of 800 took the
+            // full model's memory rate from 15 % to 65-76 % (one run each; README).
             Plan {
                 demo_episodes: 4000,
-                train_steps: 800,
+                train_steps: 1600,
                 batch_size: 4,
                 eval_episodes_per_task: 20,
                 prune_episodes_per_task: 10,

@@ -12,6 +12,7 @@
 
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Result, Shape};
 use candle_core::{DType, Tensor};
+use std::f32::consts::FRAC_1_SQRT_2;
 
 /// Whether the kernels here can run on all of `ts`: f32 tensors on the CPU.
 pub fn supported(ts: &[&Tensor]) -> bool {
@@ -534,29 +535,38 @@ pub fn activation(x: &Tensor, act: Activation) -> Result<Tensor> {
 const SQRT_2_OVER_PI: f32 = 0.797_884_6;
 
 impl Activation {
-    /// (value, derivative) at `x`.
-    fn eval(self, x: f32) -> (f32, f32) {
+    fn value(self, x: f32) -> f32 {
+        match self {
+            Activation::Silu => x / (1.0 + (-x).exp()),
+            Activation::GeluErf => 0.5 * x * (1.0 + libm::erff(x * FRAC_1_SQRT_2)),
+            Activation::GeluTanh => 0.5 * x * (1.0 + gelu_tanh_inner(x).tanh()),
+        }
+    }
+
+    fn derivative(self, x: f32) -> f32 {
         match self {
             Activation::Silu => {
                 let s = 1.0 / (1.0 + (-x).exp());
-                (x * s, s * (1.0 + x * (1.0 - s)))
+                s * (1.0 + x * (1.0 - s))
             }
             Activation::GeluErf => {
-                let cdf = 0.5 * (1.0 + libm::erff(x / std::f32::consts::SQRT_2));
-                let pdf = (-0.5 * x * x).exp() / (2.0 * std::f32::consts::PI).sqrt();
-                (x * cdf, cdf + x * pdf)
+                let cdf = 0.5 * (1.0 + libm::erff(x * FRAC_1_SQRT_2));
+                cdf + x * (-0.5 * x * x).exp() * FRAC_1_SQRT_2PI
             }
             Activation::GeluTanh => {
-                let inner = SQRT_2_OVER_PI * (x + 0.044715 * x * x * x);
-                let t = inner.tanh();
-                let d_inner = SQRT_2_OVER_PI * (1.0 + 3.0 * 0.044715 * x * x);
-                (
-                    0.5 * x * (1.0 + t),
-                    0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * d_inner,
-                )
+                let t = gelu_tanh_inner(x).tanh();
+                let d_inner = SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_TANH_C * x * x);
+                0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * d_inner
             }
         }
     }
+}
+
+const GELU_TANH_C: f32 = 0.044715;
+const FRAC_1_SQRT_2PI: f32 = 0.398_942_3;
+
+fn gelu_tanh_inner(x: f32) -> f32 {
+    SQRT_2_OVER_PI * (x + GELU_TANH_C * x * x * x)
 }
 
 struct Act(Activation);
@@ -569,7 +579,7 @@ impl CustomOp1 for Act {
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = data(s, l, self.name())?;
         Ok(out(
-            x.iter().map(|&v| self.0.eval(v).0).collect(),
+            x.iter().map(|&v| self.0.value(v)).collect(),
             l.shape(),
         ))
     }
@@ -600,7 +610,7 @@ impl CustomOp2 for ActGrad {
         let dx = x
             .iter()
             .zip(g)
-            .map(|(&x, g)| g * self.0.eval(x).1)
+            .map(|(&x, g)| g * self.0.derivative(x))
             .collect();
         Ok(out(dx, l1.shape()))
     }
