@@ -533,16 +533,6 @@ fn film_modulates_the_visual_features_by_the_language_embedding() {
         (Tensor::ones((n, cfg.llm.hidden), candle_core::DType::F32, &dev).unwrap() * seed as f64)
             .unwrap()
     };
-    let max_diff = |a: &Tensor, b: &Tensor| -> f32 {
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar()
-            .unwrap()
-    };
     let film_vars: Vec<Var> = {
         let data = varmap.data().lock().unwrap();
         data.iter()
@@ -560,7 +550,7 @@ fn film_modulates_the_visual_features_by_the_language_embedding() {
     let base = plain.forward(&pixels, None).unwrap();
     let zero = with_film.forward(&pixels, Some(&lang(0.7))).unwrap();
     assert!(
-        max_diff(&base, &zero) == 0.0,
+        max_tensor_diff(&base, &zero) == 0.0,
         "zero FiLM changed the features"
     );
     for v in &film_vars {
@@ -571,10 +561,10 @@ fn film_modulates_the_visual_features_by_the_language_embedding() {
     let a = with_film.forward(&pixels, Some(&lang(0.7))).unwrap();
     let b = with_film.forward(&pixels, Some(&lang(-0.4))).unwrap();
     assert!(
-        max_diff(&a, &b) > 1e-3,
+        max_tensor_diff(&a, &b) > 1e-3,
         "the language embedding did not reach the features"
     );
-    assert!(max_diff(&a, &with_film.forward(&pixels, Some(&lang(0.7))).unwrap()) == 0.0);
+    assert!(max_tensor_diff(&a, &with_film.forward(&pixels, Some(&lang(0.7))).unwrap()) == 0.0);
 }
 
 #[test]
@@ -628,6 +618,53 @@ fn every_trainable_parameter_gets_a_gradient() {
     }
     missing.sort();
     assert!(missing.is_empty(), "no gradient for: {missing:?}");
+}
+
+#[test]
+fn training_forms_equal_the_inference_kernels_on_the_whole_model() {
+    // The same weights as variables (the training path: `ops::kernels`) and as plain
+    // tensors (the inference path: candle's fused kernels), two recurrent steps of the
+    // full model: actions, omega and the next state r agree to float rounding.
+    let mut cfg = tiny_config(true, true);
+    cfg.film = true;
+    let tok = tokenizer();
+    let (trained, varmap) = init_model(&cfg, &tok, 5, &Device::Cpu).unwrap();
+    let frozen = frozen_model(&cfg, &varmap, &tok, &Device::Cpu).unwrap();
+    let model = VlaModel::new(cfg.clone(), trained, tok, Device::Cpu);
+    let obs: Vec<_> = (0..2)
+        .map(|i| observation(&cfg, 30 + i, "put the red block in the bowl"))
+        .collect();
+    let inputs = model.inputs(&obs).unwrap();
+    let zeros = Tensor::zeros(
+        (2, cfg.action_tokens(), cfg.llm.hidden),
+        candle_core::DType::F32,
+        &Device::Cpu,
+    )
+    .unwrap();
+    let opts = ForwardOptions {
+        tau: 0.5,
+        prune_ratio: 0.0,
+    };
+    let (mut r_train, mut r_infer) = (zeros.clone(), zeros);
+    for step in 0..2 {
+        let a = model.vla().forward(&inputs, &r_train, &opts).unwrap();
+        let b = frozen.forward(&inputs, &r_infer, &opts).unwrap();
+        assert!(a.actions.track_op() && !b.actions.track_op());
+        let (ra, rb) = (a.r.unwrap(), b.r.unwrap());
+        for (what, x, y) in [
+            ("actions", &a.actions, &b.actions),
+            (
+                "omega",
+                a.omega.as_ref().unwrap(),
+                b.omega.as_ref().unwrap(),
+            ),
+            ("r", &ra, &rb),
+        ] {
+            let d = max_tensor_diff(x, y);
+            assert!(d < 1e-4, "step {step}: {what} differ by {d}");
+        }
+        (r_train, r_infer) = (ra, rb);
+    }
 }
 
 #[test]

@@ -3,7 +3,7 @@
 use std::sync::Arc;
 
 use avavla_model::{Observation, PromptTokenizer, VlaConfig, VlaModel};
-use candle_core::Device;
+use candle_core::{Device, Tensor};
 
 pub const WORDS: &str = "put pick place press open close the a red green blue yellow block bowl plate button cup drawer in on into of";
 
@@ -28,6 +28,18 @@ pub fn observation(cfg: &VlaConfig, seed: u64, instruction: &str) -> Observation
     let mut obs = avavla_model::bench::random_observation(cfg, seed);
     obs.instruction = instruction.to_string();
     obs
+}
+
+/// Largest |a - b| over two tensors of one shape.
+pub fn max_tensor_diff(a: &Tensor, b: &Tensor) -> f32 {
+    (a - b)
+        .unwrap()
+        .abs()
+        .unwrap()
+        .max_all()
+        .unwrap()
+        .to_scalar()
+        .unwrap()
 }
 
 pub fn max_abs_diff(a: &[Vec<f32>], b: &[Vec<f32>]) -> f32 {
