@@ -8,7 +8,7 @@
 
 use std::path::Path;
 
-use avavla_data::UnnormStatistics;
+use avavla_data::{RgbImage, UnnormStatistics};
 use avavla_model::{CameraImage, Observation, VlaConfig};
 use serde::{Deserialize, Serialize};
 
@@ -408,7 +408,7 @@ fn chw_to_hwc(bytes: &[u8], plane: usize) -> Vec<u8> {
     out
 }
 
-/// Resizes a `w` x `h` HWC image to `size` x `size` with a triangle filter.
+/// Resizes a `w` x `h` HWC image to `size` x `size` ([`RgbImage::resized`]).
 fn resize(
     key: &str,
     arr: &NdArray,
@@ -416,12 +416,15 @@ fn resize(
     (w, h): (usize, usize),
     size: usize,
 ) -> Result<Vec<u8>, RequestError> {
-    let (Ok(w32), Ok(h32), Ok(s32)) = (u32::try_from(w), u32::try_from(h), u32::try_from(size))
-    else {
-        return Err(obs_err(key, "image dimensions out of range".into()));
+    let img = RgbImage {
+        height: h,
+        width: w,
+        data: hwc,
     };
-    let img = image::RgbImage::from_raw(w32, h32, hwc).ok_or_else(|| bad_image_shape(key, arr))?;
-    Ok(image::imageops::resize(&img, s32, s32, image::imageops::FilterType::Triangle).into_raw())
+    Ok(img
+        .resized(size)
+        .ok_or_else(|| bad_image_shape(key, arr))?
+        .data)
 }
 
 /// Rotates an HWC RGB image by 180 degrees in place: reversing the pixel order, each RGB

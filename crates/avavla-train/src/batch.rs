@@ -94,7 +94,7 @@ impl PreparedData {
             .iter()
             .map(|t| tokenizer.encode_instruction(t))
             .collect::<avavla_model::Result<Vec<_>>>()?;
-        let frames = decode_all(dataset)?;
+        let frames = decode_all(dataset, model.image_size)?;
         let episodes = dataset
             .episodes
             .iter()
@@ -276,8 +276,8 @@ impl Batcher<'_> {
     }
 }
 
-/// The dataset must fit the model: camera count and image size, proprio and action
-/// widths. Images are not resized.
+/// The dataset must fit the model: camera count, proprio and action widths. Images of
+/// any size are resized to the model's (see [`decode_episode`]).
 fn check_dataset(ds: &Dataset, model: &VlaConfig) -> Result<()> {
     let ctx = format!("dataset {} vs model {}", ds.root.display(), model.name);
     let mut problems = Vec::new();
@@ -289,14 +289,6 @@ fn check_dataset(ds: &Dataset, model: &VlaConfig) -> Result<()> {
             model.cameras.len(),
             model.cameras.join(", ")
         ));
-    }
-    for (key, &(h, w)) in ds.feature_map.cameras.iter().zip(&ds.image_shapes) {
-        if (h, w) != (model.image_size, model.image_size) {
-            problems.push(format!(
-                "camera {key} is {h}x{w}, the model takes {s}x{s} images",
-                s = model.image_size
-            ));
-        }
     }
     if ds.state_dim != model.proprio_dim {
         problems.push(format!(
@@ -324,9 +316,10 @@ fn check_dataset(ds: &Dataset, model: &VlaConfig) -> Result<()> {
     }
 }
 
-/// Decodes every frame of every camera into per-episode CHW u8 buffers, episodes spread
-/// over the available cores.
-fn decode_all(ds: &Dataset) -> Result<Vec<Vec<u8>>> {
+/// Decodes every frame of every camera into per-episode CHW u8 buffers of `size` x `size`
+/// (resized when the dataset's images have another size), episodes spread over the
+/// available cores.
+fn decode_all(ds: &Dataset, size: usize) -> Result<Vec<Vec<u8>>> {
     let threads = std::thread::available_parallelism()
         .map_or(1, |n| n.get())
         .min(ds.episodes.len().max(1));
@@ -337,7 +330,7 @@ fn decode_all(ds: &Dataset) -> Result<Vec<Vec<u8>>> {
                 scope.spawn(move || -> Result<Vec<(usize, Vec<u8>)>> {
                     (k..ds.episodes.len())
                         .step_by(threads)
-                        .map(|e| Ok((e, decode_episode(ds, e)?)))
+                        .map(|e| Ok((e, decode_episode(ds, e, size)?)))
                         .collect()
                 })
             })
@@ -352,12 +345,25 @@ fn decode_all(ds: &Dataset) -> Result<Vec<Vec<u8>>> {
         .collect())
 }
 
-fn decode_episode(ds: &Dataset, e: usize) -> Result<Vec<u8>> {
+/// Episode `e`'s frames as CHW bytes of `size` x `size` (resized when the dataset's
+/// images have another size).
+fn decode_episode(ds: &Dataset, e: usize, size: usize) -> Result<Vec<u8>> {
     let ep = &ds.episodes[e];
     let mut buf = Vec::new();
     for f in 0..ep.frames {
         for img in ep.images_at(f)? {
-            let hw = img.height * img.width;
+            let img = img.resized(size).ok_or_else(|| {
+                TrainError::mismatch(
+                    format!("dataset {} episode {}", ds.root.display(), ep.index),
+                    format!(
+                        "frame {f}: {}x{} image of {} bytes",
+                        img.height,
+                        img.width,
+                        img.data.len()
+                    ),
+                )
+            })?;
+            let hw = size * size;
             for c in 0..3 {
                 buf.extend(img.data[c..].iter().step_by(3).take(hw));
             }

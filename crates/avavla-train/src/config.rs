@@ -41,11 +41,18 @@ pub struct ModelSource {
     /// Overrides the model config's `film` (OFT+'s language-conditioned ViT).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub film: Option<bool>,
+    /// Overrides the model config's `image_size` (a multiple of its `patch_size`): a
+    /// preset trained at another resolution. The dataset's frames are resized to it. A
+    /// checkpoint's position embeddings fix its image size: starting one at another size
+    /// fails, naming the mismatched tensors.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub image_size: Option<usize>,
 }
 
 impl ModelSource {
-    /// Applies the overrides to a model config.
-    pub fn apply_overrides(&self, cfg: &mut VlaConfig) {
+    /// Applies the overrides to a model config; an `image_size` that is not a positive
+    /// multiple of the model's patch size is refused.
+    pub fn apply_overrides(&self, cfg: &mut VlaConfig) -> Result<()> {
         if let Some(v) = self.use_ava {
             cfg.use_ava = v;
         }
@@ -55,6 +62,19 @@ impl ModelSource {
         if let Some(v) = self.film {
             cfg.film = v;
         }
+        if let Some(v) = self.image_size {
+            if v == 0 || !v.is_multiple_of(cfg.patch_size) {
+                return Err(TrainError::Config {
+                    origin: "model.image_size".to_string(),
+                    message: format!(
+                        "{v} is not a positive multiple of model {}'s patch_size {}",
+                        cfg.name, cfg.patch_size
+                    ),
+                });
+            }
+            cfg.image_size = v;
+        }
+        Ok(())
     }
 }
 

@@ -326,7 +326,7 @@ pub fn initial_parameters(
 ) -> Result<(VlaConfig, PromptTokenizer, HashMap<String, Tensor>)> {
     if let Some(preset) = &cfg.model.preset {
         let mut model_cfg = VlaConfig::preset(preset)?;
-        cfg.model.apply_overrides(&mut model_cfg);
+        cfg.model.apply_overrides(&mut model_cfg)?;
         let tokenizer = PromptTokenizer::word_level(instructions.iter().map(String::as_str))?;
         let (_, varmap) = init_model(&model_cfg, &tokenizer, cfg.seed, device)?;
         return Ok((model_cfg, tokenizer, varmap_tensors(&varmap)));
@@ -343,7 +343,7 @@ pub fn initial_parameters(
         ));
     }
     let (mut model_cfg, tokenizer) = read_config_and_tokenizer(dir)?;
-    cfg.model.apply_overrides(&mut model_cfg);
+    cfg.model.apply_overrides(&mut model_cfg)?;
     let weights = dir.join(WEIGHTS_FILE);
     let mut loaded = load_safetensors(&weights, device)?;
     // Parameters the checkpoint lacks come from a seeded init, but only the parts added

@@ -594,13 +594,18 @@ fn dataset_errors_name_the_file_and_mismatches_name_both_sides() {
     eprintln!("{err}");
     assert!(err.contains("tasks.parquet"), "{err}");
 
-    // 64 px images for the 32 px tiny model.
+    // An image size that is not a multiple of the patch size.
     let big = sim_dataset(&tmp.path().join("big"), 1, 33, 64);
-    let err = train(&cfg, &big, &out, &TrainOptions::default())
+    let mut odd = cfg.clone();
+    odd.model.image_size = Some(60);
+    let err = train(&odd, &big, &out, &TrainOptions::default())
         .unwrap_err()
         .to_string();
     eprintln!("{err}");
-    assert!(err.contains("64x64") && err.contains("32x32"), "{err}");
+    assert!(
+        err.contains("model.image_size") && err.contains("60"),
+        "{err}"
+    );
 
     // Episodes too short for a window of T = 4.
     let short = sim_dataset(&tmp.path().join("short"), 1, 20, 32);
@@ -609,6 +614,24 @@ fn dataset_errors_name_the_file_and_mismatches_name_both_sides() {
         .to_string();
     eprintln!("{err}");
     assert!(err.contains("25 frames"), "{err}");
+}
+
+#[test]
+fn frames_of_any_size_train_a_model_of_any_image_size() {
+    // 64 px frames train the 32 px tiny preset (resized in the data pipeline) and, with
+    // `model.image_size = 64`, the same preset at 64 px.
+    common::single_threaded();
+    let tmp = tempfile::tempdir().unwrap();
+    let big = sim_dataset(&tmp.path().join("big"), 2, 33, 64);
+    for (size, name) in [(None, "at32"), (Some(64), "at64")] {
+        let mut cfg = tiny_config(2, 1);
+        cfg.model.image_size = size;
+        let out = tmp.path().join(name);
+        let summary = train(&cfg, &big, &out, &quiet()).unwrap();
+        assert!(summary.final_loss.is_finite());
+        let model = VlaModel::load(&out.join(FINAL_DIR), &Device::Cpu).unwrap();
+        assert_eq!(model.config().image_size, size.unwrap_or(32));
+    }
 }
 
 #[test]

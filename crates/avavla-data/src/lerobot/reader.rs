@@ -48,6 +48,30 @@ pub struct RgbImage {
     pub data: Vec<u8>,
 }
 
+impl RgbImage {
+    /// This image resized to `size` x `size` (a copy when it already is), with a triangle
+    /// (bilinear) filter: the one resize of the project, shared by training (frames of
+    /// any size train a model of any image size) and serving (requests of any size).
+    /// `None` when `data` does not hold `height * width * 3` bytes.
+    pub fn resized(&self, size: usize) -> Option<RgbImage> {
+        if (self.height, self.width) == (size, size) {
+            return Some(self.clone());
+        }
+        let (w, h, s) = (
+            u32::try_from(self.width).ok()?,
+            u32::try_from(self.height).ok()?,
+            u32::try_from(size).ok()?,
+        );
+        let img = image::RgbImage::from_raw(w, h, self.data.clone())?;
+        let data = image::imageops::resize(&img, s, s, image::imageops::FilterType::Triangle);
+        Some(RgbImage {
+            height: size,
+            width: size,
+            data: data.into_raw(),
+        })
+    }
+}
+
 /// A LeRobot v3.0 dataset, reduced to the features of its [`FeatureMap`].
 #[derive(Debug, Clone)]
 pub struct Dataset {

@@ -5,6 +5,7 @@
 mod common;
 mod errors;
 mod fixture;
+mod resize;
 mod roundtrip;
 mod stats;
 mod windows;
