@@ -578,10 +578,7 @@ impl CustomOp1 for Act {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = data(s, l, self.name())?;
-        Ok(out(
-            x.iter().map(|&v| self.0.value(v)).collect(),
-            l.shape(),
-        ))
+        Ok(out(x.iter().map(|&v| self.0.value(v)).collect(), l.shape()))
     }
 
     fn bwd(&self, x: &Tensor, _y: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
