@@ -7,9 +7,10 @@ use std::sync::Arc;
 use avavla_model::checkpoint::{
     frozen_model, init_model, parameter_shapes, save_checkpoint, varmap_tensors,
 };
-use avavla_model::vla::{attention_bias, kept_count, ForwardOptions};
+use avavla_model::vla::{attention_bias, kept_count, ForwardOptions, StepInputs};
 use avavla_model::{ops, EpisodeState, ModelError, Policy, StepOptions, VlaConfig, VlaModel};
 use candle_core::{Device, Tensor, Var};
+use candle_nn::VarMap;
 use common::*;
 use rand::{Rng, SeedableRng};
 
@@ -512,7 +513,7 @@ fn bad_observations_get_named_errors() {
 #[test]
 fn film_modulates_the_visual_features_by_the_language_embedding() {
     use avavla_model::vit::VisionBackbone;
-    use candle_nn::{VarBuilder, VarMap};
+    use candle_nn::VarBuilder;
     let dev = Device::Cpu;
     let mut cfg = tiny_config(false, false);
     cfg.film = true;
@@ -567,26 +568,29 @@ fn film_modulates_the_visual_features_by_the_language_embedding() {
     assert!(max_tensor_diff(&a, &with_film.forward(&pixels, Some(&lang(0.7))).unwrap()) == 0.0);
 }
 
+/// The tiny full model with FiLM on, its parameters variables (the training path), the
+/// inputs of two observations (seeds `obs_seed`, `obs_seed + 1`) and r^{-1} = 0 for them.
+fn trainable_model(seed: u64, obs_seed: u64) -> (VlaModel, VarMap, StepInputs, Tensor) {
+    let mut cfg = tiny_config(true, true);
+    cfg.film = true;
+    let tok = tokenizer();
+    let (vla, varmap) = init_model(&cfg, &tok, seed, &Device::Cpu).unwrap();
+    let model = VlaModel::new(cfg.clone(), vla, tok, Device::Cpu);
+    let obs: Vec<_> = (0..2)
+        .map(|i| observation(&cfg, obs_seed + i, "put the red block in the bowl"))
+        .collect();
+    let inputs = model.inputs(&obs).unwrap();
+    let shape = (2, cfg.action_tokens(), cfg.llm.hidden);
+    let zeros = Tensor::zeros(shape, candle_core::DType::F32, &Device::Cpu).unwrap();
+    (model, varmap, inputs, zeros)
+}
+
 #[test]
 fn every_trainable_parameter_gets_a_gradient() {
     // Two recurrent steps so that B and the AVA state path are exercised: at t = 0 the
     // state is r^-1 = 0, at t = 1 it is B(h^0).
     // FiLM on too, so that its projections are checked.
-    let mut cfg = tiny_config(true, true);
-    cfg.film = true;
-    let tok = tokenizer();
-    let (vla, varmap) = init_model(&cfg, &tok, 4, &Device::Cpu).unwrap();
-    let model = VlaModel::new(cfg.clone(), vla, tok, Device::Cpu);
-    let obs: Vec<_> = (0..2)
-        .map(|i| observation(&cfg, i, "put the red block in the bowl"))
-        .collect();
-    let inputs = model.inputs(&obs).unwrap();
-    let mut state = Tensor::zeros(
-        (2, cfg.action_tokens(), cfg.llm.hidden),
-        candle_core::DType::F32,
-        &Device::Cpu,
-    )
-    .unwrap();
+    let (model, varmap, inputs, mut state) = trainable_model(4, 0);
     let mut loss = Tensor::new(0f32, &Device::Cpu).unwrap();
     for _ in 0..2 {
         let out = model
@@ -625,22 +629,8 @@ fn training_forms_equal_the_inference_kernels_on_the_whole_model() {
     // The same weights as variables (the training path: `ops::kernels`) and as plain
     // tensors (the inference path: candle's fused kernels), two recurrent steps of the
     // full model: actions, omega and the next state r agree to float rounding.
-    let mut cfg = tiny_config(true, true);
-    cfg.film = true;
-    let tok = tokenizer();
-    let (trained, varmap) = init_model(&cfg, &tok, 5, &Device::Cpu).unwrap();
-    let frozen = frozen_model(&cfg, &varmap, &tok, &Device::Cpu).unwrap();
-    let model = VlaModel::new(cfg.clone(), trained, tok, Device::Cpu);
-    let obs: Vec<_> = (0..2)
-        .map(|i| observation(&cfg, 30 + i, "put the red block in the bowl"))
-        .collect();
-    let inputs = model.inputs(&obs).unwrap();
-    let zeros = Tensor::zeros(
-        (2, cfg.action_tokens(), cfg.llm.hidden),
-        candle_core::DType::F32,
-        &Device::Cpu,
-    )
-    .unwrap();
+    let (model, varmap, inputs, zeros) = trainable_model(5, 30);
+    let frozen = frozen_model(model.config(), &varmap, model.tokenizer(), &Device::Cpu).unwrap();
     let opts = ForwardOptions {
         tau: 0.5,
         prune_ratio: 0.0,

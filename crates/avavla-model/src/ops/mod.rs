@@ -398,16 +398,8 @@ mod tests {
 
     fn max_abs_diff(a: &Tensor, b: &Tensor) -> f32 {
         assert_eq!(a.dims(), b.dims());
-        (a - b)
-            .unwrap()
-            .abs()
-            .unwrap()
-            .flatten_all()
-            .unwrap()
-            .max(0)
-            .unwrap()
-            .to_scalar()
-            .unwrap()
+        let d = || (a - b)?.abs()?.max_all()?.to_scalar::<f32>();
+        d().unwrap()
     }
 
     /// Checks `kernel` against `composite` on the variables `inputs`: values, and the
