@@ -657,6 +657,70 @@ fn training_forms_equal_the_inference_kernels_on_the_whole_model() {
     }
 }
 
+/// Pruning as run (the removed visual tokens leave the sequence, the kept ones keep their
+/// RoPE positions) equals the unpruned sequence with omega = 0 for the removed tokens: by
+/// the diagonal rule a removed token still attends to itself, but every other token gives
+/// it weight omega -> 0, so the other tokens' outputs agree up to float rounding.
+#[test]
+fn pruned_sequence_equals_omega_zero_for_the_removed_tokens() {
+    use avavla_model::llm::Llm;
+    use candle_nn::VarBuilder;
+    let dev = Device::Cpu;
+    let cfg = tiny_config(true, true);
+    let varmap = VarMap::new();
+    let vb = VarBuilder::from_varmap(&varmap, candle_core::DType::F32, &dev);
+    let llm = Llm::new(vb.pp("language_model"), &cfg.llm).unwrap();
+    let (n_visual, rest, d) = (10usize, 7usize, cfg.llm.hidden);
+    let seq = 1 + n_visual + rest;
+    let mut rng = rand::rngs::StdRng::seed_from_u64(11);
+    let x: Vec<f32> = (0..seq * d).map(|_| rng.random_range(-1.0..1.0)).collect();
+    let x = Tensor::from_vec(x, (1, seq, d), &dev).unwrap();
+    let omega: Vec<f32> = (0..n_visual).map(|_| rng.random_range(0.2..1.8)).collect();
+    let removed = [2usize, 5, 6, 9];
+    // Rows of the pruned sequence: BOS, the kept visual tokens, the rest.
+    let rows: Vec<u32> = (0..seq as u32)
+        .filter(|&i| !(1..=n_visual as u32).contains(&i) || !removed.contains(&(i as usize - 1)))
+        .collect();
+    let keep = n_visual - removed.len();
+    let kept_omega: Vec<f32> = (0..n_visual)
+        .filter(|j| !removed.contains(j))
+        .map(|j| omega[j])
+        .collect();
+    let zeroed: Vec<f32> = (0..n_visual)
+        .map(|j| if removed.contains(&j) { 0.0 } else { omega[j] })
+        .collect();
+    let rows_t = Tensor::new(rows.as_slice(), &dev).unwrap();
+    let bias = |w: &[f32], k: usize, len: usize| {
+        let w = Tensor::from_vec(w.to_vec(), (1, k), &dev).unwrap();
+        attention_bias(Some(&w), &[rest - 1], rest - 1, k, len, &dev).unwrap()
+    };
+    let full_pos = Tensor::arange(0u32, seq as u32, &dev)
+        .unwrap()
+        .unsqueeze(0)
+        .unwrap();
+    let full = llm
+        .forward(&x, &full_pos, bias(&zeroed, n_visual, seq).as_ref(), 0)
+        .unwrap()
+        .last;
+    let pruned = llm
+        .forward(
+            &x.index_select(&rows_t, 1).unwrap(),
+            &rows_t.unsqueeze(0).unwrap(),
+            bias(&kept_omega, keep, rows.len()).as_ref(),
+            0,
+        )
+        .unwrap()
+        .last;
+    let d = max_tensor_diff(&full.index_select(&rows_t, 1).unwrap(), &pruned);
+    assert!(d < 1e-4, "kept tokens' outputs differ by {d}");
+    // And the removed tokens did matter where omega was not zeroed.
+    let unzeroed = llm
+        .forward(&x, &full_pos, bias(&omega, n_visual, seq).as_ref(), 0)
+        .unwrap()
+        .last;
+    assert!(max_tensor_diff(&unzeroed.index_select(&rows_t, 1).unwrap(), &pruned) > 1e-3);
+}
+
 #[test]
 fn presets_parse_and_the_7b_dry_run_counts_parameters() {
     for (name, _) in avavla_model::config::PRESETS {
