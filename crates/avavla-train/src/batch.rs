@@ -352,15 +352,11 @@ fn decode_episode(ds: &Dataset, e: usize, size: usize) -> Result<Vec<u8>> {
     let mut buf = Vec::new();
     for f in 0..ep.frames {
         for img in ep.images_at(f)? {
+            let (h, w, n) = (img.height, img.width, img.data.len());
             let img = img.resized(size).ok_or_else(|| {
                 TrainError::mismatch(
                     format!("dataset {} episode {}", ds.root.display(), ep.index),
-                    format!(
-                        "frame {f}: {}x{} image of {} bytes",
-                        img.height,
-                        img.width,
-                        img.data.len()
-                    ),
+                    format!("frame {f}: {h}x{w} image of {n} bytes"),
                 )
             })?;
             let hw = size * size;

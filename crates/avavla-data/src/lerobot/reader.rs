@@ -49,20 +49,20 @@ pub struct RgbImage {
 }
 
 impl RgbImage {
-    /// This image resized to `size` x `size` (a copy when it already is), with a triangle
+    /// This image resized to `size` x `size` (itself when it already is), with a triangle
     /// (bilinear) filter: the one resize of the project, shared by training (frames of
     /// any size train a model of any image size) and serving (requests of any size).
     /// `None` when `data` does not hold `height * width * 3` bytes.
-    pub fn resized(&self, size: usize) -> Option<RgbImage> {
+    pub fn resized(self, size: usize) -> Option<RgbImage> {
         if (self.height, self.width) == (size, size) {
-            return Some(self.clone());
+            return (self.data.len() == size * size * 3).then_some(self);
         }
         let (w, h, s) = (
             u32::try_from(self.width).ok()?,
             u32::try_from(self.height).ok()?,
             u32::try_from(size).ok()?,
         );
-        let img = image::RgbImage::from_raw(w, h, self.data.clone())?;
+        let img = image::RgbImage::from_raw(w, h, self.data)?;
         let data = image::imageops::resize(&img, s, s, image::imageops::FilterType::Triangle);
         Some(RgbImage {
             height: size,

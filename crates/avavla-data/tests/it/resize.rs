@@ -36,12 +36,13 @@ fn resizing_keeps_constant_regions_and_the_layout() {
     }
     // Same size: the image itself.
     let same = image(8, 8, |x, y| [x as u8, y as u8, 0]);
-    assert_eq!(same.resized(8).unwrap(), same);
+    assert_eq!(same.clone().resized(8).unwrap(), same);
 }
 
 #[test]
 fn a_buffer_of_the_wrong_size_is_refused() {
     let mut bad = image(8, 8, |_, _| [0; 3]);
     bad.data.pop();
-    assert!(bad.resized(4).is_none());
+    assert!(bad.clone().resized(4).is_none());
+    assert!(bad.resized(8).is_none());
 }
