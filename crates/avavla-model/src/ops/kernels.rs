@@ -67,36 +67,22 @@ impl CustomOp1 for Softmax {
     }
 
     fn bwd(&self, _x: &Tensor, y: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(y.apply_op2_no_bwd(&g.contiguous()?, &SoftmaxGrad)?))
+        Ok(Some(
+            y.apply_op2_no_bwd(&g.contiguous()?, &Backward::Softmax)?,
+        ))
     }
 }
 
-/// dx = y * (g - <g, y>) per row.
-struct SoftmaxGrad;
-
-impl CustomOp2 for SoftmaxGrad {
-    fn name(&self) -> &'static str {
-        "avavla-softmax-grad"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (y, g) = (data(s1, l1, self.name())?, data(s2, l2, self.name())?);
-        let n = last_dim(l1);
-        let mut dx = vec![0f32; y.len()];
-        for ((dx, y), g) in dx.chunks_mut(n).zip(y.chunks(n)).zip(g.chunks(n)) {
-            let dot: f32 = y.iter().zip(g).map(|(a, b)| a * b).sum();
-            for ((d, y), g) in dx.iter_mut().zip(y).zip(g) {
-                *d = y * (g - dot);
-            }
+/// dx = y * (g - <g, y>) per row of `n`.
+fn softmax_grad(y: &[f32], g: &[f32], n: usize) -> Vec<f32> {
+    let mut dx = vec![0f32; y.len()];
+    for ((dx, y), g) in dx.chunks_mut(n).zip(y.chunks(n)).zip(g.chunks(n)) {
+        let dot: f32 = y.iter().zip(g).map(|(a, b)| a * b).sum();
+        for ((d, y), g) in dx.iter_mut().zip(y).zip(g) {
+            *d = y * (g - dot);
         }
-        Ok(out(dx, l1.shape()))
     }
+    dx
 }
 
 // ---------------------------------------------------------------- norms
@@ -128,6 +114,18 @@ struct Norm {
 }
 
 impl Norm {
+    /// dw = sum over rows (of `n`) of g * xh.
+    fn weight_grad(&self, x: &[f32], g: &[f32], n: usize) -> Vec<f32> {
+        let mut dw = vec![0f32; n];
+        for (x, g) in x.chunks(n).zip(g.chunks(n)) {
+            let (mean, r) = self.stats(x);
+            for ((dw, x), g) in dw.iter_mut().zip(x).zip(g) {
+                *dw += g * (x - mean) * r;
+            }
+        }
+        dw
+    }
+
     /// (mean, 1 / sqrt(var + eps)) of one row; the mean is 0 for RMSNorm.
     fn stats(&self, row: &[f32]) -> (f32, f32) {
         let n = row.len() as f32;
@@ -177,7 +175,7 @@ impl CustomOp2 for Norm {
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let g = g.contiguous()?;
         let dx = x.apply_op3_no_bwd(w, &g, &NormGradX(*self))?;
-        let dw = x.apply_op2_no_bwd(&g, &NormGradW(*self))?;
+        let dw = x.apply_op2_no_bwd(&g, &Backward::NormWeight(*self))?;
         Ok((Some(dx), Some(dw)))
     }
 }
@@ -225,34 +223,6 @@ impl CustomOp3 for NormGradX {
             }
         }
         Ok(out(dx, l1.shape()))
-    }
-}
-
-/// dw = sum over rows of g * xh.
-struct NormGradW(Norm);
-
-impl CustomOp2 for NormGradW {
-    fn name(&self) -> &'static str {
-        "avavla-norm-grad-w"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (x, g) = (data(s1, l1, self.name())?, data(s2, l2, self.name())?);
-        let n = last_dim(l1);
-        let mut dw = vec![0f32; n];
-        for (x, g) in x.chunks(n).zip(g.chunks(n)) {
-            let (mean, r) = self.0.stats(x);
-            for ((dw, x), g) in dw.iter_mut().zip(x).zip(g) {
-                *dw += g * (x - mean) * r;
-            }
-        }
-        Ok(out(dw, &Shape::from(n)))
     }
 }
 
@@ -417,6 +387,30 @@ impl Broadcast {
     fn last(&self) -> usize {
         *self.dims.last().unwrap_or(&1)
     }
+
+    /// The gradient of the broadcast operand: the sum over its broadcast positions of `g`
+    /// (addition) or of `g * a` (multiplication).
+    fn operand_grad(&self, g: &[f32], a: &[f32]) -> Vec<f32> {
+        let n = self.last();
+        let mut db = vec![0f32; self.b_shape.elem_count()];
+        self.for_rows(|row, off, stride| {
+            let g = &g[row * n..(row + 1) * n];
+            let a = &a[row * n..(row + 1) * n];
+            match (self.mul, stride) {
+                (false, 0) => db[off] += g.iter().sum::<f32>(),
+                (true, 0) => db[off] += g.iter().zip(a).map(|(g, a)| g * a).sum::<f32>(),
+                (false, _) => db[off..off + n]
+                    .iter_mut()
+                    .zip(g)
+                    .for_each(|(d, g)| *d += g),
+                (true, _) => db[off..off + n]
+                    .iter_mut()
+                    .zip(g.iter().zip(a))
+                    .for_each(|(d, (g, a))| *d += g * a),
+            }
+        });
+        db
+    }
 }
 
 impl CustomOp2 for Broadcast {
@@ -466,52 +460,12 @@ impl CustomOp2 for Broadcast {
         let g = g.contiguous()?;
         if self.mul {
             let da = g.apply_op2_no_bwd(b, self)?;
-            let db = g.apply_op2_no_bwd(a, &SumToB(self.clone()))?;
+            let db = g.apply_op2_no_bwd(a, &Backward::BroadcastOperand(self.clone()))?;
             Ok((Some(da), Some(db)))
         } else {
-            let db = g.apply_op2_no_bwd(a, &SumToB(self.clone()))?;
+            let db = g.apply_op2_no_bwd(a, &Backward::BroadcastOperand(self.clone()))?;
             Ok((Some(g), Some(db)))
         }
-    }
-}
-
-/// The gradient of the broadcast operand: sum over the broadcast positions of `g`
-/// (addition) or of `g * a` (multiplication).
-struct SumToB(Broadcast);
-
-impl CustomOp2 for SumToB {
-    fn name(&self) -> &'static str {
-        "avavla-broadcast-grad"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-    ) -> Result<(CpuStorage, Shape)> {
-        let (g, a) = (data(s1, l1, self.name())?, data(s2, l2, self.name())?);
-        let n = self.0.last();
-        let mut db = vec![0f32; self.0.b_shape.elem_count()];
-        let mul = self.0.mul;
-        self.0.for_rows(|row, off, stride| {
-            let g = &g[row * n..(row + 1) * n];
-            let a = &a[row * n..(row + 1) * n];
-            match (mul, stride) {
-                (false, 0) => db[off] += g.iter().sum::<f32>(),
-                (true, 0) => db[off] += g.iter().zip(a).map(|(g, a)| g * a).sum::<f32>(),
-                (false, _) => db[off..off + n]
-                    .iter_mut()
-                    .zip(g)
-                    .for_each(|(d, g)| *d += g),
-                (true, _) => db[off..off + n]
-                    .iter_mut()
-                    .zip(g.iter().zip(a))
-                    .for_each(|(d, (g, a))| *d += g * a),
-            }
-        });
-        Ok(out(db, &self.0.b_shape))
     }
 }
 
@@ -582,18 +536,36 @@ impl CustomOp1 for Act {
     }
 
     fn bwd(&self, x: &Tensor, _y: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
-        Ok(Some(
-            x.apply_op2_no_bwd(&g.contiguous()?, &ActGrad(self.0))?,
-        ))
+        Ok(Some(x.apply_op2_no_bwd(
+            &g.contiguous()?,
+            &Backward::Activation(self.0),
+        )?))
     }
 }
 
-/// dx = g * act'(x).
-struct ActGrad(Activation);
+// ---------------------------------------------------------------- backward passes
 
-impl CustomOp2 for ActGrad {
+/// The backward passes of two inputs (none has a backward of its own).
+#[derive(Clone)]
+enum Backward {
+    /// dx of the softmax from (y, g).
+    Softmax,
+    /// dw of a norm from (x, g).
+    NormWeight(Norm),
+    /// dx = g * act'(x) from (x, g).
+    Activation(Activation),
+    /// The broadcast operand's gradient from (g, a).
+    BroadcastOperand(Broadcast),
+}
+
+impl CustomOp2 for Backward {
     fn name(&self) -> &'static str {
-        "avavla-activation-grad"
+        match self {
+            Backward::Softmax => "avavla-softmax-grad",
+            Backward::NormWeight(_) => "avavla-norm-grad-w",
+            Backward::Activation(_) => "avavla-activation-grad",
+            Backward::BroadcastOperand(_) => "avavla-broadcast-grad",
+        }
     }
 
     fn cpu_fwd(
@@ -603,12 +575,16 @@ impl CustomOp2 for ActGrad {
         s2: &CpuStorage,
         l2: &Layout,
     ) -> Result<(CpuStorage, Shape)> {
-        let (x, g) = (data(s1, l1, self.name())?, data(s2, l2, self.name())?);
-        let dx = x
-            .iter()
-            .zip(g)
-            .map(|(&x, g)| g * self.0.derivative(x))
-            .collect();
-        Ok(out(dx, l1.shape()))
+        let (a, b) = (data(s1, l1, self.name())?, data(s2, l2, self.name())?);
+        let n = last_dim(l1);
+        Ok(match self {
+            Backward::Softmax => out(softmax_grad(a, b, n), l1.shape()),
+            Backward::NormWeight(norm) => out(norm.weight_grad(a, b, n), &Shape::from(n)),
+            Backward::Activation(act) => {
+                let dx = a.iter().zip(b).map(|(&x, g)| g * act.derivative(x));
+                out(dx.collect(), l1.shape())
+            }
+            Backward::BroadcastOperand(op) => out(op.operand_grad(a, b), &op.b_shape),
+        })
     }
 }
