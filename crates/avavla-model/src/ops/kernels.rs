@@ -317,10 +317,12 @@ pub fn broadcast_mul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     a.contiguous()?.apply_op2(&b.contiguous()?, op)
 }
 
-/// Whether `b` broadcasts to exactly `a`'s shape (the kernels' precondition).
+/// Whether `b` broadcasts to exactly `a`'s shape, `a` not a scalar (the kernels'
+/// precondition: they run over `a`'s rows).
 pub fn broadcasts_to(a: &Tensor, b: &Tensor) -> bool {
     let (ad, bd) = (a.dims(), b.dims());
-    bd.len() <= ad.len()
+    !ad.is_empty()
+        && bd.len() <= ad.len()
         && bd
             .iter()
             .rev()
@@ -458,14 +460,13 @@ impl CustomOp2 for Broadcast {
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let g = g.contiguous()?;
-        if self.mul {
-            let da = g.apply_op2_no_bwd(b, self)?;
-            let db = g.apply_op2_no_bwd(a, &Backward::BroadcastOperand(self.clone()))?;
-            Ok((Some(da), Some(db)))
+        let db = g.apply_op2_no_bwd(a, &Backward::BroadcastOperand(self.clone()))?;
+        let da = if self.mul {
+            g.apply_op2_no_bwd(b, self)?
         } else {
-            let db = g.apply_op2_no_bwd(a, &Backward::BroadcastOperand(self.clone()))?;
-            Ok((Some(g), Some(db)))
-        }
+            g
+        };
+        Ok((Some(da), Some(db)))
     }
 }
 

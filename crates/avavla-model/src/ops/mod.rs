@@ -6,9 +6,10 @@
 //! gradients. Each op here picks, per call, from `Tensor::track_op` (so there is one model
 //! code path for both): outside an autodiff graph (inference) candle's fused kernel; inside
 //! one on the CPU in f32 (training here) a kernel of [`kernels`] with a backward of its
-//! own; inside one elsewhere (CUDA) the composite, differentiable form. Every matrix product goes through [`matmul`], which adds its
-//! 2*m*n*k FLOPs to a process-wide counter: `bench` reports FLOPs measured from the
-//! shapes actually run (pruned sequences included), not from a separate formula.
+//! own; inside one elsewhere (CUDA) the composite, differentiable form. Every matrix
+//! product goes through [`matmul`], which adds its 2*m*n*k FLOPs to a process-wide
+//! counter: `bench` reports FLOPs measured from the shapes actually run (pruned sequences
+//! included), not from a separate formula.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
@@ -502,6 +503,15 @@ mod tests {
                 1e-5,
             );
         }
+        // Scalars and shapes that do not broadcast are left to candle.
+        let (scalar, row) = (var(&[], 1), var(&[4], 2));
+        assert!(!kernels::broadcasts_to(
+            scalar.as_tensor(),
+            scalar.as_tensor()
+        ));
+        assert!(!kernels::broadcasts_to(row.as_tensor(), &var(&[3], 3)));
+        let sum = broadcast_add(scalar.as_tensor(), scalar.as_tensor()).unwrap();
+        assert_eq!(sum.dims(), &[] as &[usize]);
     }
 
     #[test]
