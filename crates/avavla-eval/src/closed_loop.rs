@@ -34,6 +34,9 @@ pub struct EvalOptions {
     /// Fully observable tasks without their distractors ([`SimConfig::target_only`]): a
     /// diagnostic of whether a policy can find the target at all.
     pub target_only: bool,
+    /// Actions of each chunk executed before the policy observes again (OpenVLA-OFT's
+    /// `num_open_loop_steps`); `None`: the whole chunk, as the policy was trained.
+    pub open_loop_steps: Option<usize>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -250,7 +253,8 @@ fn run_task<P: ChunkPolicy>(
         .collect();
     for (batch_index, batch) in seeds.chunks(MAX_BATCH).enumerate() {
         let mut envs: Vec<Env> = batch.iter().map(|&s| Env::new(task, s, &sim)).collect();
-        let strip = run_episodes(policy, stats, task, &mut envs, batch_index == 0, &mut tally)?;
+        let record = batch_index == 0;
+        let strip = run_episodes(policy, stats, opts, task, &mut envs, record, &mut tally)?;
         tally.successes += envs.iter().filter(|e| e.is_success()).count();
         tally.wrong += envs.iter().filter(|e| e.is_failed()).count();
         bar.inc(envs.len() as u64);
@@ -274,6 +278,7 @@ fn run_task<P: ChunkPolicy>(
 fn run_episodes<P: ChunkPolicy>(
     policy: &P,
     stats: &UnnormStatistics,
+    opts: &EvalOptions,
     task: &TaskSpec,
     envs: &mut [Env],
     record: bool,
@@ -308,7 +313,10 @@ fn run_episodes<P: ChunkPolicy>(
             chunks.len(),
             active.len()
         );
-        for ((&i, state), chunk) in active.iter().zip(active_states).zip(chunks) {
+        for ((&i, state), mut chunk) in active.iter().zip(active_states).zip(chunks) {
+            if let Some(n) = opts.open_loop_steps {
+                chunk.actions.truncate(n);
+            }
             // An empty chunk would never advance the episode.
             anyhow::ensure!(!chunk.actions.is_empty(), "the policy returned no actions");
             states[i] = state;

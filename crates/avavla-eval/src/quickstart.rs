@@ -227,6 +227,7 @@ impl Job<'_> {
                     prune_ratio: 0.0,
                     strip_dir: strips.clone().filter(|_| suite == Suite::Memory),
                     target_only: false,
+                    open_loop_steps: None,
                 };
                 per_suite.insert(
                     suite.to_string(),
@@ -250,6 +251,7 @@ impl Job<'_> {
                 prune_ratio: ratio,
                 strip_dir: None,
                 target_only: false,
+                open_loop_steps: None,
             };
             Ok([
                 evaluate(full, stats, Suite::Memory, &opts, &self.bar)?.rate,

@@ -69,12 +69,22 @@ fn statistics() -> &'static UnnormStatistics {
 }
 
 fn evaluate(policy: &impl ChunkPolicy, suite: Suite) -> SuiteResult {
+    evaluate_open_loop(policy, suite, None)
+}
+
+/// [`evaluate`] executing only `open_loop_steps` actions of each chunk.
+fn evaluate_open_loop(
+    policy: &impl ChunkPolicy,
+    suite: Suite,
+    open_loop_steps: Option<usize>,
+) -> SuiteResult {
     let opts = EvalOptions {
         episodes_per_task: EPISODES,
         seed_base: EVAL_SEED_BASE,
         prune_ratio: 0.0,
         strip_dir: None,
         target_only: false,
+        open_loop_steps,
     };
     let result = evaluate_policy(policy, statistics(), suite, &opts, &ProgressBar::hidden())
         .unwrap_or_else(|e| panic!("{suite}: {e:#}"));
@@ -132,9 +142,11 @@ impl Script {
 }
 
 /// Replays recorded actions: at each policy step, the next L_c of them (the last one
-/// repeated past the end of the recording).
+/// repeated past the end of the recording), then moves on by `stride` of them (what the
+/// harness executes of a chunk).
 struct Replay {
     scripts: Vec<Script>,
+    stride: usize,
 }
 
 impl Replay {
@@ -156,7 +168,10 @@ impl Replay {
                 scripts.push(Script::new(&seen, &acting));
             }
         }
-        Replay { scripts }
+        Replay {
+            scripts,
+            stride: preset().chunk_len,
+        }
     }
 }
 
@@ -195,7 +210,7 @@ impl ChunkPolicy for Replay {
                 let chunk = (*next..*next + preset().chunk_len)
                     .map(|k| actions[k.min(actions.len() - 1)].clone())
                     .collect();
-                *next += preset().chunk_len;
+                *next += self.stride;
                 Ok(Chunk {
                     actions: chunk,
                     omega: None,
@@ -253,6 +268,32 @@ fn replayed_expert_succeeds_on_every_task() {
             );
         }
     }
+}
+
+/// Re-planning after 3 of each chunk's 8 actions (OpenVLA-OFT's `num_open_loop_steps`):
+/// the harness executes exactly the chunk's first 3, so the replay, moving on by 3, stays
+/// in step with its episode and still succeeds everywhere.
+#[test]
+fn the_expert_succeeds_when_only_part_of_each_chunk_is_executed() {
+    let replay = Replay {
+        stride: 3,
+        ..Replay::new(Suite::Mdp, |_, e| e.answer)
+    };
+    for (name, t) in evaluate_open_loop(&replay, Suite::Mdp, Some(3)).tasks {
+        assert!(
+            t.rate >= 0.95,
+            "mdp/{name}: the expert replayed 3 actions at a time scored {}/{}",
+            t.successes,
+            t.episodes
+        );
+    }
+    // Executing fewer than the replay moves on by skips actions: the episodes go astray.
+    let skipping = Replay {
+        stride: 8,
+        ..Replay::new(Suite::Mdp, |_, e| e.answer)
+    };
+    let rate = evaluate_open_loop(&skipping, Suite::Mdp, Some(3)).rate;
+    assert!(rate <= 0.5, "a replay out of step still scored {rate:.2}");
 }
 
 #[test]

@@ -217,6 +217,10 @@ pub struct EvalArgs {
     /// the policy find its target at all?
     #[arg(long)]
     target_only: bool,
+    /// Actions of each chunk executed before observing again (OpenVLA-OFT's
+    /// `num_open_loop_steps`; default: the whole chunk).
+    #[arg(long)]
+    open_loop_steps: Option<usize>,
 }
 
 pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
@@ -224,12 +228,17 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let stats =
         avavla_eval::checkpoint_statistics_for(&args.checkpoint, args.unnorm_key.as_deref())?;
     let suites = parse_suites(&args.suite)?;
+    anyhow::ensure!(
+        args.open_loop_steps != Some(0),
+        "--open-loop-steps must be at least 1"
+    );
     let opts = avavla_eval::closed_loop::EvalOptions {
         episodes_per_task: args.episodes,
         seed_base: avavla_eval::closed_loop::EVAL_SEED_BASE,
         prune_ratio: args.prune,
         strip_dir: args.strips.clone(),
         target_only: args.target_only,
+        open_loop_steps: args.open_loop_steps,
     };
     let total: usize = suites.iter().map(|s| s.tasks().len() * args.episodes).sum();
     let bar = indicatif::ProgressBar::new(total as u64).with_style(
