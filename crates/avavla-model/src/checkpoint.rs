@@ -221,7 +221,7 @@ pub fn special_tokens(tokenizer: &PromptTokenizer) -> SpecialTokens {
     }
 }
 
-fn check_vocab(cfg: &VlaConfig, tokenizer: &PromptTokenizer) -> Result<()> {
+pub(crate) fn check_vocab(cfg: &VlaConfig, tokenizer: &PromptTokenizer) -> Result<()> {
     if tokenizer.vocab_size() > cfg.llm.vocab_size {
         return Err(ModelError::Config {
             origin: cfg.name.clone(),
@@ -288,45 +288,63 @@ pub fn read_config_and_tokenizer(dir: &Path) -> Result<(VlaConfig, PromptTokeniz
             message: format!("missing {TOKENIZER_FILE}"),
         });
     }
-    let tokenizer = PromptTokenizer::from_file(&tok_path)?;
+    let tokenizer = PromptTokenizer::from_file(&tok_path)?.with_prompt_suffix(cfg.prompt_suffix_token);
     check_vocab(&cfg, &tokenizer)?;
     Ok((cfg, tokenizer))
 }
 
-/// Compares the tensors of a safetensors file with what `cfg` needs; every missing,
-/// unexpected, wrongly shaped or non-float tensor is named in one error.
-fn validate_weights(dir: &Path, cfg: &VlaConfig, file: &MmapedSafetensors) -> Result<()> {
+/// What is wrong with a checkpoint's tensors (name -> shape) for `cfg`, one line each:
+/// missing, wrongly shaped and unexpected tensors (those OFT checkpoints hold but the model
+/// never runs are expected). `origin(name)` names the file of a found tensor in the line
+/// ("" for none).
+pub(crate) fn tensor_problems(
+    cfg: &VlaConfig,
+    found: &BTreeMap<String, Vec<usize>>,
+    origin: impl Fn(&str) -> String,
+) -> Result<Vec<String>> {
     let expected: BTreeMap<String, Vec<usize>> = parameter_shapes(cfg)?.into_iter().collect();
     let ignorable = unused_checkpoint_prefixes(cfg);
+    let at = |name: &str| match origin(name) {
+        o if o.is_empty() => String::new(),
+        o => format!("{o}: "),
+    };
     let mut problems = Vec::new();
-    let mut found = BTreeMap::new();
-    for (name, view) in file.tensors() {
-        found.insert(name.clone(), (view.shape().to_vec(), view.dtype()));
-    }
     for (name, shape) in &expected {
         match found.get(name) {
             None => problems.push(format!("missing tensor {name} (expected shape {shape:?})")),
-            Some((s, _)) if s != shape => problems.push(format!(
-                "tensor {name}: expected shape {shape:?}, found {s:?}"
+            Some(s) if s != shape => problems.push(format!(
+                "{}tensor {name}: expected shape {shape:?}, found {s:?}",
+                at(name)
             )),
-            Some((_, dt))
-                if !matches!(
-                    dt,
-                    safetensors::Dtype::F32 | safetensors::Dtype::F16 | safetensors::Dtype::BF16
-                ) =>
-            {
-                problems.push(format!(
-                    "tensor {name}: expected a float dtype, found {dt:?}"
-                ))
-            }
             Some(_) => {}
         }
     }
     for name in found.keys() {
         if !expected.contains_key(name) && !ignorable.iter().any(|p| name.starts_with(p)) {
-            problems.push(format!("unexpected tensor {name}"));
+            problems.push(format!("{}unexpected tensor {name}", at(name)));
         }
     }
+    Ok(problems)
+}
+
+/// Compares the tensors of a safetensors file with what `cfg` needs; every missing,
+/// unexpected, wrongly shaped or non-float tensor is named in one error.
+fn validate_weights(dir: &Path, cfg: &VlaConfig, file: &MmapedSafetensors) -> Result<()> {
+    let mut found = BTreeMap::new();
+    let mut problems = Vec::new();
+    for (name, view) in file.tensors() {
+        if !matches!(
+            view.dtype(),
+            safetensors::Dtype::F32 | safetensors::Dtype::F16 | safetensors::Dtype::BF16
+        ) {
+            problems.push(format!(
+                "tensor {name}: expected a float dtype, found {:?}",
+                view.dtype()
+            ));
+        }
+        found.insert(name, view.shape().to_vec());
+    }
+    problems.extend(tensor_problems(cfg, &found, |_| String::new())?);
     if found
         .keys()
         .any(|n| n.contains(".lora_A.") || n.contains(".lora_B."))

@@ -21,6 +21,16 @@ pub enum VitKind {
     Siglip,
 }
 
+/// The GELU of a ViT's MLP.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Gelu {
+    /// Exact, `x * Phi(x)` (PyTorch's `nn.GELU()`).
+    Erf,
+    /// The tanh approximation.
+    Tanh,
+}
+
 /// One ViT branch of the dual-branch vision backbone.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -41,6 +51,9 @@ pub struct VitConfig {
     pub layer_scale_init: f64,
     #[serde(default = "default_vit_eps")]
     pub norm_eps: f64,
+    /// The MLP's GELU; absent = the family's usual one ([`VitConfig::gelu`]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub gelu: Option<Gelu>,
 }
 
 fn default_layer_scale_init() -> f64 {
@@ -51,6 +64,16 @@ fn default_vit_eps() -> f64 {
 }
 
 impl VitConfig {
+    /// The MLP's GELU: the configured one, else exact for DINOv2 and tanh for SigLIP (as in
+    /// big_vision). timm's SigLIP, which OpenVLA-OFT runs, uses the exact one: the OFT loader
+    /// and the `openvla-oft-7b` preset say so.
+    pub fn gelu(&self) -> Gelu {
+        self.gelu.unwrap_or(match self.kind {
+            VitKind::Dinov2 => Gelu::Erf,
+            VitKind::Siglip => Gelu::Tanh,
+        })
+    }
+
     /// Prefix tokens (CLS + registers) that are dropped from the features.
     pub fn prefix_tokens(&self) -> usize {
         match self.kind {
@@ -153,6 +176,11 @@ pub struct VlaConfig {
     /// visual features already depend on the instruction before the LLM sees them.
     #[serde(default)]
     pub film: bool,
+    /// A token id appended to every prompt unless it already ends with it. OpenVLA-OFT
+    /// appends Llama's empty piece `"▁"` (29871) after `Out:`, as its training sequences
+    /// have it before the actions.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prompt_suffix_token: Option<u32>,
 }
 
 pub const PRESETS: &[(&str, &str)] = &[

@@ -5,7 +5,8 @@
 //! attention modulation), [`ava`] (the Active Visual Attention module V), [`action_head`]
 //! (MLPResNet L1 head), [`vla`] (assembly of one step on a batch, token pruning),
 //! [`policy`] (the recurrent policy step used by evaluation and serving), [`checkpoint`]
-//! (directories, parameter creation, validation), [`tokenizer`], [`config`], [`ops`]
+//! (directories, parameter creation, validation), [`hf`] (OpenVLA-OFT's HF checkpoint
+//! directories as they are published), [`tokenizer`], [`config`], [`ops`]
 //! (numeric building blocks) and [`bench`] (FLOPs and latency).
 
 pub mod action_head;
@@ -14,6 +15,7 @@ pub mod bench;
 pub mod checkpoint;
 pub mod config;
 pub mod error;
+pub mod hf;
 pub mod llm;
 pub mod ops;
 pub mod policy;

@@ -16,6 +16,7 @@ use candle_core::{DType, Device, Tensor};
 use crate::checkpoint;
 use crate::config::VlaConfig;
 use crate::error::{ModelError, Result};
+use crate::hf::{self, preprocess::ImagePipeline, HfCheckpoint, HfOptions};
 use crate::tokenizer::PromptTokenizer;
 use crate::vla::{check_prune_ratio, ForwardOptions, StepInputs, Vla};
 
@@ -92,6 +93,9 @@ pub struct VlaModel {
     vla: Vla,
     tokenizer: PromptTokenizer,
     device: Device,
+    /// The checkpoint's own frame pre-processing (OpenVLA-OFT's); without one, frames must
+    /// come at the model's image size.
+    images: Option<ImagePipeline>,
 }
 
 impl VlaModel {
@@ -101,6 +105,7 @@ impl VlaModel {
             vla,
             tokenizer,
             device,
+            images: None,
         }
     }
 
@@ -116,9 +121,26 @@ impl VlaModel {
         Ok(Self::new(cfg.clone(), vla, tokenizer, device.clone()))
     }
 
+    /// Loads avavla's checkpoint directory, or OpenVLA-OFT's with the default
+    /// [`HfOptions`].
     pub fn load(dir: &Path, device: &Device) -> Result<Self> {
-        let (cfg, vla, tokenizer) = checkpoint::load_checkpoint(dir, device)?;
-        Ok(Self::new(cfg, vla, tokenizer, device.clone()))
+        Self::load_with(dir, device, &HfOptions::default())
+    }
+
+    /// [`VlaModel::load`]; `hf` applies to an OpenVLA-OFT directory.
+    pub fn load_with(dir: &Path, device: &Device, hf: &HfOptions) -> Result<Self> {
+        if !hf::is_hf_checkpoint(dir) {
+            let (cfg, vla, tokenizer) = checkpoint::load_checkpoint(dir, device)?;
+            return Ok(Self::new(cfg, vla, tokenizer, device.clone()));
+        }
+        let ckpt = HfCheckpoint::open(dir, hf)?;
+        let (cfg, tokenizer, images) = (ckpt.cfg.clone(), ckpt.tokenizer.clone(), ckpt.images);
+        tracing::info!(dir = %dir.display(), step = ckpt.step, "OpenVLA-OFT checkpoint");
+        let vla = ckpt.model(device)?;
+        Ok(Self {
+            images: Some(images),
+            ..Self::new(cfg, vla, tokenizer, device.clone())
+        })
     }
 
     pub fn config(&self) -> &VlaConfig {
@@ -156,7 +178,7 @@ impl VlaModel {
                     img.channels
                 ));
             }
-            if img.width != cfg.image_size || img.height != cfg.image_size {
+            if self.images.is_none() && (img.width != cfg.image_size || img.height != cfg.image_size) {
                 return bad(format!(
                     "camera {name:?}: expected a {s}x{s} image, found {}x{}",
                     img.width,
@@ -201,6 +223,10 @@ impl VlaModel {
         for o in obs {
             self.validate(o)?;
             for img in &o.images {
+                let img = match &self.images {
+                    Some(p) => std::borrow::Cow::Owned(p.apply(img)?),
+                    None => std::borrow::Cow::Borrowed(img),
+                };
                 // HWC u8 -> CHW f32 in [0, 1].
                 for c in 0..3 {
                     pixels.extend(img.pixels[c..].iter().step_by(3).map(|&p| p as f32 / 255.0));

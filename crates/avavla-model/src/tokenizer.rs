@@ -33,6 +33,8 @@ pub struct PromptTokenizer {
     pub bos: u32,
     pub eos: u32,
     pub pad: u32,
+    /// See [`crate::VlaConfig::prompt_suffix_token`].
+    suffix: Option<u32>,
 }
 
 impl std::fmt::Debug for PromptTokenizer {
@@ -88,7 +90,14 @@ impl PromptTokenizer {
             bos,
             eos,
             pad,
+            suffix: None,
         })
+    }
+
+    /// The same tokenizer, ending every prompt with `suffix` (see
+    /// [`crate::VlaConfig::prompt_suffix_token`]).
+    pub fn with_prompt_suffix(self, suffix: Option<u32>) -> Self {
+        Self { suffix, ..self }
     }
 
     pub fn save(&self, path: &Path) -> Result<()> {
@@ -101,7 +110,8 @@ impl PromptTokenizer {
         self.inner.get_vocab_size(true)
     }
 
-    /// Token ids of the OpenVLA prompt for `instruction` (no BOS / EOS).
+    /// Token ids of the OpenVLA prompt for `instruction` (no BOS / EOS), with the prompt
+    /// suffix when there is one.
     pub fn encode_instruction(&self, instruction: &str) -> Result<Vec<u32>> {
         if instruction.trim().is_empty() {
             return Err(ModelError::Observation("instruction is empty".to_string()));
@@ -110,7 +120,11 @@ impl PromptTokenizer {
             .inner
             .encode(prompt(instruction), false)
             .map_err(|e| ModelError::Tokenizer(e.to_string()))?;
-        Ok(enc.get_ids().to_vec())
+        let mut ids = enc.get_ids().to_vec();
+        if let Some(id) = self.suffix.filter(|&id| ids.last() != Some(&id)) {
+            ids.push(id);
+        }
+        Ok(ids)
     }
 }
 

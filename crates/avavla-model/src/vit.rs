@@ -15,7 +15,7 @@
 use candle_core::{DType, Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
-use crate::config::{VitConfig, VitKind, VlaConfig};
+use crate::config::{Gelu, VitConfig, VitKind, VlaConfig};
 use crate::ops::{self, Activation, LayerNorm, Linear};
 
 /// Checkpoint names of the vision branches, in branch order.
@@ -24,8 +24,9 @@ pub const BRANCH_PREFIXES: [&str; 2] = [
     "vision_backbone.fused_featurizer",
 ];
 
-/// Per-channel pixel normalisation of each ViT family (DINOv2: ImageNet; SigLIP: 0.5).
-fn pixel_mean_std(kind: VitKind) -> ([f32; 3], [f32; 3]) {
+/// Per-channel pixel normalisation of each ViT family (DINOv2: ImageNet; SigLIP: 0.5), as
+/// timm's data configs give them.
+pub fn pixel_mean_std(kind: VitKind) -> ([f32; 3], [f32; 3]) {
     match kind {
         VitKind::Dinov2 => ([0.485, 0.456, 0.406], [0.229, 0.224, 0.225]),
         VitKind::Siglip => ([0.5; 3], [0.5; 3]),
@@ -45,7 +46,7 @@ struct Block {
     /// FiLM's `scale` and `shift` projections, when on.
     film: Option<(Linear, Linear)>,
     heads: usize,
-    kind: VitKind,
+    gelu: Gelu,
 }
 
 impl Block {
@@ -80,7 +81,7 @@ impl Block {
                 })
                 .transpose()?,
             heads: cfg.heads,
-            kind: cfg.kind,
+            gelu: cfg.gelu(),
         })
     }
 
@@ -100,9 +101,9 @@ impl Block {
             x = ops::broadcast_add(&ops::broadcast_mul(&x, &gamma)?, &beta)?;
         }
         let h = self.fc1.forward(&self.norm2.forward(&x)?)?;
-        let h = match self.kind {
-            VitKind::Dinov2 => ops::activation(&h, Activation::GeluErf)?,
-            VitKind::Siglip => ops::activation(&h, Activation::GeluTanh)?,
+        let h = match self.gelu {
+            Gelu::Erf => ops::activation(&h, Activation::GeluErf)?,
+            Gelu::Tanh => ops::activation(&h, Activation::GeluTanh)?,
         };
         let h = self.fc2.forward(&h)?;
         x + scale(h, &self.ls2)?

@@ -1,0 +1,146 @@
+//! Checkpoint directories as OpenVLA-OFT's fine-tuning script (`vla-scripts/finetune.py`)
+//! writes them, loaded as they are:
+//!
+//! - `config.json` (prismatic's `OpenVLAConfig`) and `preprocessor_config.json` -> a
+//!   [`VlaConfig`] ([`config`]);
+//! - the merged model, `model.safetensors` or `model-0000k-of-0000n.safetensors` with
+//!   `model.safetensors.index.json`, usually bf16 (converted to f32 on load), and the
+//!   separate `action_head--{step}_checkpoint.pt` / `proprio_projector--{step}_checkpoint.pt`
+//!   ([`weights`], read by [`pickle`] without running pickle code), the newest step unless
+//!   [`HfOptions::step`] says otherwise;
+//! - the Llama `tokenizer.json` as shipped, with the prompt conventions of OFT's
+//!   `predict_action` (the `"▁"` piece after `Out:`);
+//! - the inference image pre-processing ([`preprocess`]).
+//!
+//! `dataset_statistics.json` sits next to these in OpenVLA's own layout and is read by the
+//! callers that (un)normalise, exactly as for avavla's checkpoints.
+
+pub mod config;
+pub mod pickle;
+pub mod preprocess;
+pub mod weights;
+
+use std::collections::HashMap;
+use std::path::Path;
+
+use candle_core::{DType, Device, Tensor};
+use candle_nn::VarBuilder;
+
+use crate::checkpoint::{self, special_tokens};
+use crate::config::VlaConfig;
+use crate::error::{ModelError, Result};
+use crate::tokenizer::PromptTokenizer;
+use crate::vla::Vla;
+use config::{OpenVlaConfig, PreprocessorConfig};
+use preprocess::ImagePipeline;
+use weights::Weights;
+
+pub const CONFIG_JSON: &str = "config.json";
+pub const PREPROCESSOR_JSON: &str = "preprocessor_config.json";
+
+/// Whether `dir` is an HF-layout (OpenVLA-OFT) checkpoint rather than avavla's own.
+pub fn is_hf_checkpoint(dir: &Path) -> bool {
+    dir.join(CONFIG_JSON).is_file() && !dir.join(checkpoint::CONFIG_FILE).exists()
+}
+
+/// What an OFT checkpoint does not record: the run's inference settings. The defaults are
+/// those of OFT's LIBERO evaluation (`run_libero_eval.py`: two images, third-person then
+/// wrist; `center_crop = True`; `NUM_ACTIONS_CHUNK = 8`).
+#[derive(Debug, Clone, PartialEq)]
+pub struct HfOptions {
+    /// Training step of the `.pt` components; `None` = the newest saved.
+    pub step: Option<u64>,
+    /// Camera names, in the order of the model's images (`num_images_in_input` of them).
+    pub cameras: Vec<String>,
+    pub chunk_len: usize,
+    pub center_crop: bool,
+}
+
+impl Default for HfOptions {
+    fn default() -> Self {
+        Self {
+            step: None,
+            cameras: vec!["image".to_string(), "wrist_image".to_string()],
+            chunk_len: 8,
+            center_crop: true,
+        }
+    }
+}
+
+/// An opened OFT checkpoint: its config, tokenizer, image pipeline and tensors.
+pub struct HfCheckpoint {
+    pub cfg: VlaConfig,
+    pub tokenizer: PromptTokenizer,
+    pub images: ImagePipeline,
+    /// The training step whose `.pt` components were read.
+    pub step: u64,
+    weights: Weights,
+}
+
+impl HfCheckpoint {
+    /// Reads the configs and tokenizer, opens the weights and checks every tensor against
+    /// the derived config (one error naming each missing, unexpected or misshapen tensor and
+    /// its file).
+    pub fn open(dir: &Path, opts: &HfOptions) -> Result<Self> {
+        let hf: OpenVlaConfig = config::read_json(dir, CONFIG_JSON)?;
+        let step = weights::choose_step(dir, opts.step)?;
+        let weights = Weights::open(dir, step)?;
+        let cfg = config::derive(dir, &hf, &weights, opts)?;
+        let pre: PreprocessorConfig = config::read_json(dir, PREPROCESSOR_JSON)?;
+        config::check_preprocessor(dir, &pre, &cfg)?;
+        check_tensors(dir, &cfg, &weights)?;
+        let tokenizer = read_tokenizer(dir, &cfg)?;
+        let images = ImagePipeline {
+            center_crop: opts.center_crop,
+            size: cfg.image_size,
+        };
+        Ok(Self {
+            cfg,
+            tokenizer,
+            images,
+            step,
+            weights,
+        })
+    }
+
+    /// The network for inference, its parameters converted to f32 on `dev`.
+    pub fn model(self, dev: &Device) -> Result<Vla> {
+        let special = special_tokens(&self.tokenizer);
+        let vb = VarBuilder::from_backend(Box::new(self.weights), DType::F32, dev.clone());
+        Ok(Vla::new(vb, &self.cfg, special)?)
+    }
+
+    /// Every tensor as f32 on `dev` (a training run's starting point), including those the
+    /// model never runs (the last ViT blocks, the heads, `lm_head`).
+    pub fn tensors(&self, dev: &Device) -> Result<HashMap<String, Tensor>> {
+        self.weights.all(DType::F32, dev)
+    }
+}
+
+fn read_tokenizer(dir: &Path, cfg: &VlaConfig) -> Result<PromptTokenizer> {
+    let path = dir.join(checkpoint::TOKENIZER_FILE);
+    if !path.is_file() {
+        return Err(ModelError::Checkpoint {
+            dir: dir.to_path_buf(),
+            message: format!("missing {}", checkpoint::TOKENIZER_FILE),
+        });
+    }
+    let tokenizer = PromptTokenizer::from_file(&path)?.with_prompt_suffix(cfg.prompt_suffix_token);
+    checkpoint::check_vocab(cfg, &tokenizer)?;
+    Ok(tokenizer)
+}
+
+/// Every tensor the config needs is there with its shape, and nothing else is.
+fn check_tensors(dir: &Path, cfg: &VlaConfig, weights: &Weights) -> Result<()> {
+    let problems = checkpoint::tensor_problems(cfg, weights.shapes(), |n| weights.origin(n))?;
+    if problems.is_empty() {
+        return Ok(());
+    }
+    Err(ModelError::Checkpoint {
+        dir: dir.to_path_buf(),
+        message: format!(
+            "the tensors do not match {CONFIG_JSON}:\n  {}",
+            problems.join("\n  ")
+        ),
+    })
+}

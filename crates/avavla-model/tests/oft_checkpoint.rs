@@ -1,0 +1,359 @@
+//! OpenVLA-OFT checkpoints as the fine-tuning script writes them, against the reference.
+//!
+//! `tests/fixtures/oft-tiny` was written and run by the published reference code
+//! (`tools/fixtures/make_oft_fixture.py`): a tiny random OFT model saved as
+//! `vla-scripts/finetune.py` saves it, and the reference's float32 actions for three
+//! observations (pre-processed by `openvla_utils.py` and the checkpoint's processor).
+//! Here avavla loads the directory as it is and must reproduce every stage: the prompt's
+//! token ids, the pixels after the center crop and the bicubic resize, the normalised
+//! proprio, and the actions (normalised and in robot units) within 1e-4.
+//! `tests/fixtures/oft-corrupt` holds state dicts the loader must refuse.
+
+use std::path::{Path, PathBuf};
+
+use avavla_data::DatasetStatistics;
+use avavla_model::hf::preprocess::{center_crop, ImagePipeline, CROP_AREA, CROP_OUTPUT};
+use avavla_model::hf::HfOptions;
+use avavla_model::vit::pixel_mean_std;
+use avavla_model::{CameraImage, EpisodeState, Observation, StepOptions, VlaModel};
+use candle_core::{Device, Tensor};
+use serde::Deserialize;
+
+const TOLERANCE: f32 = 1e-4;
+
+fn fixture() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/oft-tiny")
+}
+
+fn corrupt(name: &str) -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR"))
+        .join("tests/fixtures/oft-corrupt")
+        .join(name)
+}
+
+#[derive(Deserialize)]
+struct Reference {
+    unnorm_key: String,
+    newest_step: u64,
+    observations: Vec<RefObservation>,
+}
+
+#[derive(Deserialize)]
+struct RefObservation {
+    instruction: String,
+    center_crop: bool,
+    state: Vec<f64>,
+    input_ids: Vec<u32>,
+    proprio_normalized: Vec<f32>,
+    steps: std::collections::BTreeMap<String, RefActions>,
+}
+
+#[derive(Deserialize)]
+struct RefActions {
+    actions: Vec<Vec<f32>>,
+    actions_normalized: Vec<Vec<f32>>,
+}
+
+fn reference() -> Reference {
+    let text = std::fs::read_to_string(fixture().join("reference.json")).unwrap();
+    serde_json::from_str(&text).unwrap()
+}
+
+fn png(name: &str) -> CameraImage {
+    let img = image::open(fixture().join("observations").join(name))
+        .unwrap()
+        .to_rgb8();
+    CameraImage {
+        width: img.width() as usize,
+        height: img.height() as usize,
+        channels: 3,
+        pixels: img.into_raw(),
+    }
+}
+
+fn max_diff(a: &[Vec<f32>], b: &[Vec<f32>]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .flat_map(|(x, y)| {
+            assert_eq!(x.len(), y.len());
+            x.iter().zip(y).map(|(p, q)| (p - q).abs())
+        })
+        .fold(0.0, f32::max)
+}
+
+fn load(center_crop: bool, step: Option<u64>) -> VlaModel {
+    let opts = HfOptions {
+        center_crop,
+        step,
+        ..HfOptions::default()
+    };
+    VlaModel::load_with(&fixture(), &Device::Cpu, &opts).unwrap()
+}
+
+/// The reference's `pixel_values` (12 channels: DINOv2 then SigLIP normalisation, per
+/// camera) from frames already at the model's size.
+fn normalised_pixels(model: &VlaModel, frames: &[CameraImage]) -> Vec<f32> {
+    let mut out = Vec::new();
+    for f in frames {
+        for vit in &model.config().vision {
+            let (mean, std) = pixel_mean_std(vit.kind);
+            for c in 0..3 {
+                out.extend(
+                    f.pixels[c..]
+                        .iter()
+                        .step_by(3)
+                        .map(|&p| (p as f32 / 255.0 - mean[c]) / std[c]),
+                );
+            }
+        }
+    }
+    out
+}
+
+fn observation(i: usize, state: Vec<f32>, instruction: &str) -> Observation {
+    Observation {
+        images: vec![
+            png(&format!("obs{i}_image.png")),
+            png(&format!("obs{i}_wrist_image.png")),
+        ],
+        proprio: state,
+        instruction: instruction.to_string(),
+    }
+}
+
+#[test]
+fn oft_checkpoint_reproduces_the_reference_actions() {
+    let r = reference();
+    let stats = DatasetStatistics::load(fixture().join("dataset_statistics.json")).unwrap();
+    let stats = stats.get(&r.unnorm_key).unwrap();
+    let reference_pixels = candle_core::safetensors::load(
+        fixture().join("reference.safetensors"),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let models = [load(false, None), load(true, None)];
+    let step = r.newest_step.to_string();
+    let mut worst = 0.0f32;
+    for (i, o) in r.observations.iter().enumerate() {
+        let model = &models[o.center_crop as usize];
+        // The prompt: the processor's ids after BOS, plus the "▁" predict_action appends.
+        let ids = model.tokenizer().encode_instruction(&o.instruction).unwrap();
+        let mut want = o.input_ids[1..].to_vec();
+        want.push(29871);
+        assert_eq!(ids, want, "obs {i}: prompt token ids");
+        assert_eq!(o.input_ids[0], model.tokenizer().bos);
+
+        // Pixels: crop and resize bit for bit, then the per-branch normalisation.
+        let pipeline = ImagePipeline {
+            center_crop: o.center_crop,
+            size: model.config().image_size,
+        };
+        let raw = observation(i, Vec::new(), "").images;
+        let processed = pipeline.apply(&raw[0]).unwrap();
+        let cropped = if o.center_crop {
+            center_crop(&raw[0], CROP_AREA, CROP_OUTPUT)
+        } else {
+            raw[0].clone()
+        };
+        assert!(
+            cropped == png(&format!("obs{i}_image_processed.png")),
+            "obs {i}: the center crop differs from TensorFlow's"
+        );
+        let frames = [processed, pipeline.apply(&raw[1]).unwrap()];
+        let pixels = normalised_pixels(model, &frames);
+        let want = reference_pixels[&format!("obs{i}.pixel_values")]
+            .flatten_all()
+            .unwrap()
+            .to_vec1::<f32>()
+            .unwrap();
+        let d = pixels
+            .iter()
+            .zip(&want)
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f32::max);
+        assert!(d < 1e-5, "obs {i}: pixel values differ by {d}");
+
+        // Proprio, actions.
+        let mut proprio: Vec<f32> = o.state.iter().map(|&v| v as f32).collect();
+        stats.proprio.normalize(&mut proprio).unwrap();
+        let d = max_diff(&[proprio.clone()], &[o.proprio_normalized.clone()]);
+        assert!(d < 1e-6, "obs {i}: normalised proprio differs by {d}");
+        let obs = observation(i, proprio, &o.instruction);
+        let out = model
+            .step_batch(
+                &[obs],
+                &mut [EpisodeState::default()],
+                &StepOptions::default(),
+            )
+            .unwrap()
+            .remove(0);
+        let want = &o.steps[&step];
+        let d = max_diff(&out.actions, &want.actions_normalized);
+        let mut actions = out.actions.clone();
+        for row in &mut actions {
+            stats.action.unnormalize(row).unwrap();
+        }
+        let du = max_diff(&actions, &want.actions);
+        eprintln!("obs {i}: max |a - a_ref| normalised {d:.2e}, robot units {du:.2e}");
+        assert!(
+            d < TOLERANCE && du < TOLERANCE,
+            "obs {i}: actions differ from the reference by {d} (normalised), {du} (robot units)"
+        );
+        worst = worst.max(d).max(du);
+    }
+    eprintln!("worst difference over the observations: {worst:.2e}");
+}
+
+#[test]
+fn an_older_step_loads_its_own_components() {
+    let r = reference();
+    let o = &r.observations[0];
+    let older = load(o.center_crop, Some(50));
+    let out = older
+        .step_batch(
+            &[observation(0, o.proprio_normalized.clone(), &o.instruction)],
+            &mut [EpisodeState::default()],
+            &StepOptions::default(),
+        )
+        .unwrap()
+        .remove(0);
+    let d = max_diff(&out.actions, &o.steps["50"].actions_normalized);
+    assert!(d < TOLERANCE, "step 50: actions differ by {d}");
+    let newest = max_diff(&out.actions, &o.steps["100"].actions_normalized);
+    assert!(newest > 0.1, "steps 50 and 100 should differ ({newest})");
+}
+
+/// The fixture copied into a temporary directory, for damaging.
+fn copy_fixture() -> tempfile::TempDir {
+    let tmp = tempfile::tempdir().unwrap();
+    for e in std::fs::read_dir(fixture()).unwrap() {
+        let e = e.unwrap();
+        if e.file_type().unwrap().is_file() {
+            std::fs::copy(e.path(), tmp.path().join(e.file_name())).unwrap();
+        }
+    }
+    tmp
+}
+
+fn load_error(dir: &Path) -> String {
+    let e = VlaModel::load(dir, &Device::Cpu).unwrap_err().to_string();
+    eprintln!("{e}");
+    e
+}
+
+#[test]
+fn a_missing_shard_is_named() {
+    let tmp = copy_fixture();
+    std::fs::remove_file(tmp.path().join("model-00002-of-00005.safetensors")).unwrap();
+    let e = load_error(tmp.path());
+    assert!(e.contains("missing shard model-00002-of-00005.safetensors"), "{e}");
+}
+
+/// Rewrites one shard with `edit` applied to its tensors.
+fn edit_shard(dir: &Path, shard: &str, edit: impl FnOnce(&mut std::collections::HashMap<String, Tensor>)) {
+    let path = dir.join(shard);
+    let mut tensors = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
+    edit(&mut tensors);
+    candle_core::safetensors::save(&tensors, &path).unwrap();
+}
+
+#[test]
+fn a_misshapen_tensor_is_named_with_its_file() {
+    let tmp = copy_fixture();
+    let name = "language_model.model.layers.0.mlp.up_proj.weight";
+    edit_shard(tmp.path(), "model-00004-of-00005.safetensors", |t| {
+        let w = t[name].narrow(0, 0, 31).unwrap();
+        t.insert(name.to_string(), w);
+    });
+    let e = load_error(tmp.path());
+    assert!(
+        e.contains(&format!(
+            "model-00004-of-00005.safetensors: tensor {name}: expected shape [32, 16], found [31, 16]"
+        )),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_tensor_the_index_does_not_list_is_refused() {
+    let tmp = copy_fixture();
+    edit_shard(tmp.path(), "model-00004-of-00005.safetensors", |t| {
+        t.insert(
+            "vision_backbone.featurizer.bogus".to_string(),
+            Tensor::zeros(3, candle_core::DType::F32, &Device::Cpu).unwrap(),
+        );
+    });
+    let e = load_error(tmp.path());
+    assert!(
+        e.contains("model-00004-of-00005.safetensors: tensor vision_backbone.featurizer.bogus is not listed there"),
+        "{e}"
+    );
+    // Listed in the index too, it is still an unknown parameter.
+    let index = tmp.path().join("model.safetensors.index.json");
+    let text = std::fs::read_to_string(&index).unwrap().replace(
+        "\"weight_map\": {",
+        "\"weight_map\": {\n    \"vision_backbone.featurizer.bogus\": \"model-00004-of-00005.safetensors\",",
+    );
+    std::fs::write(&index, text).unwrap();
+    let e = load_error(tmp.path());
+    assert!(
+        e.contains("model-00004-of-00005.safetensors: unexpected tensor vision_backbone.featurizer.bogus"),
+        "{e}"
+    );
+}
+
+/// The fixture with its newest action head replaced by `file` of `oft-corrupt`.
+fn with_action_head(file: &str) -> tempfile::TempDir {
+    let tmp = copy_fixture();
+    std::fs::copy(corrupt(file), tmp.path().join("action_head--100_checkpoint.pt")).unwrap();
+    tmp
+}
+
+#[test]
+fn an_unknown_key_in_a_component_is_named_with_its_file() {
+    let tmp = with_action_head("unknown_key.pt");
+    let e = load_error(tmp.path());
+    assert!(
+        e.contains("action_head--100_checkpoint.pt: unexpected tensor action_head.model.extra.weight"),
+        "{e}"
+    );
+}
+
+#[test]
+fn a_misshapen_component_tensor_is_named() {
+    let tmp = with_action_head("wrong_shape.pt");
+    let e = load_error(tmp.path());
+    assert!(e.contains("action_head--100_checkpoint.pt"), "{e}");
+    assert!(e.contains("action_head.model.fc2.weight"), "{e}");
+}
+
+#[test]
+fn a_pickle_that_imports_anything_is_refused_and_nothing_runs() {
+    let marker = Path::new("/tmp/avavla-pickle-executed");
+    let _ = std::fs::remove_file(marker);
+    let tmp = with_action_head("imports_os_system.pt");
+    let e = load_error(tmp.path());
+    assert!(e.contains("action_head--100_checkpoint.pt"), "{e}");
+    assert!(e.contains("imports posix.system"), "{e}");
+    assert!(!marker.exists(), "the pickle's command ran");
+}
+
+#[test]
+fn steps_and_components_are_checked() {
+    let e = VlaModel::load_with(
+        &fixture(),
+        &Device::Cpu,
+        &HfOptions {
+            step: Some(70),
+            ..HfOptions::default()
+        },
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(e.contains("no files of step 70 (saved steps: 50, 100)"), "{e}");
+    let tmp = copy_fixture();
+    std::fs::remove_file(tmp.path().join("proprio_projector--100_checkpoint.pt")).unwrap();
+    let e = load_error(tmp.path());
+    assert!(e.contains("missing proprio_projector--100_checkpoint.pt"), "{e}");
+}
