@@ -288,7 +288,8 @@ pub fn read_config_and_tokenizer(dir: &Path) -> Result<(VlaConfig, PromptTokeniz
             message: format!("missing {TOKENIZER_FILE}"),
         });
     }
-    let tokenizer = PromptTokenizer::from_file(&tok_path)?.with_prompt_suffix(cfg.prompt_suffix_token);
+    let tokenizer =
+        PromptTokenizer::from_file(&tok_path)?.with_prompt_suffix(cfg.prompt_suffix_token);
     check_vocab(&cfg, &tokenizer)?;
     Ok((cfg, tokenizer))
 }

@@ -147,6 +147,12 @@ impl VlaModel {
         &self.cfg
     }
 
+    /// Whether frames of any size are taken and pre-processed the checkpoint's own way
+    /// (OpenVLA-OFT's: [`crate::hf::preprocess`]), rather than expected at `image_size`.
+    pub fn preprocesses_images(&self) -> bool {
+        self.images.is_some()
+    }
+
     pub fn tokenizer(&self) -> &PromptTokenizer {
         &self.tokenizer
     }
@@ -178,7 +184,9 @@ impl VlaModel {
                     img.channels
                 ));
             }
-            if self.images.is_none() && (img.width != cfg.image_size || img.height != cfg.image_size) {
+            if self.images.is_none()
+                && (img.width != cfg.image_size || img.height != cfg.image_size)
+            {
                 return bad(format!(
                     "camera {name:?}: expected a {s}x{s} image, found {}x{}",
                     img.width,

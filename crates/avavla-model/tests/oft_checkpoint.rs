@@ -19,7 +19,9 @@ use avavla_model::{CameraImage, EpisodeState, Observation, StepOptions, VlaModel
 use candle_core::{Device, Tensor};
 use serde::Deserialize;
 
-const TOLERANCE: f32 = 1e-4;
+/// The issue asks for 1e-4; measured here 2.9e-6. A tighter bound keeps the test able to
+/// fail on small mistakes: with SigLIP's GELU in its tanh form the actions differ by 8.8e-5.
+const TOLERANCE: f32 = 2e-5;
 
 fn fixture() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/oft-tiny")
@@ -127,18 +129,19 @@ fn oft_checkpoint_reproduces_the_reference_actions() {
     let r = reference();
     let stats = DatasetStatistics::load(fixture().join("dataset_statistics.json")).unwrap();
     let stats = stats.get(&r.unnorm_key).unwrap();
-    let reference_pixels = candle_core::safetensors::load(
-        fixture().join("reference.safetensors"),
-        &Device::Cpu,
-    )
-    .unwrap();
+    let reference_pixels =
+        candle_core::safetensors::load(fixture().join("reference.safetensors"), &Device::Cpu)
+            .unwrap();
     let models = [load(false, None), load(true, None)];
     let step = r.newest_step.to_string();
     let mut worst = 0.0f32;
     for (i, o) in r.observations.iter().enumerate() {
         let model = &models[o.center_crop as usize];
         // The prompt: the processor's ids after BOS, plus the "▁" predict_action appends.
-        let ids = model.tokenizer().encode_instruction(&o.instruction).unwrap();
+        let ids = model
+            .tokenizer()
+            .encode_instruction(&o.instruction)
+            .unwrap();
         let mut want = o.input_ids[1..].to_vec();
         want.push(29871);
         assert_eq!(ids, want, "obs {i}: prompt token ids");
@@ -206,6 +209,41 @@ fn oft_checkpoint_reproduces_the_reference_actions() {
 }
 
 #[test]
+fn the_config_comes_from_config_json_and_the_tensors() {
+    let cfg = load(true, None).config().clone();
+    // The timm ids name ViT-L and so400m; the tensors say how they were shrunk.
+    let dims: Vec<_> = cfg
+        .vision
+        .iter()
+        .map(|v| (v.hidden, v.heads, v.layers, v.mlp_hidden, v.registers))
+        .collect();
+    assert_eq!(dims, [(128, 2, 2, 128, 4), (72, 1, 2, 144, 0)]);
+    assert_eq!((cfg.image_size, cfg.patch_size), (56, 14));
+    let l = &cfg.llm;
+    assert_eq!(
+        (
+            l.vocab_size,
+            l.hidden,
+            l.layers,
+            l.heads,
+            l.kv_heads,
+            l.mlp_hidden
+        ),
+        (32064, 16, 2, 2, 2, 32)
+    );
+    // Not in text_config: LlamaConfig's defaults.
+    assert_eq!(
+        (l.rms_eps, l.rope_theta, l.qkv_bias),
+        (1e-6, 10000.0, false)
+    );
+    assert_eq!((cfg.action_dim, cfg.proprio_dim, cfg.chunk_len), (7, 8, 8));
+    assert_eq!((cfg.action_head.hidden, cfg.action_head.blocks), (16, 2));
+    assert_eq!(cfg.projector_hidden, 4 * (128 + 72));
+    assert_eq!(cfg.cameras, ["image", "wrist_image"]);
+    assert!(!cfg.use_ava && !cfg.state_init && !cfg.film);
+}
+
+#[test]
 fn an_older_step_loads_its_own_components() {
     let r = reference();
     let o = &r.observations[0];
@@ -247,11 +285,18 @@ fn a_missing_shard_is_named() {
     let tmp = copy_fixture();
     std::fs::remove_file(tmp.path().join("model-00002-of-00005.safetensors")).unwrap();
     let e = load_error(tmp.path());
-    assert!(e.contains("missing shard model-00002-of-00005.safetensors"), "{e}");
+    assert!(
+        e.contains("missing shard model-00002-of-00005.safetensors"),
+        "{e}"
+    );
 }
 
 /// Rewrites one shard with `edit` applied to its tensors.
-fn edit_shard(dir: &Path, shard: &str, edit: impl FnOnce(&mut std::collections::HashMap<String, Tensor>)) {
+fn edit_shard(
+    dir: &Path,
+    shard: &str,
+    edit: impl FnOnce(&mut std::collections::HashMap<String, Tensor>),
+) {
     let path = dir.join(shard);
     let mut tensors = candle_core::safetensors::load(&path, &Device::Cpu).unwrap();
     edit(&mut tensors);
@@ -298,7 +343,9 @@ fn a_tensor_the_index_does_not_list_is_refused() {
     std::fs::write(&index, text).unwrap();
     let e = load_error(tmp.path());
     assert!(
-        e.contains("model-00004-of-00005.safetensors: unexpected tensor vision_backbone.featurizer.bogus"),
+        e.contains(
+            "model-00004-of-00005.safetensors: unexpected tensor vision_backbone.featurizer.bogus"
+        ),
         "{e}"
     );
 }
@@ -306,7 +353,11 @@ fn a_tensor_the_index_does_not_list_is_refused() {
 /// The fixture with its newest action head replaced by `file` of `oft-corrupt`.
 fn with_action_head(file: &str) -> tempfile::TempDir {
     let tmp = copy_fixture();
-    std::fs::copy(corrupt(file), tmp.path().join("action_head--100_checkpoint.pt")).unwrap();
+    std::fs::copy(
+        corrupt(file),
+        tmp.path().join("action_head--100_checkpoint.pt"),
+    )
+    .unwrap();
     tmp
 }
 
@@ -315,7 +366,9 @@ fn an_unknown_key_in_a_component_is_named_with_its_file() {
     let tmp = with_action_head("unknown_key.pt");
     let e = load_error(tmp.path());
     assert!(
-        e.contains("action_head--100_checkpoint.pt: unexpected tensor action_head.model.extra.weight"),
+        e.contains(
+            "action_head--100_checkpoint.pt: unexpected tensor action_head.model.extra.weight"
+        ),
         "{e}"
     );
 }
@@ -351,9 +404,15 @@ fn steps_and_components_are_checked() {
     )
     .unwrap_err()
     .to_string();
-    assert!(e.contains("no files of step 70 (saved steps: 50, 100)"), "{e}");
+    assert!(
+        e.contains("no files of step 70 (saved steps: 50, 100)"),
+        "{e}"
+    );
     let tmp = copy_fixture();
     std::fs::remove_file(tmp.path().join("proprio_projector--100_checkpoint.pt")).unwrap();
     let e = load_error(tmp.path());
-    assert!(e.contains("missing proprio_projector--100_checkpoint.pt"), "{e}");
+    assert!(
+        e.contains("missing proprio_projector--100_checkpoint.pt"),
+        "{e}"
+    );
 }

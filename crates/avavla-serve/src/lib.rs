@@ -29,12 +29,13 @@ use std::sync::Arc;
 
 use anyhow::Context;
 use avavla_data::{DatasetStatistics, UnnormStatistics, STATISTICS_FILE};
+use avavla_model::hf::HfOptions;
 use avavla_model::VlaModel;
 use candle_core::Device;
 
 pub use error::{RequestError, ServeError};
 pub use observation::ObservationMapping;
-pub use options::{ServeOptions, ServerConfig};
+pub use options::{OftArgs, ServeOptions, ServerConfig};
 pub use server::{Server, ShutdownHandle};
 
 /// Picks one entry of a statistics file: `key` when given, else the only entry.
@@ -66,7 +67,17 @@ pub fn load_checkpoint(
     unnorm_key: Option<&str>,
     device: &Device,
 ) -> Result<(Arc<VlaModel>, Option<UnnormStatistics>), ServeError> {
-    let model = VlaModel::load(dir, device).map_err(|source| ServeError::Checkpoint {
+    load_checkpoint_with(dir, unnorm_key, device, &HfOptions::default())
+}
+
+/// [`load_checkpoint`]; `hf` applies to an OpenVLA-OFT directory.
+pub fn load_checkpoint_with(
+    dir: &Path,
+    unnorm_key: Option<&str>,
+    device: &Device,
+    hf: &HfOptions,
+) -> Result<(Arc<VlaModel>, Option<UnnormStatistics>), ServeError> {
+    let model = VlaModel::load_with(dir, device, hf).map_err(|source| ServeError::Checkpoint {
         dir: dir.to_path_buf(),
         source: Box::new(source),
     })?;
@@ -137,10 +148,12 @@ pub async fn serve_until(
     config.validate()?;
     let dir = opts.checkpoint.clone();
     let key = opts.unnorm_key.clone();
-    let (model, stats) =
-        tokio::task::spawn_blocking(move || load_checkpoint(&dir, key.as_deref(), &device))
-            .await
-            .context("checkpoint loading task failed")??;
+    let hf = opts.oft.options();
+    let (model, stats) = tokio::task::spawn_blocking(move || {
+        load_checkpoint_with(&dir, key.as_deref(), &device, &hf)
+    })
+    .await
+    .context("checkpoint loading task failed")??;
     tracing::info!(
         checkpoint = %opts.checkpoint.display(),
         model = %model.config().name,

@@ -2,7 +2,8 @@
 //! keys hold the camera images, the proprio state and the prompt ([`ObservationMapping`],
 //! defaulting to openpi's LIBERO keys), the episode controls (`reset`, `episode_id`), image
 //! preprocessing (uint8 or [0, 1] float, HWC or CHW, any size: resized with a triangle
-//! filter to the model's `image_size`, optionally rotated by 180 degrees) and the q01/q99
+//! filter to the model's `image_size` unless the model has its checkpoint's own
+//! pre-processing (OpenVLA-OFT's), optionally rotated by 180 degrees) and the q01/q99
 //! normalisation of proprio in and actions out with the checkpoint's dataset statistics.
 //! Every error names the key it is about, so a client can fix its request from the message.
 
@@ -95,7 +96,9 @@ pub struct Request {
 pub struct Preprocessor {
     mapping: ObservationMapping,
     cameras: Vec<String>,
-    image_size: usize,
+    /// The size images are resized to; `None` passes them on at their own size (a model
+    /// with its checkpoint's own pre-processing, OpenVLA-OFT's, resizes them itself).
+    image_size: Option<usize>,
     proprio_dim: usize,
     action_dim: usize,
     stats: Option<UnnormStatistics>,
@@ -137,11 +140,20 @@ impl Preprocessor {
         Ok(Self {
             mapping,
             cameras: cfg.cameras.clone(),
-            image_size: cfg.image_size,
+            image_size: Some(cfg.image_size),
             proprio_dim: cfg.proprio_dim,
             action_dim: cfg.action_dim,
             stats,
         })
+    }
+
+    /// Images pass through at their own size: for a model that pre-processes them itself
+    /// ([`avavla_model::VlaModel::preprocesses_images`]).
+    pub fn keeping_image_size(self) -> Self {
+        Self {
+            image_size: None,
+            ..self
+        }
     }
 
     /// The mapping in use (image keys cut to the model's camera count).
@@ -327,11 +339,12 @@ fn control(doc: &Value) -> Result<EpisodeControl, RequestError> {
     Ok(EpisodeControl { reset, episode_id })
 }
 
-/// One camera image into the model's input: HWC uint8 RGB of `size` x `size`.
+/// One camera image into the model's input: HWC uint8 RGB of `size` x `size` (of its own
+/// size when `size` is `None`).
 pub fn prepare_image(
     key: &str,
     arr: &NdArray,
-    size: usize,
+    size: Option<usize>,
     rotate_180: bool,
 ) -> Result<CameraImage, RequestError> {
     let (chw, h, w) = image_layout(key, arr)?;
@@ -342,7 +355,7 @@ pub fn prepare_image(
         bytes
     };
     let (mut w, mut h) = (w, h);
-    if w != size || h != size {
+    if let Some(size) = size.filter(|&s| w != s || h != s) {
         hwc = resize(key, arr, hwc, (w, h), size)?;
         (w, h) = (size, size);
     }
@@ -511,7 +524,7 @@ mod tests {
     #[test]
     fn resize_keeps_a_constant_image_constant() {
         let a = arr_u8(vec![224, 224, 3], [10u8, 20, 30].repeat(224 * 224));
-        let img = prepare_image("img", &a, 32, false).unwrap();
+        let img = prepare_image("img", &a, Some(32), false).unwrap();
         assert_eq!(
             (img.width, img.height, img.pixels.len()),
             (32, 32, 32 * 32 * 3)
@@ -523,7 +536,7 @@ mod tests {
     fn rotation_and_chw() {
         // 2x2 image, pixels numbered 0..4 in the red channel.
         let hwc: Vec<u8> = (0..4u8).flat_map(|i| [i, 100 + i, 200 + i]).collect();
-        let img = prepare_image("img", &arr_u8(vec![2, 2, 3], hwc.clone()), 2, true).unwrap();
+        let img = prepare_image("img", &arr_u8(vec![2, 2, 3], hwc.clone()), Some(2), true).unwrap();
         let red: Vec<u8> = img.pixels.chunks(3).map(|p| p[0]).collect();
         assert_eq!(red, vec![3, 2, 1, 0]);
         assert_eq!(&img.pixels[..3], &[3, 103, 203]);
@@ -533,7 +546,7 @@ mod tests {
                 chw[c * 4 + i] = hwc[i * 3 + c];
             }
         }
-        let img = prepare_image("img", &arr_u8(vec![3, 2, 2], chw), 2, false).unwrap();
+        let img = prepare_image("img", &arr_u8(vec![3, 2, 2], chw), Some(2), false).unwrap();
         assert_eq!(img.pixels, hwc);
     }
 
@@ -541,14 +554,16 @@ mod tests {
     fn float_images() {
         let a = NdArray::from_f32(vec![1, 1, 3], &[0.0, 0.5, 1.0]);
         assert_eq!(
-            prepare_image("img", &a, 1, false).unwrap().pixels,
+            prepare_image("img", &a, Some(1), false).unwrap().pixels,
             vec![0, 128, 255]
         );
         let a = NdArray::from_f32(vec![1, 1, 3], &[0.0, 128.0, 255.0]);
-        let e = prepare_image("img", &a, 1, false).unwrap_err().to_string();
+        let e = prepare_image("img", &a, Some(1), false)
+            .unwrap_err()
+            .to_string();
         assert!(e.contains("must be in [0, 1]"), "{e}");
         let a = NdArray::from_f32(vec![1, 1, 3], &[0.0, f32::NAN, 1.0]);
-        assert!(prepare_image("img", &a, 1, false)
+        assert!(prepare_image("img", &a, Some(1), false)
             .unwrap_err()
             .to_string()
             .contains("not finite"));
@@ -556,11 +571,11 @@ mod tests {
 
     #[test]
     fn bad_image_shapes() {
-        let e = prepare_image("cam", &arr_u8(vec![4, 4], vec![0; 16]), 4, false)
+        let e = prepare_image("cam", &arr_u8(vec![4, 4], vec![0; 16]), Some(4), false)
             .unwrap_err()
             .to_string();
         assert!(e.starts_with("cam: expected an RGB image"), "{e}");
-        assert!(prepare_image("cam", &arr_u8(vec![4, 4, 4], vec![0; 64]), 4, false).is_err());
-        assert!(prepare_image("cam", &arr_u8(vec![0, 4, 3], vec![]), 4, false).is_err());
+        assert!(prepare_image("cam", &arr_u8(vec![4, 4, 4], vec![0; 64]), Some(4), false).is_err());
+        assert!(prepare_image("cam", &arr_u8(vec![0, 4, 3], vec![]), Some(4), false).is_err());
     }
 }

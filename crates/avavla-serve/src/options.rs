@@ -8,6 +8,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
+use avavla_model::hf::HfOptions;
 use avavla_model::StepOptions;
 use clap::Parser;
 
@@ -18,8 +19,9 @@ use crate::observation::ObservationMapping;
 /// `avavla serve --checkpoint DIR [--host H] [--port P] [...]`.
 #[derive(Debug, Clone, clap::Args)]
 pub struct ServeOptions {
-    /// Checkpoint directory: config.toml, model.safetensors, tokenizer.json and optionally
-    /// dataset_statistics.json (without it actions are served un-normalised).
+    /// Checkpoint directory: avavla's (config.toml, model.safetensors, tokenizer.json) or
+    /// OpenVLA-OFT's as its fine-tuning script writes it (config.json, shards, .pt files),
+    /// and optionally dataset_statistics.json (without it actions are served un-normalised).
     #[arg(long)]
     pub checkpoint: PathBuf,
     #[arg(long, default_value = "127.0.0.1")]
@@ -37,7 +39,39 @@ pub struct ServeOptions {
     #[arg(long)]
     pub rotate_180: bool,
     #[command(flatten)]
+    pub oft: OftArgs,
+    #[command(flatten)]
     pub server: ServerConfig,
+}
+
+/// What an OpenVLA-OFT checkpoint directory does not record (ignored for avavla's own):
+/// the defaults are OFT's LIBERO evaluation's ([`HfOptions::default`]).
+#[derive(Debug, Clone, clap::Args)]
+pub struct OftArgs {
+    /// Training step of the `action_head--{step}_checkpoint.pt` / `proprio_projector--...`
+    /// files to load (default: the newest).
+    #[arg(long)]
+    pub step: Option<u64>,
+    /// The model's cameras, in the order of its images (OFT's `num_images_in_input`).
+    #[arg(long, value_delimiter = ',', default_values_t = HfOptions::default().cameras)]
+    pub oft_cameras: Vec<String>,
+    /// Actions per chunk (OFT's `NUM_ACTIONS_CHUNK`).
+    #[arg(long, default_value_t = HfOptions::default().chunk_len)]
+    pub oft_chunk: usize,
+    /// Leave out the 90 % center crop (OFT's `center_crop = False`).
+    #[arg(long)]
+    pub no_center_crop: bool,
+}
+
+impl OftArgs {
+    pub fn options(&self) -> HfOptions {
+        HfOptions {
+            step: self.step,
+            cameras: self.oft_cameras.clone(),
+            chunk_len: self.oft_chunk,
+            center_crop: !self.no_center_crop,
+        }
+    }
 }
 
 impl ServeOptions {

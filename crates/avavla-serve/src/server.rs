@@ -107,7 +107,10 @@ impl Server {
                 "--prune needs a model with Active Visual Attention (use_ava = true)".into(),
             ));
         }
-        let pre = Preprocessor::new(cfg, config.mapping.clone(), stats)?;
+        let mut pre = Preprocessor::new(cfg, config.mapping.clone(), stats)?;
+        if model.preprocesses_images() {
+            pre = pre.keeping_image_size();
+        }
         let metadata = metadata(&model, &pre, &config);
         let metadata_frame =
             Bytes::from(msgpack_numpy::encode(&msgpack_numpy::from_json(&metadata)));
@@ -213,7 +216,11 @@ fn metadata(model: &VlaModel, pre: &Preprocessor, config: &ServerConfig) -> serd
         "state_key": m.state,
         "prompt_key": m.prompt,
         "image_size": cfg.image_size,
-        "image_input": "uint8 (or float in [0, 1]) RGB, (H, W, 3) or (3, H, W), any size: resized to image_size",
+        "image_input": if model.preprocesses_images() {
+            "uint8 (or float in [0, 1]) RGB, (H, W, 3) or (3, H, W), any size: the checkpoint's own pre-processing (OpenVLA-OFT: optional 90 % center crop to 224, bicubic resize to image_size)"
+        } else {
+            "uint8 (or float in [0, 1]) RGB, (H, W, 3) or (3, H, W), any size: resized to image_size"
+        },
         "rotate_180": m.rotate_180,
         "proprio_dim": cfg.proprio_dim,
         "action_chunk": cfg.chunk_len,

@@ -10,16 +10,18 @@
 //! the (cheap, tensors-only) `Vla` after every optimiser step. Without LoRA everything is trained.
 //!
 //! This module also creates the starting parameters of a run: a seeded random init for a
-//! preset, or the tensors of an `init_checkpoint` (with a fresh AVA module and state MLP
-//! B when the checkpoint is an OpenVLA-OFT one without them).
+//! preset, or the tensors of an `init_checkpoint` (avavla's directory or OpenVLA-OFT's as
+//! its fine-tuning script writes it; with a fresh AVA module and state MLP B when the
+//! checkpoint is an OpenVLA-OFT one without them).
 
 use std::collections::{BTreeMap, HashMap, HashSet};
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use avavla_model::checkpoint::{
     init_model, parameter_shapes, read_config_and_tokenizer, special_tokens, varmap_tensors,
     SeededInit, WEIGHTS_FILE,
 };
+use avavla_model::hf;
 use avavla_model::vit::{is_film_parameter, unused_checkpoint_prefixes};
 use avavla_model::vla::is_ava_addition;
 use avavla_model::vla::Vla;
@@ -274,6 +276,23 @@ impl ParamStore {
     }
 }
 
+/// Config, tokenizer and every tensor of an init checkpoint, avavla's directory or
+/// OpenVLA-OFT's (its newest step), and the path the tensors' errors name.
+fn read_init_checkpoint(
+    dir: &Path,
+    device: &Device,
+) -> Result<(VlaConfig, PromptTokenizer, HashMap<String, Tensor>, PathBuf)> {
+    if hf::is_hf_checkpoint(dir) {
+        let ckpt = hf::HfCheckpoint::open(dir, &hf::HfOptions::default())?;
+        let tensors = ckpt.tensors(device)?;
+        return Ok((ckpt.cfg, ckpt.tokenizer, tensors, dir.to_path_buf()));
+    }
+    let (cfg, tokenizer) = read_config_and_tokenizer(dir)?;
+    let weights = dir.join(WEIGHTS_FILE);
+    let tensors = load_safetensors(&weights, device)?;
+    Ok((cfg, tokenizer, tensors, weights))
+}
+
 /// Reads every tensor of a safetensors file; the error names the file.
 pub fn load_safetensors(path: &Path, device: &Device) -> Result<HashMap<String, Tensor>> {
     if !path.is_file() {
@@ -342,10 +361,8 @@ pub fn initial_parameters(
             "a LoRA training checkpoint: merge it first (avavla merge) to start a run from it",
         ));
     }
-    let (mut model_cfg, tokenizer) = read_config_and_tokenizer(dir)?;
+    let (mut model_cfg, tokenizer, mut loaded, weights) = read_init_checkpoint(dir, device)?;
     cfg.model.apply_overrides(&mut model_cfg)?;
-    let weights = dir.join(WEIGHTS_FILE);
-    let mut loaded = load_safetensors(&weights, device)?;
     // Parameters the checkpoint lacks come from a seeded init, but only the parts added
     // on top of it: AVA's, and FiLM's when `film` is switched on for the run (OFT+).
     let (_, varmap) = init_model(&model_cfg, &tokenizer, cfg.seed, device)?;

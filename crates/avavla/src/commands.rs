@@ -195,7 +195,7 @@ pub fn demos(args: DemosArgs) -> anyhow::Result<()> {
 
 #[derive(Args)]
 pub struct EvalArgs {
-    /// Checkpoint directory (with dataset_statistics.json).
+    /// Checkpoint directory, avavla's or OpenVLA-OFT's (with dataset_statistics.json).
     #[arg(long)]
     checkpoint: PathBuf,
     /// Task suite(s): mdp, memory, or all.
@@ -217,10 +217,13 @@ pub struct EvalArgs {
     /// the policy find its target at all?
     #[arg(long)]
     target_only: bool,
+    #[command(flatten)]
+    oft: avavla_serve::OftArgs,
 }
 
 pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
-    let model = avavla_model::VlaModel::load(&args.checkpoint, &device())?;
+    let model =
+        avavla_model::VlaModel::load_with(&args.checkpoint, &device(), &args.oft.options())?;
     let stats =
         avavla_eval::checkpoint_statistics_for(&args.checkpoint, args.unnorm_key.as_deref())?;
     let suites = parse_suites(&args.suite)?;

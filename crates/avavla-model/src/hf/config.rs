@@ -15,9 +15,7 @@ use serde::Deserialize;
 
 use super::weights::{Shapes, Weights};
 use super::{HfOptions, CONFIG_JSON, PREPROCESSOR_JSON};
-use crate::config::{
-    ActionHeadConfig, AvaConfig, Gelu, LlmConfig, VitConfig, VitKind, VlaConfig,
-};
+use crate::config::{ActionHeadConfig, AvaConfig, Gelu, LlmConfig, VitConfig, VitKind, VlaConfig};
 use crate::error::{ModelError, Result};
 use crate::vit::{pixel_mean_std, BRANCH_PREFIXES};
 
@@ -128,7 +126,10 @@ fn count_indexed(shapes: &Shapes, prefix: &str) -> std::result::Result<usize, St
     seen.sort_unstable();
     seen.dedup();
     if seen.iter().enumerate().any(|(i, &n)| i != n) {
-        return Err(format!("{prefix}N: indices {seen:?} are not 0..{}", seen.len()));
+        return Err(format!(
+            "{prefix}N: indices {seen:?} are not 0..{}",
+            seen.len()
+        ));
     }
     Ok(seen.len())
 }
@@ -182,7 +183,10 @@ fn vit_from_tensors(
 }
 
 /// The vision branches, the common patch size and the image size.
-fn vision(hf: &OpenVlaConfig, shapes: &Shapes) -> std::result::Result<(Vec<VitConfig>, usize, usize), String> {
+fn vision(
+    hf: &OpenVlaConfig,
+    shapes: &Shapes,
+) -> std::result::Result<(Vec<VitConfig>, usize, usize), String> {
     if !hf.use_fused_vision_backbone || hf.timm_model_ids.len() != 2 {
         return Err(format!(
             "only the fused two-backbone vision of OpenVLA-OFT is supported (use_fused_vision_backbone = {}, {} timm ids)",
@@ -237,10 +241,19 @@ fn llm(t: &TextConfig) -> std::result::Result<LlmConfig, String> {
 }
 
 /// The MLPResNet head from its tensors: (config, action dim).
-fn action_head(w: &Weights, llm_dim: usize) -> std::result::Result<(ActionHeadConfig, usize), String> {
-    let (fc1, fc2) = ("action_head.model.fc1.weight", "action_head.model.fc2.weight");
+fn action_head(
+    w: &Weights,
+    llm_dim: usize,
+) -> std::result::Result<(ActionHeadConfig, usize), String> {
+    let (fc1, fc2) = (
+        "action_head.model.fc1.weight",
+        "action_head.model.fc2.weight",
+    );
     let &[hidden, input] = shape(w.shapes(), fc1)? else {
-        return Err(format!("{}: tensor {fc1}: expected a matrix", w.origin(fc1)));
+        return Err(format!(
+            "{}: tensor {fc1}: expected a matrix",
+            w.origin(fc1)
+        ));
     };
     let action_dim = shape(w.shapes(), fc2)?[0];
     if input != action_dim * llm_dim {
@@ -278,7 +291,12 @@ pub const LLAMA_EMPTY_PIECE: u32 = 29871;
 
 /// The model config of an OpenVLA-OFT checkpoint directory from its `config.json` and the
 /// shapes of its tensors.
-pub fn derive(dir: &Path, hf: &OpenVlaConfig, weights: &Weights, opts: &HfOptions) -> Result<VlaConfig> {
+pub fn derive(
+    dir: &Path,
+    hf: &OpenVlaConfig,
+    weights: &Weights,
+    opts: &HfOptions,
+) -> Result<VlaConfig> {
     let shapes = weights.shapes();
     let bad = |m: String| config_error(dir, CONFIG_JSON, m);
     if hf.model_type != "openvla" || !hf.llm_backbone_id.starts_with("llama2") {
@@ -292,9 +310,9 @@ pub fn derive(dir: &Path, hf: &OpenVlaConfig, weights: &Weights, opts: &HfOption
     let (action_head, action_dim) = action_head(weights, llm.hidden).map_err(&bad)?;
     let proprio_dim = shape(shapes, "proprio_projector.fc1.weight").map_err(&bad)?[1];
     let projector_hidden = shape(shapes, "projector.fc1.weight").map_err(&bad)?[0];
-    let name = dir
-        .file_name()
-        .map_or("openvla-oft".to_string(), |n| n.to_string_lossy().into_owned());
+    let name = dir.file_name().map_or("openvla-oft".to_string(), |n| {
+        n.to_string_lossy().into_owned()
+    });
     let cfg = VlaConfig {
         name,
         cameras: opts.cameras.clone(),
@@ -329,19 +347,34 @@ pub fn check_preprocessor(dir: &Path, pre: &PreprocessorConfig, cfg: &VlaConfig)
         ));
     }
     let n = cfg.vision.len();
-    if [pre.input_sizes.len(), pre.interpolations.len(), pre.means.len(), pre.stds.len()] != [n; 4] {
-        return bad(format!("expected one input size, interpolation, mean and std per backbone ({n})"));
+    if [
+        pre.input_sizes.len(),
+        pre.interpolations.len(),
+        pre.means.len(),
+        pre.stds.len(),
+    ] != [n; 4]
+    {
+        return bad(format!(
+            "expected one input size, interpolation, mean and std per backbone ({n})"
+        ));
     }
     for (i, vit) in cfg.vision.iter().enumerate() {
         let s = cfg.image_size;
         if pre.input_sizes[i] != [3, s, s] {
-            return bad(format!("input_sizes[{i}] = {:?}, the model takes [3, {s}, {s}]", pre.input_sizes[i]));
+            return bad(format!(
+                "input_sizes[{i}] = {:?}, the model takes [3, {s}, {s}]",
+                pre.input_sizes[i]
+            ));
         }
         if pre.interpolations[i] != "bicubic" {
-            return bad(format!("interpolations[{i}] = {:?}: only bicubic is supported", pre.interpolations[i]));
+            return bad(format!(
+                "interpolations[{i}] = {:?}: only bicubic is supported",
+                pre.interpolations[i]
+            ));
         }
         let (mean, std) = pixel_mean_std(vit.kind);
-        let close = |a: &[f64; 3], b: &[f32; 3]| a.iter().zip(b).all(|(x, &y)| (x - y as f64).abs() < 1e-6);
+        let close =
+            |a: &[f64; 3], b: &[f32; 3]| a.iter().zip(b).all(|(x, &y)| (x - y as f64).abs() < 1e-6);
         if !close(&pre.means[i], &mean) || !close(&pre.stds[i], &std) {
             return bad(format!(
                 "means[{i}] / stds[{i}] = {:?} / {:?}: a {:?} branch normalises with {mean:?} / {std:?}",

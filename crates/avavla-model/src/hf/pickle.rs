@@ -102,13 +102,19 @@ fn tensor_names(path: &Path, obj: Object) -> Result<Vec<String>> {
         ));
     }
     let Object::Dict(entries) = obj else {
-        return Err(refuse(path, "the pickle is not a state dict (a dict of tensors)"));
+        return Err(refuse(
+            path,
+            "the pickle is not a state dict (a dict of tensors)",
+        ));
     };
     let dir = Path::new("");
     let mut names = Vec::new();
     for (key, value) in entries {
         let Object::Unicode(name) = key.clone() else {
-            return Err(refuse(path, format!("state dict key {key:?} is not a string")));
+            return Err(refuse(
+                path,
+                format!("state dict key {key:?} is not a string"),
+            ));
         };
         if name == METADATA_KEY {
             continue;

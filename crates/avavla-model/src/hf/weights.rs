@@ -48,8 +48,8 @@ fn shard_files(dir: &Path) -> Result<(Vec<PathBuf>, Option<BTreeMap<String, Stri
     let index = dir.join(INDEX_FILE);
     if index.is_file() {
         let text = std::fs::read_to_string(&index).map_err(|e| ModelError::io(&index, e))?;
-        let Index { weight_map } = serde_json::from_str(&text)
-            .map_err(|e| error(dir, format!("{INDEX_FILE}: {e}")))?;
+        let Index { weight_map } =
+            serde_json::from_str(&text).map_err(|e| error(dir, format!("{INDEX_FILE}: {e}")))?;
         let mut files: Vec<&String> = weight_map.values().collect();
         files.sort();
         files.dedup();
@@ -129,8 +129,12 @@ impl Weights {
     ) -> Result<()> {
         let file = file_name(&path);
         // SAFETY: the files are only read; checkpoints are replaced by writing new files.
-        let st = unsafe { MmapedSafetensors::new(&path) }
-            .map_err(|e| error(dir, format!("{file} is not a readable safetensors file: {e}")))?;
+        let st = unsafe { MmapedSafetensors::new(&path) }.map_err(|e| {
+            error(
+                dir,
+                format!("{file} is not a readable safetensors file: {e}"),
+            )
+        })?;
         let i = self.shards.len();
         for (name, view) in st.tensors() {
             if index.is_some_and(|m| m.get(&name) != Some(&file)) {
@@ -145,7 +149,10 @@ impl Weights {
             ) {
                 return Err(error(
                     dir,
-                    format!("{file}: tensor {name}: expected a float dtype, found {:?}", view.dtype()),
+                    format!(
+                        "{file}: tensor {name}: expected a float dtype, found {:?}",
+                        view.dtype()
+                    ),
                 ));
             }
             self.shapes.insert(name.clone(), view.shape().to_vec());
@@ -165,7 +172,10 @@ impl Weights {
             if !t.dtype().is_float() {
                 return Err(error(
                     &path,
-                    format!("tensor {key}: expected a float dtype, found {:?}", t.dtype()),
+                    format!(
+                        "tensor {key}: expected a float dtype, found {:?}",
+                        t.dtype()
+                    ),
                 ));
             }
             self.shapes.insert(name.clone(), t.dims().to_vec());
@@ -235,8 +245,10 @@ impl SimpleBackend for Weights {
 }
 
 fn file_name(path: &Path) -> String {
-    path.file_name()
-        .map_or_else(|| path.display().to_string(), |n| n.to_string_lossy().into_owned())
+    path.file_name().map_or_else(
+        || path.display().to_string(),
+        |n| n.to_string_lossy().into_owned(),
+    )
 }
 
 /// `{stem}--{step}_checkpoint.pt`, as finetune.py names it.
@@ -275,7 +287,10 @@ pub fn choose_step(dir: &Path, step: Option<u64>) -> Result<u64> {
     match (step, steps.last()) {
         (_, None) => Err(error(
             dir,
-            format!("no {stem}--{{step}}_checkpoint.pt file", stem = COMPONENTS[0].0),
+            format!(
+                "no {stem}--{{step}}_checkpoint.pt file",
+                stem = COMPONENTS[0].0
+            ),
         )),
         (Some(s), _) if !steps.contains(&s) => Err(error(
             dir,

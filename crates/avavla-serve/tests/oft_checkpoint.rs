@@ -1,0 +1,61 @@
+//! Serving an OpenVLA-OFT checkpoint directory as its fine-tuning script wrote it: raw
+//! 224 x 224 frames, raw state and the instruction in (openpi websocket), actions in robot
+//! units out, equal to the published reference's (`get_vla_action` in float32, recorded by
+//! `tools/fixtures/make_oft_fixture.py` in the model crate's fixture).
+
+mod common;
+
+use std::path::PathBuf;
+
+use avavla_model::hf::HfOptions;
+use avavla_serve::{load_checkpoint_with, ServerConfig};
+use candle_core::Device;
+use common::*;
+
+fn fixture() -> PathBuf {
+    PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../avavla-model/tests/fixtures/oft-tiny")
+}
+
+fn frame(name: &str) -> Vec<u8> {
+    let img = image::open(fixture().join("observations").join(name)).unwrap();
+    img.to_rgb8().into_raw()
+}
+
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn serves_the_reference_actions_of_an_oft_checkpoint() {
+    let text = std::fs::read_to_string(fixture().join("reference.json")).unwrap();
+    let reference: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let step = reference["newest_step"].to_string();
+    for center_crop in [true, false] {
+        let opts = HfOptions {
+            center_crop,
+            ..HfOptions::default()
+        };
+        let (model, stats) = load_checkpoint_with(&fixture(), None, &Device::Cpu, &opts).unwrap();
+        assert!(stats.is_some(), "dataset_statistics.json is read");
+        let srv = TestServer::start(model, stats, ServerConfig::default()).await;
+        let (mut ws, _) = connect(&srv.url()).await;
+        let observations = reference["observations"].as_array().unwrap();
+        for (i, o) in observations.iter().enumerate() {
+            if o["center_crop"].as_bool() != Some(center_crop) {
+                continue;
+            }
+            let obs = RawObs {
+                images: vec![
+                    frame(&format!("obs{i}_image.png")),
+                    frame(&format!("obs{i}_wrist_image.png")),
+                ],
+                size: 224,
+                state: serde_json::from_value(o["state"].clone()).unwrap(),
+                prompt: o["instruction"].as_str().unwrap().to_string(),
+            };
+            let got = step_ok(&mut ws, obs_frame(&obs, vec![])).await;
+            let want: Vec<Vec<f32>> =
+                serde_json::from_value(o["steps"][&step]["actions"].clone()).unwrap();
+            let d = max_diff(&got, &want.concat());
+            eprintln!("obs {i}: served actions within {d:.2e} of the reference");
+            assert_close(&got, &want.concat(), 2e-5, &format!("obs {i}"));
+        }
+        srv.stop().await;
+    }
+}
