@@ -63,6 +63,19 @@ pub struct OftArgs {
     pub no_center_crop: bool,
 }
 
+impl Default for OftArgs {
+    /// The flags' defaults: [`HfOptions::default`].
+    fn default() -> Self {
+        let d = HfOptions::default();
+        Self {
+            step: d.step,
+            oft_cameras: d.cameras,
+            oft_chunk: d.chunk_len,
+            no_center_crop: !d.center_crop,
+        }
+    }
+}
+
 impl OftArgs {
     pub fn options(&self) -> HfOptions {
         HfOptions {

@@ -58,6 +58,7 @@ async fn serves_a_checkpoint_directory() {
         unnorm_key: None,
         observation_map: None,
         rotate_180: false,
+        oft: Default::default(),
         server: ServerConfig::default(),
     };
     let stop = tokio::time::sleep(std::time::Duration::from_millis(200));

@@ -735,6 +735,40 @@ fn film_switched_on_over_an_init_checkpoint_starts_its_projections_fresh() {
     }
 }
 
+/// AVA-VLA's recipe from a published OFT run: `init_checkpoint` is an OpenVLA-OFT
+/// directory as its fine-tuning script writes it (the model crate's reference fixture),
+/// AVA switched on. Every tensor the model uses is the checkpoint's, the AVA additions
+/// start fresh, and the run keeps OFT's prompt convention.
+#[test]
+fn an_openvla_oft_directory_starts_an_ava_run() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../avavla-model/tests/fixtures/oft-tiny");
+    let dev = Device::Cpu;
+    let text = format!(
+        "steps = 1\nbatch_size = 1\n[model]\ninit_checkpoint = \"{}\"\nuse_ava = true\nstate_init = true\n",
+        dir.display()
+    );
+    let cfg = TrainConfig::from_toml(&text, "oft init test").unwrap();
+    let (run_cfg, tok, params) = initial_parameters(&cfg, &[], &dev).unwrap();
+    assert!(run_cfg.use_ava && run_cfg.state_init);
+    assert_eq!(run_cfg.prompt_suffix_token, Some(29871));
+    let ids = tok.encode_instruction("open the drawer").unwrap();
+    assert_eq!(ids.last(), Some(&29871));
+    let oft = avavla_model::hf::HfCheckpoint::open(&dir, &Default::default())
+        .unwrap()
+        .tensors(&dev)
+        .unwrap();
+    for (name, t) in &params {
+        match oft.get(name) {
+            Some(s) => assert_eq!(max_diff(s, t), 0.0, "{name} differs from the checkpoint"),
+            None => assert!(
+                avavla_model::vla::is_ava_addition(name),
+                "{name} is neither the checkpoint's nor AVA's"
+            ),
+        }
+    }
+    assert!(params.keys().any(|k| avavla_model::vla::is_ava_addition(k)));
+}
+
 /// On the simulator's own frames the grounding targets mark the named objects: every
 /// first frame shows the instruction's first colour (the scene starts with every object
 /// in view of the third-person camera), a second channel is live exactly for the
