@@ -180,7 +180,10 @@ fn oft_checkpoint_reproduces_the_reference_actions() {
         // Proprio, actions.
         let mut proprio: Vec<f32> = o.state.iter().map(|&v| v as f32).collect();
         stats.proprio.normalize(&mut proprio).unwrap();
-        let d = max_diff(&[proprio.clone()], &[o.proprio_normalized.clone()]);
+        let d = max_diff(
+            std::slice::from_ref(&proprio),
+            std::slice::from_ref(&o.proprio_normalized),
+        );
         assert!(d < 1e-6, "obs {i}: normalised proprio differs by {d}");
         let obs = observation(i, proprio, &o.instruction);
         let out = model

@@ -37,14 +37,17 @@ fn error(dir: &Path, message: impl Into<String>) -> ModelError {
     }
 }
 
+/// Tensor name -> the shard file that holds it (`model.safetensors.index.json`).
+type WeightMap = BTreeMap<String, String>;
+
 #[derive(Deserialize)]
 struct Index {
-    weight_map: BTreeMap<String, String>,
+    weight_map: WeightMap,
 }
 
 /// The safetensors files of the merged model, and for each tensor the file the index
 /// puts it in (none for a single file).
-fn shard_files(dir: &Path) -> Result<(Vec<PathBuf>, Option<BTreeMap<String, String>>)> {
+fn shard_files(dir: &Path) -> Result<(Vec<PathBuf>, Option<WeightMap>)> {
     let index = dir.join(INDEX_FILE);
     if index.is_file() {
         let text = std::fs::read_to_string(&index).map_err(|e| ModelError::io(&index, e))?;
@@ -121,12 +124,7 @@ impl Weights {
         Ok(w)
     }
 
-    fn add_shard(
-        &mut self,
-        dir: &Path,
-        path: PathBuf,
-        index: Option<&BTreeMap<String, String>>,
-    ) -> Result<()> {
+    fn add_shard(&mut self, dir: &Path, path: PathBuf, index: Option<&WeightMap>) -> Result<()> {
         let file = file_name(&path);
         // SAFETY: the files are only read; checkpoints are replaced by writing new files.
         let st = unsafe { MmapedSafetensors::new(&path) }.map_err(|e| {
