@@ -135,7 +135,7 @@ impl VlaModel {
         }
         let ckpt = HfCheckpoint::open(dir, hf)?;
         let (cfg, tokenizer, images) = (ckpt.cfg.clone(), ckpt.tokenizer.clone(), ckpt.images);
-        tracing::info!(dir = %dir.display(), step = ckpt.step, "OpenVLA-OFT checkpoint");
+        tracing::info!(dir = %dir.display(), step = %ckpt.step, "OpenVLA-OFT checkpoint");
         let vla = ckpt.model(device)?;
         Ok(Self {
             images: Some(images),

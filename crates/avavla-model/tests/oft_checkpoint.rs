@@ -13,7 +13,8 @@ use std::path::{Path, PathBuf};
 
 use avavla_data::DatasetStatistics;
 use avavla_model::hf::preprocess::{center_crop, ImagePipeline, CROP_AREA, CROP_OUTPUT};
-use avavla_model::hf::HfOptions;
+use avavla_model::hf::weights::Step;
+use avavla_model::hf::{HfCheckpoint, HfOptions};
 use avavla_model::vit::pixel_mean_std;
 use avavla_model::{CameraImage, EpisodeState, Observation, StepOptions, VlaModel};
 use candle_core::{Device, Tensor};
@@ -418,4 +419,35 @@ fn steps_and_components_are_checked() {
         e.contains("missing proprio_projector--100_checkpoint.pt"),
         "{e}"
     );
+}
+
+#[test]
+fn latest_only_checkpoints_load() {
+    // finetune.py with save_latest_checkpoint_only names the files `--latest_checkpoint.pt`.
+    let tmp = copy_fixture();
+    for stem in ["action_head", "proprio_projector"] {
+        let dir = tmp.path();
+        std::fs::rename(
+            dir.join(format!("{stem}--100_checkpoint.pt")),
+            dir.join(format!("{stem}--latest_checkpoint.pt")),
+        )
+        .unwrap();
+        std::fs::remove_file(dir.join(format!("{stem}--50_checkpoint.pt"))).unwrap();
+    }
+    let ckpt = HfCheckpoint::open(tmp.path(), &HfOptions::default()).unwrap();
+    assert_eq!(ckpt.step, Step::Latest);
+}
+
+#[test]
+fn variants_whose_weights_would_be_left_out_are_refused() {
+    for (file, what) in [
+        ("vision_backbone--100_checkpoint.pt", "FiLM"),
+        ("noisy_action_projector--100_checkpoint.pt", "diffusion"),
+        ("vision_attn_weight_generator--100_checkpoint.pt", "AVA-VLA"),
+    ] {
+        let tmp = copy_fixture();
+        std::fs::write(tmp.path().join(file), b"").unwrap();
+        let e = load_error(tmp.path());
+        assert!(e.contains(file) && e.contains(what), "{e}");
+    }
 }

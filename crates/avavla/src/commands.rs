@@ -95,6 +95,12 @@ pub fn init(args: InitArgs) -> anyhow::Result<()> {
 pub struct BenchArgs {
     #[arg(long, default_value = "small")]
     preset: String,
+    /// Bench the shapes of this checkpoint (avavla's or OpenVLA-OFT's) instead of a preset;
+    /// the timed models are random, as weights do not change the timing.
+    #[arg(long, conflicts_with = "preset")]
+    checkpoint: Option<PathBuf>,
+    #[command(flatten)]
+    oft: avavla_serve::OftArgs,
     /// Print one JSON object instead of a table.
     #[arg(long)]
     json: bool,
@@ -103,9 +109,20 @@ pub struct BenchArgs {
     iters: usize,
 }
 
+/// The config and tokenizer `bench` times: a checkpoint's, else the preset's.
+fn bench_model(args: &BenchArgs) -> anyhow::Result<(VlaConfig, PromptTokenizer)> {
+    match &args.checkpoint {
+        Some(dir) if avavla_model::hf::is_hf_checkpoint(dir) => {
+            let ckpt = avavla_model::hf::HfCheckpoint::open(dir, &args.oft.options())?;
+            Ok((ckpt.cfg, ckpt.tokenizer))
+        }
+        Some(dir) => Ok(avavla_model::checkpoint::read_config_and_tokenizer(dir)?),
+        None => Ok((VlaConfig::preset(&args.preset)?, default_tokenizer()?)),
+    }
+}
+
 pub fn bench(args: BenchArgs) -> anyhow::Result<()> {
-    let cfg = VlaConfig::preset(&args.preset)?;
-    let tokenizer = default_tokenizer()?;
+    let (cfg, tokenizer) = bench_model(&args)?;
     let header = format!(
         "{:>5} {:>6} {:>8} {:>12} {:>12} {:>10}",
         "ava", "prune", "seq_len", "GFLOP/step", "step ms", "GFLOP/s"

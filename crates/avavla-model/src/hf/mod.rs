@@ -73,7 +73,7 @@ pub struct HfCheckpoint {
     pub tokenizer: PromptTokenizer,
     pub images: ImagePipeline,
     /// The training step whose `.pt` components were read.
-    pub step: u64,
+    pub step: weights::Step,
     weights: Weights,
 }
 
@@ -83,6 +83,7 @@ impl HfCheckpoint {
     /// its file).
     pub fn open(dir: &Path, opts: &HfOptions) -> Result<Self> {
         let hf: OpenVlaConfig = config::read_json(dir, CONFIG_JSON)?;
+        weights::check_supported(dir)?;
         let step = weights::choose_step(dir, opts.step)?;
         let weights = Weights::open(dir, step)?;
         let cfg = config::derive(dir, &hf, &weights, opts)?;

@@ -76,7 +76,10 @@ fn shard_files(dir: &Path) -> Result<(Vec<PathBuf>, Option<WeightMap>)> {
     }
     Err(error(
         dir,
-        format!("no weights: neither {INDEX_FILE} nor {WEIGHTS_FILE}"),
+        format!(
+            "no weights: neither {INDEX_FILE} nor {WEIGHTS_FILE} (a run saved without \
+             merge_lora_during_training has only lora_adapter/: merge it into the base model first)"
+        ),
     ))
 }
 
@@ -98,7 +101,7 @@ pub struct Weights {
 
 impl Weights {
     /// Opens the shards and reads the component files of `step`.
-    pub fn open(dir: &Path, step: u64) -> Result<Self> {
+    pub fn open(dir: &Path, step: Step) -> Result<Self> {
         let (paths, index) = shard_files(dir)?;
         let mut w = Weights {
             shards: Vec::new(),
@@ -249,32 +252,49 @@ fn file_name(path: &Path) -> String {
     )
 }
 
+/// Which saved components to read: those of a training step, or the `latest` ones that
+/// finetune.py writes with `save_latest_checkpoint_only`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Step {
+    Number(u64),
+    Latest,
+}
+
+impl std::fmt::Display for Step {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        match self {
+            Step::Number(n) => write!(f, "{n}"),
+            Step::Latest => write!(f, "latest"),
+        }
+    }
+}
+
 /// `{stem}--{step}_checkpoint.pt`, as finetune.py names it.
-pub fn component_file(stem: &str, step: u64) -> String {
+pub fn component_file(stem: &str, step: Step) -> String {
     format!("{stem}--{step}_checkpoint.pt")
 }
 
-/// The training steps that have an action head file in `dir`, ascending.
-pub fn saved_steps(dir: &Path) -> Result<Vec<u64>> {
+/// The training steps that have an action head file in `dir`, ascending, and whether a
+/// `latest` one is there.
+fn saved_steps(dir: &Path) -> Result<(Vec<u64>, bool)> {
     let stem = COMPONENTS[0].0;
     let entries = std::fs::read_dir(dir).map_err(|e| ModelError::io(dir, e))?;
-    let mut steps: Vec<u64> = entries
+    let suffixes: Vec<String> = entries
         .filter_map(|e| {
             let name = e.ok()?.file_name().into_string().ok()?;
-            name.strip_prefix(stem)?
-                .strip_prefix("--")?
-                .strip_suffix("_checkpoint.pt")?
-                .parse()
-                .ok()
+            let s = name.strip_prefix(stem)?.strip_prefix("--")?;
+            Some(s.strip_suffix("_checkpoint.pt")?.to_string())
         })
         .collect();
+    let mut steps: Vec<u64> = suffixes.iter().filter_map(|s| s.parse().ok()).collect();
     steps.sort_unstable();
-    Ok(steps)
+    Ok((steps, suffixes.iter().any(|s| s == "latest")))
 }
 
-/// `step` when given and saved, else the newest saved step.
-pub fn choose_step(dir: &Path, step: Option<u64>) -> Result<u64> {
-    let steps = saved_steps(dir)?;
+/// `step` when given and saved, else the newest saved step (`latest` when only that is
+/// there).
+pub fn choose_step(dir: &Path, step: Option<u64>) -> Result<Step> {
+    let (steps, latest) = saved_steps(dir)?;
     let listed = || {
         steps
             .iter()
@@ -283,18 +303,44 @@ pub fn choose_step(dir: &Path, step: Option<u64>) -> Result<u64> {
             .join(", ")
     };
     match (step, steps.last()) {
-        (_, None) => Err(error(
+        (Some(s), _) if !steps.contains(&s) => Err(error(
+            dir,
+            format!("no files of step {s} (saved steps: {})", listed()),
+        )),
+        (Some(s), _) => Ok(Step::Number(s)),
+        (None, Some(&newest)) => Ok(Step::Number(newest)),
+        (None, None) if latest => Ok(Step::Latest),
+        (None, None) => Err(error(
             dir,
             format!(
                 "no {stem}--{{step}}_checkpoint.pt file",
                 stem = COMPONENTS[0].0
             ),
         )),
-        (Some(s), _) if !steps.contains(&s) => Err(error(
-            dir,
-            format!("no files of step {s} (saved steps: {})", listed()),
-        )),
-        (Some(s), _) => Ok(s),
-        (None, Some(&newest)) => Ok(newest),
     }
+}
+
+/// Files of OFT variants this loader does not run: their weights would be left out and
+/// the actions silently wrong, so they are refused.
+const UNSUPPORTED: [(&str, &str); 3] = [
+    ("vision_backbone--", "FiLM (OFT+) vision backbone"),
+    ("noisy_action_projector--", "diffusion action head"),
+    (
+        "vision_attn_weight_generator--",
+        "AVA-VLA module (not read yet)",
+    ),
+];
+
+/// Refuses a directory that holds components of an unsupported variant.
+pub fn check_supported(dir: &Path) -> Result<()> {
+    let entries = std::fs::read_dir(dir).map_err(|e| ModelError::io(dir, e))?;
+    for name in entries.filter_map(|e| e.ok()?.file_name().into_string().ok()) {
+        if let Some((_, what)) = UNSUPPORTED.iter().find(|(p, _)| name.starts_with(p)) {
+            return Err(ModelError::Unsupported(format!(
+                "{}: {name} is a {what}, which avavla does not load",
+                dir.display()
+            )));
+        }
+    }
+    Ok(())
 }
