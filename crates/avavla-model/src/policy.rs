@@ -231,13 +231,13 @@ impl VlaModel {
         for o in obs {
             self.validate(o)?;
             for img in &o.images {
-                let img = match &self.images {
-                    Some(p) => std::borrow::Cow::Owned(p.apply(img)?),
-                    None => std::borrow::Cow::Borrowed(img),
+                let hwc = match &self.images {
+                    Some(p) => std::borrow::Cow::Owned(p.apply(&img.pixels, img.width, img.height)),
+                    None => std::borrow::Cow::Borrowed(&img.pixels),
                 };
                 // HWC u8 -> CHW f32 in [0, 1].
                 for c in 0..3 {
-                    pixels.extend(img.pixels[c..].iter().step_by(3).map(|&p| p as f32 / 255.0));
+                    pixels.extend(hwc[c..].iter().step_by(3).map(|&p| p as f32 / 255.0));
                 }
             }
             proprio.extend_from_slice(&o.proprio);

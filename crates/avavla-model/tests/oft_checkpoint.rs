@@ -95,15 +95,15 @@ fn load(center_crop: bool, step: Option<u64>) -> VlaModel {
 }
 
 /// The reference's `pixel_values` (12 channels: DINOv2 then SigLIP normalisation, per
-/// camera) from frames already at the model's size.
-fn normalised_pixels(model: &VlaModel, frames: &[CameraImage]) -> Vec<f32> {
+/// camera) from frames already at the model's size (HWC bytes).
+fn normalised_pixels(model: &VlaModel, frames: &[Vec<u8>]) -> Vec<f32> {
     let mut out = Vec::new();
     for f in frames {
         for vit in &model.config().vision {
             let (mean, std) = pixel_mean_std(vit.kind);
             for c in 0..3 {
                 out.extend(
-                    f.pixels[c..]
+                    f[c..]
                         .iter()
                         .step_by(3)
                         .map(|&p| (p as f32 / 255.0 - mean[c]) / std[c]),
@@ -154,17 +154,19 @@ fn oft_checkpoint_reproduces_the_reference_actions() {
             size: model.config().image_size,
         };
         let raw = observation(i, Vec::new(), "").images;
-        let processed = pipeline.apply(&raw[0]).unwrap();
         let cropped = if o.center_crop {
-            center_crop(&raw[0], CROP_AREA, CROP_OUTPUT)
+            center_crop(&raw[0].pixels, 224, 224, CROP_AREA, CROP_OUTPUT)
         } else {
-            raw[0].clone()
+            raw[0].pixels.clone()
         };
         assert!(
-            cropped == png(&format!("obs{i}_image_processed.png")),
+            cropped == png(&format!("obs{i}_image_processed.png")).pixels,
             "obs {i}: the center crop differs from TensorFlow's"
         );
-        let frames = [processed, pipeline.apply(&raw[1]).unwrap()];
+        let frames: Vec<Vec<u8>> = raw
+            .iter()
+            .map(|f| pipeline.apply(&f.pixels, f.width, f.height))
+            .collect();
         let pixels = normalised_pixels(model, &frames);
         let want = reference_pixels[&format!("obs{i}.pixel_values")]
             .flatten_all()

@@ -13,9 +13,6 @@
 //! resize in the reference (`resize_image_for_policy`, which LIBERO's client also applies
 //! before sending); here they are cropped or resized from their own size.
 
-use crate::error::{ModelError, Result};
-use crate::policy::CameraImage;
-
 /// `OPENVLA_IMAGE_SIZE`: the frame size the reference's crop works at and returns.
 pub const CROP_OUTPUT: usize = 224;
 /// The center crop's share of the image area.
@@ -32,41 +29,27 @@ pub struct ImagePipeline {
 }
 
 impl ImagePipeline {
-    /// An RGB frame of any size -> the `size` x `size` frame the model normalises.
-    pub fn apply(&self, img: &CameraImage) -> Result<CameraImage> {
-        check_rgb(img)?;
-        let img = if self.center_crop {
-            center_crop(img, CROP_AREA, CROP_OUTPUT)
+    /// An RGB frame (`width` x `height`, HWC bytes) of any size -> the `size` x `size`
+    /// frame the model normalises.
+    pub fn apply(&self, pixels: &[u8], width: usize, height: usize) -> Vec<u8> {
+        if self.center_crop {
+            let cropped = center_crop(pixels, width, height, CROP_AREA, CROP_OUTPUT);
+            resize_bicubic(&cropped, CROP_OUTPUT, CROP_OUTPUT, self.size, self.size)
         } else {
-            img.clone()
-        };
-        Ok(resize_bicubic(&img, self.size, self.size))
+            resize_bicubic(pixels, width, height, self.size, self.size)
+        }
     }
-}
-
-fn check_rgb(img: &CameraImage) -> Result<()> {
-    let want = img.width * img.height * 3;
-    if img.channels != 3 || img.pixels.len() != want || img.width == 0 || img.height == 0 {
-        return Err(ModelError::Observation(format!(
-            "expected a non-empty RGB image ({}x{}x3 = {want} bytes), found {} channels and {} bytes",
-            img.height,
-            img.width,
-            img.channels,
-            img.pixels.len()
-        )));
-    }
-    Ok(())
 }
 
 /// `tf.image.crop_and_resize` of the centred box holding `area` of the image, to `out` x
 /// `out`, with the uint8 <-> float conversions of `center_crop_image`.
-pub fn center_crop(img: &CameraImage, area: f32, out: usize) -> CameraImage {
+/// `pixels`: `w` x `h` RGB, HWC; returns `out` x `out` RGB.
+pub fn center_crop(pixels: &[u8], w: usize, h: usize, area: f32, out: usize) -> Vec<u8> {
     let side = area.sqrt().clamp(0.0, 1.0);
     let lo = (1.0 - side) / 2.0;
     let hi = lo + side;
-    let (h, w) = (img.height, img.width);
     let to_float = 1.0f32 / 255.0;
-    let px = |y: usize, x: usize, c: usize| img.pixels[(y * w + x) * 3 + c] as f32 * to_float;
+    let px = |y: usize, x: usize, c: usize| pixels[(y * w + x) * 3 + c] as f32 * to_float;
     // (source coordinate, lower index, upper index, fraction) of every output row or column.
     let taps = |n: usize| -> Vec<(usize, usize, f32)> {
         let scale = if out > 1 {
@@ -87,23 +70,18 @@ pub fn center_crop(img: &CameraImage, area: f32, out: usize) -> CameraImage {
             .collect()
     };
     let (rows, cols) = (taps(h), taps(w));
-    let mut pixels = Vec::with_capacity(out * out * 3);
+    let mut crop = Vec::with_capacity(out * out * 3);
     for &(top, bottom, fy) in &rows {
         for &(left, right, fx) in &cols {
             for c in 0..3 {
                 let t = px(top, left, c) + (px(top, right, c) - px(top, left, c)) * fx;
                 let b = px(bottom, left, c) + (px(bottom, right, c) - px(bottom, left, c)) * fx;
                 let v = (t + (b - t) * fy).clamp(0.0, 1.0);
-                pixels.push((v * 255.5).clamp(0.0, 255.0) as u8);
+                crop.push((v * 255.5).clamp(0.0, 255.0) as u8);
             }
         }
     }
-    CameraImage {
-        width: out,
-        height: out,
-        channels: 3,
-        pixels,
-    }
+    crop
 }
 
 /// Pillow's fixed-point precision for 8-bit images.
@@ -163,39 +141,30 @@ fn tap(weights: &[i32], values: impl Iterator<Item = u8>) -> u8 {
     (acc >> PRECISION_BITS).clamp(0, 255) as u8
 }
 
-/// Pillow's `Image.resize((w, h), Image.BICUBIC)` of an RGB image.
-pub fn resize_bicubic(img: &CameraImage, width: usize, height: usize) -> CameraImage {
-    if (img.width, img.height) == (width, height) {
-        return img.clone();
-    }
-    let (w0, h0) = (img.width, img.height);
-    let mut rows = img.pixels.clone();
-    if width != w0 {
+/// Pillow's `Image.resize((width, height), Image.BICUBIC)` of a `w0` x `h0` RGB image
+/// (HWC bytes).
+pub fn resize_bicubic(pixels: &[u8], w0: usize, h0: usize, width: usize, height: usize) -> Vec<u8> {
+    let rows = if width == w0 {
+        pixels.to_vec()
+    } else {
         let coeffs = coefficients(w0, width);
-        rows = (0..h0)
+        (0..h0)
             .flat_map(|y| {
-                let row = &img.pixels[y * w0 * 3..(y + 1) * w0 * 3];
+                let row = &pixels[y * w0 * 3..(y + 1) * w0 * 3];
                 coeffs.iter().flat_map(move |(min, k)| {
                     (0..3).map(move |c| tap(k, (*min..).map(|x| row[x * 3 + c])))
                 })
             })
-            .collect();
+            .collect()
+    };
+    if height == h0 {
+        return rows;
     }
-    let mut pixels = rows.clone();
-    if height != h0 {
-        let coeffs = coefficients(h0, height);
-        let rows = &rows;
-        pixels = coeffs
-            .iter()
-            .flat_map(|(min, k)| {
-                (0..width * 3).map(move |i| tap(k, (*min..).map(|y| rows[y * width * 3 + i])))
-            })
-            .collect();
-    }
-    CameraImage {
-        width,
-        height,
-        channels: 3,
-        pixels,
-    }
+    let rows = &rows;
+    coefficients(h0, height)
+        .iter()
+        .flat_map(|(min, k)| {
+            (0..width * 3).map(move |i| tap(k, (*min..).map(|y| rows[y * width * 3 + i])))
+        })
+        .collect()
 }
