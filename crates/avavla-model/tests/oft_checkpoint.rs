@@ -399,6 +399,14 @@ fn a_pickle_that_imports_anything_is_refused_and_nothing_runs() {
 }
 
 #[test]
+fn a_storage_shorter_than_its_tensor_is_refused_before_reading() {
+    let tmp = with_action_head("truncated_storage.pt");
+    let e = load_error(tmp.path());
+    assert!(e.contains("action_head--100_checkpoint.pt"), "{e}");
+    assert!(e.contains("needs") && e.contains("bytes, its storage"), "{e}");
+}
+
+#[test]
 fn steps_and_components_are_checked() {
     let e = VlaModel::load_with(
         &fixture(),

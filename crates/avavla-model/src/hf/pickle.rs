@@ -12,7 +12,7 @@
 use std::io::{BufReader, Read};
 use std::path::Path;
 
-use candle_core::pickle::{Object, PthTensors, Stack};
+use candle_core::pickle::{Object, PthTensors, Stack, TensorInfo};
 use candle_core::Tensor;
 
 use crate::error::{ModelError, Result};
@@ -40,11 +40,22 @@ fn refuse(path: &Path, message: impl Into<String>) -> ModelError {
     }
 }
 
-/// The pickle inside the zip (`<archive>/data.pkl`), parsed into candle's object tree.
-fn parse_pickle(path: &Path) -> Result<Object> {
+/// The largest `data.pkl` read: a state dict's pickle holds names and shapes only (the 7B
+/// action head's is a few kB); anything far larger is not one.
+const MAX_PICKLE_BYTES: u64 = 64 << 20;
+/// The deepest nesting walked: a state dict is a dict of tensor records a few levels deep.
+const MAX_DEPTH: usize = 64;
+
+type Zip = zip::ZipArchive<BufReader<std::fs::File>>;
+
+fn open_zip(path: &Path) -> Result<Zip> {
     let file = std::fs::File::open(path).map_err(|e| ModelError::io(path, e))?;
-    let mut zip = zip::ZipArchive::new(BufReader::new(file))
-        .map_err(|e| refuse(path, format!("not a PyTorch zip file: {e}")))?;
+    zip::ZipArchive::new(BufReader::new(file))
+        .map_err(|e| refuse(path, format!("not a PyTorch zip file: {e}")))
+}
+
+/// The pickle inside the zip (`<archive>/data.pkl`), parsed into candle's object tree.
+fn parse_pickle(path: &Path, zip: &mut Zip) -> Result<Object> {
     let names: Vec<String> = zip
         .file_names()
         .filter_map(|n| n.ok().map(|n| n.into_owned()))
@@ -58,7 +69,14 @@ fn parse_pickle(path: &Path) -> Result<Object> {
     };
     let mut bytes = Vec::new();
     zip.by_name(name)
-        .and_then(|mut f| Ok(f.read_to_end(&mut bytes)?))
+        .and_then(|f| {
+            if f.size() > MAX_PICKLE_BYTES {
+                return Err(zip::result::ZipError::InvalidArchive(
+                    "data.pkl is too large for a state dict".into(),
+                ));
+            }
+            Ok(f.take(MAX_PICKLE_BYTES).read_to_end(&mut bytes)?)
+        })
         .map_err(|e| refuse(path, format!("{name}: {e}")))?;
     let mut stack = Stack::empty();
     stack
@@ -67,31 +85,40 @@ fn parse_pickle(path: &Path) -> Result<Object> {
         .map_err(|e| refuse(path, format!("{name}: not a readable pickle: {e}")))
 }
 
-/// Every global (module, name) the tree refers to.
-fn globals(obj: &Object, out: &mut Vec<(String, String)>) {
+/// Every global (module, name) the tree refers to; `false` when it nests deeper than
+/// [`MAX_DEPTH`].
+fn globals(obj: &Object, depth: usize, out: &mut Vec<(String, String)>) -> bool {
+    if depth > MAX_DEPTH {
+        return false;
+    }
+    let mut walk = |o: &Object| globals(o, depth + 1, out);
     match obj {
         Object::Class {
             module_name,
             class_name,
-        } => out.push((module_name.clone(), class_name.clone())),
-        Object::Tuple(v) | Object::List(v) => v.iter().for_each(|o| globals(o, out)),
-        Object::Dict(kv) => kv.iter().for_each(|(k, v)| {
-            globals(k, out);
-            globals(v, out);
-        }),
-        Object::Reduce { callable, args } | Object::Build { callable, args } => {
-            globals(callable, out);
-            globals(args, out);
+        } => {
+            out.push((module_name.clone(), class_name.clone()));
+            true
         }
-        Object::PersistentLoad(o) => globals(o, out),
-        _ => {}
+        Object::Tuple(v) | Object::List(v) => v.iter().all(walk),
+        Object::Dict(kv) => kv.iter().all(|(k, v)| walk(k) && walk(v)),
+        Object::Reduce { callable, args } | Object::Build { callable, args } => {
+            walk(callable) && walk(args)
+        }
+        Object::PersistentLoad(o) => walk(o),
+        _ => true,
     }
 }
 
 /// The tensor names of a checked state dict, in file order.
 fn tensor_names(path: &Path, obj: Object) -> Result<Vec<String>> {
     let mut found = Vec::new();
-    globals(&obj, &mut found);
+    if !globals(&obj, 0, &mut found) {
+        return Err(refuse(
+            path,
+            format!("the pickle nests deeper than {MAX_DEPTH} levels: not a state dict"),
+        ));
+    }
     if let Some((m, c)) = found
         .iter()
         .find(|(m, c)| !ALLOWED_GLOBALS.contains(&(m.as_str(), c.as_str())))
@@ -127,16 +154,46 @@ fn tensor_names(path: &Path, obj: Object) -> Result<Vec<String>> {
     Ok(names)
 }
 
+/// Checks that the storage entry holds every byte the tensor's layout reads, before
+/// anything is allocated for it.
+fn check_storage(path: &Path, zip: &mut Zip, name: &str, info: &TensorInfo) -> Result<()> {
+    let need = info.layout.start_offset() as u64
+        + (info.layout.shape().elem_count() * info.dtype.size_in_bytes()) as u64;
+    let have = zip
+        .by_name(&info.path)
+        .map(|f| f.size())
+        .map_err(|e| refuse(path, format!("tensor {name}: storage {}: {e}", info.path)))?;
+    if need > have {
+        return Err(refuse(
+            path,
+            format!(
+                "tensor {name}: shape {:?} needs {need} bytes, its storage {} has {have}",
+                info.layout.dims(),
+                info.path
+            ),
+        ));
+    }
+    Ok(())
+}
+
 /// The tensors of a `torch.save`d state dict, in file order, with their dtypes as stored.
 pub fn read_state_dict(path: &Path) -> Result<Vec<(String, Tensor)>> {
-    let names = tensor_names(path, parse_pickle(path)?)?;
+    let mut zip = open_zip(path)?;
+    let names = tensor_names(path, parse_pickle(path, &mut zip)?)?;
     let pth = PthTensors::new(path, None).map_err(|e| refuse(path, e.to_string()))?;
     names
         .into_iter()
-        .map(|name| match pth.get(&name) {
-            Ok(Some(t)) => Ok((name, t)),
-            Ok(None) => Err(refuse(path, format!("tensor {name}: not found"))),
-            Err(e) => Err(refuse(path, format!("tensor {name}: {e}"))),
+        .map(|name| {
+            let info = pth
+                .tensor_infos()
+                .get(&name)
+                .ok_or_else(|| refuse(path, format!("tensor {name}: not found")))?;
+            check_storage(path, &mut zip, &name, info)?;
+            match pth.get(&name) {
+                Ok(Some(t)) => Ok((name, t)),
+                Ok(None) => Err(refuse(path, format!("tensor {name}: not found"))),
+                Err(e) => Err(refuse(path, format!("tensor {name}: {e}"))),
+            }
         })
         .collect()
 }
