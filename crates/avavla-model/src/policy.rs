@@ -184,6 +184,9 @@ impl VlaModel {
                     img.channels
                 ));
             }
+            if img.width == 0 || img.height == 0 {
+                return bad(format!("camera {name:?}: the image is empty"));
+            }
             if self.images.is_none()
                 && (img.width != cfg.image_size || img.height != cfg.image_size)
             {

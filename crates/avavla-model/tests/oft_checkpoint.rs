@@ -250,6 +250,33 @@ fn the_config_comes_from_config_json_and_the_tensors() {
 }
 
 #[test]
+fn frames_of_any_size_are_taken_and_empty_ones_refused() {
+    let model = load(true, None);
+    let step = |w: usize, h: usize| {
+        let frame = CameraImage {
+            width: w,
+            height: h,
+            channels: 3,
+            pixels: vec![90; w * h * 3],
+        };
+        let obs = Observation {
+            images: vec![frame.clone(), frame],
+            proprio: vec![0.0; 8],
+            instruction: "open the drawer".to_string(),
+        };
+        model.step_batch(
+            &[obs],
+            &mut [EpisodeState::default()],
+            &StepOptions::default(),
+        )
+    };
+    assert!(step(640, 480).is_ok());
+    assert!(step(1, 1).is_ok());
+    let e = step(0, 5).unwrap_err().to_string();
+    assert!(e.contains("empty"), "{e}");
+}
+
+#[test]
 fn an_older_step_loads_its_own_components() {
     let r = reference();
     let o = &r.observations[0];
@@ -403,7 +430,10 @@ fn a_storage_shorter_than_its_tensor_is_refused_before_reading() {
     let tmp = with_action_head("truncated_storage.pt");
     let e = load_error(tmp.path());
     assert!(e.contains("action_head--100_checkpoint.pt"), "{e}");
-    assert!(e.contains("needs") && e.contains("bytes, its storage"), "{e}");
+    assert!(
+        e.contains("needs") && e.contains("bytes, its storage"),
+        "{e}"
+    );
 }
 
 #[test]
