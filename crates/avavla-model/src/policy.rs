@@ -16,6 +16,7 @@ use candle_core::{DType, Device, Tensor};
 use crate::checkpoint;
 use crate::config::VlaConfig;
 use crate::error::{ModelError, Result};
+use crate::hf::{self, preprocess::ImagePipeline, HfCheckpoint, HfOptions};
 use crate::tokenizer::PromptTokenizer;
 use crate::vla::{check_prune_ratio, ForwardOptions, StepInputs, Vla};
 
@@ -92,6 +93,9 @@ pub struct VlaModel {
     vla: Vla,
     tokenizer: PromptTokenizer,
     device: Device,
+    /// The checkpoint's own frame pre-processing (OpenVLA-OFT's); without one, frames must
+    /// come at the model's image size.
+    images: Option<ImagePipeline>,
 }
 
 impl VlaModel {
@@ -101,6 +105,7 @@ impl VlaModel {
             vla,
             tokenizer,
             device,
+            images: None,
         }
     }
 
@@ -116,13 +121,36 @@ impl VlaModel {
         Ok(Self::new(cfg.clone(), vla, tokenizer, device.clone()))
     }
 
+    /// Loads avavla's checkpoint directory, or OpenVLA-OFT's with the default
+    /// [`HfOptions`].
     pub fn load(dir: &Path, device: &Device) -> Result<Self> {
-        let (cfg, vla, tokenizer) = checkpoint::load_checkpoint(dir, device)?;
-        Ok(Self::new(cfg, vla, tokenizer, device.clone()))
+        Self::load_with(dir, device, &HfOptions::default())
+    }
+
+    /// [`VlaModel::load`]; `hf` applies to an OpenVLA-OFT directory.
+    pub fn load_with(dir: &Path, device: &Device, hf: &HfOptions) -> Result<Self> {
+        if !hf::is_hf_checkpoint(dir) {
+            let (cfg, vla, tokenizer) = checkpoint::load_checkpoint(dir, device)?;
+            return Ok(Self::new(cfg, vla, tokenizer, device.clone()));
+        }
+        let ckpt = HfCheckpoint::open(dir, hf)?;
+        let (cfg, tokenizer, images) = (ckpt.cfg.clone(), ckpt.tokenizer.clone(), ckpt.images);
+        tracing::info!(dir = %dir.display(), step = %ckpt.step, "OpenVLA-OFT checkpoint");
+        let vla = ckpt.model(device)?;
+        Ok(Self {
+            images: Some(images),
+            ..Self::new(cfg, vla, tokenizer, device.clone())
+        })
     }
 
     pub fn config(&self) -> &VlaConfig {
         &self.cfg
+    }
+
+    /// Whether frames of any size are taken and pre-processed the checkpoint's own way
+    /// (OpenVLA-OFT's: [`crate::hf::preprocess`]), rather than expected at `image_size`.
+    pub fn preprocesses_images(&self) -> bool {
+        self.images.is_some()
     }
 
     pub fn tokenizer(&self) -> &PromptTokenizer {
@@ -156,7 +184,12 @@ impl VlaModel {
                     img.channels
                 ));
             }
-            if img.width != cfg.image_size || img.height != cfg.image_size {
+            if img.width == 0 || img.height == 0 {
+                return bad(format!("camera {name:?}: the image is empty"));
+            }
+            if self.images.is_none()
+                && (img.width != cfg.image_size || img.height != cfg.image_size)
+            {
                 return bad(format!(
                     "camera {name:?}: expected a {s}x{s} image, found {}x{}",
                     img.width,
@@ -201,9 +234,13 @@ impl VlaModel {
         for o in obs {
             self.validate(o)?;
             for img in &o.images {
+                let hwc = match &self.images {
+                    Some(p) => std::borrow::Cow::Owned(p.apply(&img.pixels, img.width, img.height)),
+                    None => std::borrow::Cow::Borrowed(&img.pixels),
+                };
                 // HWC u8 -> CHW f32 in [0, 1].
                 for c in 0..3 {
-                    pixels.extend(img.pixels[c..].iter().step_by(3).map(|&p| p as f32 / 255.0));
+                    pixels.extend(hwc[c..].iter().step_by(3).map(|&p| p as f32 / 255.0));
                 }
             }
             proprio.extend_from_slice(&o.proprio);
