@@ -183,6 +183,55 @@ pub struct DemosArgs {
     image_size: usize,
 }
 
+#[derive(Args)]
+pub struct DataInfoArgs {
+    /// LeRobot dataset directory.
+    dir: PathBuf,
+}
+
+/// Prints what a dataset holds, from its metadata alone.
+pub fn data_info(args: DataInfoArgs) -> anyhow::Result<()> {
+    print!("{}", avavla_data::lerobot::inspect::contents(&args.dir)?);
+    Ok(())
+}
+
+#[derive(Args)]
+pub struct DataCheckArgs {
+    /// LeRobot dataset directory.
+    dir: PathBuf,
+    /// Camera features, in model order (comma-separated).
+    #[arg(long, value_delimiter = ',', default_values_t = avavla_data::FeatureMap::default().cameras)]
+    cameras: Vec<String>,
+    /// Proprio state feature.
+    #[arg(long, default_value_t = avavla_data::FeatureMap::default().state)]
+    state: String,
+    /// Action feature.
+    #[arg(long, default_value_t = avavla_data::FeatureMap::default().action)]
+    action: String,
+}
+
+/// Reads the whole dataset with the given features and names every problem; fails when
+/// there is one.
+pub fn data_check(args: DataCheckArgs) -> anyhow::Result<()> {
+    let map = avavla_data::FeatureMap {
+        cameras: args.cameras,
+        state: args.state,
+        action: args.action,
+    };
+    let problems = avavla_data::lerobot::inspect::check(&args.dir, &map);
+    for p in &problems {
+        println!("problem: {p}");
+    }
+    anyhow::ensure!(
+        problems.is_empty(),
+        "{}: {} problem(s) found",
+        args.dir.display(),
+        problems.len()
+    );
+    println!("{}: no problems found", args.dir.display());
+    Ok(())
+}
+
 /// `mdp`, `memory` or `all`.
 pub fn parse_suites(name: &str) -> anyhow::Result<Vec<avavla_sim::Suite>> {
     if name == "all" {

@@ -33,6 +33,9 @@ enum Command {
     /// The built-in simulator.
     #[command(subcommand)]
     Sim(SimCommand),
+    /// Inspect a LeRobot dataset.
+    #[command(subcommand)]
+    Data(DataCommand),
     /// Closed-loop evaluation of a checkpoint in the built-in simulator.
     Eval(commands::EvalArgs),
     /// Demonstrations -> four trained variants -> evaluation -> prune sweep -> report.
@@ -45,6 +48,14 @@ enum Command {
 enum SimCommand {
     /// Write scripted-expert demonstrations as a LeRobot v3.0 dataset.
     Demos(commands::DemosArgs),
+}
+
+#[derive(Subcommand)]
+enum DataCommand {
+    /// What a dataset holds: episodes, frames, fps, tasks, features (video codecs).
+    Info(commands::DataInfoArgs),
+    /// Read the whole dataset and name every problem found (exit status 1 if any).
+    Check(commands::DataCheckArgs),
 }
 
 fn main() -> anyhow::Result<()> {
@@ -71,6 +82,8 @@ fn main() -> anyhow::Result<()> {
         Command::Train(args) => commands::train(args),
         Command::Merge(args) => commands::merge(args),
         Command::Sim(SimCommand::Demos(args)) => commands::demos(args),
+        Command::Data(DataCommand::Info(args)) => commands::data_info(args),
+        Command::Data(DataCommand::Check(args)) => commands::data_check(args),
         Command::Eval(args) => commands::eval(args),
         Command::Quickstart(args) => commands::quickstart(args),
         Command::Serve(opts) => {

@@ -15,6 +15,7 @@
 //! ```
 
 mod columns;
+pub mod inspect;
 pub mod reader;
 pub mod writer;
 

@@ -31,11 +31,17 @@ use crate::error::{DataError, Result};
 pub struct ReadOptions {
     /// Load the camera columns (PNG bytes). False leaves [`EpisodeData::images`] empty.
     pub images: bool,
+    /// Refuse a dataset whose `info.json` totals disagree with what the files hold
+    /// (`lerobot::inspect::check` reports them itself and reads on).
+    pub totals: bool,
 }
 
 impl Default for ReadOptions {
     fn default() -> Self {
-        ReadOptions { images: true }
+        ReadOptions {
+            images: true,
+            totals: true,
+        }
     }
 }
 
@@ -189,10 +195,10 @@ impl EpisodeData {
 }
 
 /// One row of `meta/episodes/.../file-*.parquet`.
-struct EpisodeMeta {
+pub(crate) struct EpisodeMeta {
     index: i64,
     tasks: Vec<String>,
-    length: i64,
+    pub(crate) length: i64,
     data_chunk: i64,
     data_file: i64,
 }
@@ -246,7 +252,9 @@ impl Dataset {
             .zip(files)
             .map(|((meta, b), data_file)| finish_episode(meta, b, data_file, &tasks, &layout))
             .collect::<Result<Vec<_>>>()?;
-        check_totals(&info_path, &info, &episodes)?;
+        if options.totals {
+            check_totals(&info_path, &info, &episodes)?;
+        }
         let MappedShapes {
             state_dim,
             action_dim,
@@ -382,7 +390,7 @@ fn vector_dim(info_path: &Path, key: &str, f: &Feature) -> Result<usize> {
 
 /// `meta/tasks.parquet`: `task_index` plus the task string, either as a `task` column
 /// (lerobot 0.6) or as the pandas index (`__index_level_0__`, older writers).
-fn read_tasks(path: &Path) -> Result<Vec<String>> {
+pub(crate) fn read_tasks(path: &Path) -> Result<Vec<String>> {
     let task_col = task_column(path)?;
     let (_, batches) = read_parquet(path, &["task_index", &task_col], &[], |_| Ok(()))?;
     let mut pairs = Vec::new();
@@ -456,7 +464,7 @@ fn tasks_by_index(path: &Path, pairs: Vec<(i64, String)>) -> Result<Vec<String>>
 }
 
 /// All rows of `meta/episodes/chunk-*/file-*.parquet`, sorted by `episode_index`.
-fn read_episode_metas(root: &Path) -> Result<Vec<EpisodeMeta>> {
+pub(crate) fn read_episode_metas(root: &Path) -> Result<Vec<EpisodeMeta>> {
     let dir = root.join(EPISODES_DIR);
     let files = chunk_files(&dir)?;
     if files.is_empty() {

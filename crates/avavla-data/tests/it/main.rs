@@ -5,6 +5,7 @@
 mod common;
 mod errors;
 mod fixture;
+mod inspect;
 mod resize;
 mod roundtrip;
 mod stats;

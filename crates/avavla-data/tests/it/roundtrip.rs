@@ -187,7 +187,10 @@ fn feature_map_orders_cameras_and_images_can_be_skipped() {
     let lean = Dataset::open_with(
         dir.path(),
         &FeatureMap::default(),
-        &ReadOptions { images: false },
+        &ReadOptions {
+            images: false,
+            ..ReadOptions::default()
+        },
     )
     .unwrap();
     assert!(lean.episodes[0].png(0, 0).is_none());
