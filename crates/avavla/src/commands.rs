@@ -168,6 +168,55 @@ pub fn bench(args: BenchArgs) -> anyhow::Result<()> {
 }
 
 #[derive(Args)]
+pub struct ExportArgs {
+    /// Checkpoint directory, avavla's or OpenVLA-OFT's.
+    #[arg(long)]
+    checkpoint: PathBuf,
+    /// Output directory in OpenVLA-OFT's layout (replaced if it exists).
+    #[arg(long)]
+    out: PathBuf,
+    /// Step in the component file names (and, for an OFT source, the step read); default:
+    /// the source's newest step, 0 for avavla's layout.
+    #[arg(long)]
+    step: Option<u64>,
+    /// dtype of the written tensors: f32 (the exported model is exactly this one) or bf16
+    /// (as finetune.py saves; rounds weights trained in f32).
+    #[arg(long, default_value = "f32", value_parser = ["f32", "bf16"])]
+    dtype: String,
+    /// Largest safetensors shard, in MB (HF's default: 5000).
+    #[arg(long, default_value_t = 5000)]
+    max_shard_mb: u64,
+}
+
+pub fn export(args: ExportArgs) -> anyhow::Result<()> {
+    use avavla_model::hf::export::{export, ExportOptions};
+    let opts = ExportOptions {
+        step: args.step,
+        dtype: match args.dtype.as_str() {
+            "bf16" => candle_core::DType::BF16,
+            _ => candle_core::DType::F32,
+        },
+        max_shard_bytes: args.max_shard_mb.saturating_mul(1_000_000),
+    };
+    let report = export(&args.checkpoint, &args.out, &opts)?;
+    println!(
+        "wrote {}: {} tensors in {} shard(s), step {}, {} weights (constants of {})",
+        args.out.display(),
+        report.tensors,
+        report.shards,
+        report.step,
+        args.dtype,
+        report.platform
+    );
+    for name in &report.missing {
+        println!(
+            "warning: the source has no {name}; the reference needs it to unnormalise actions"
+        );
+    }
+    Ok(())
+}
+
+#[derive(Args)]
 pub struct DemosArgs {
     /// Task suite(s): mdp, memory, or all.
     #[arg(long, default_value = "all")]

@@ -30,6 +30,8 @@ enum Command {
     Train(commands::TrainArgs),
     /// Merge a LoRA training checkpoint into a plain model checkpoint.
     Merge(commands::MergeArgs),
+    /// Write a checkpoint in OpenVLA-OFT's layout, for the reference PyTorch code.
+    Export(commands::ExportArgs),
     /// The built-in simulator.
     #[command(subcommand)]
     Sim(SimCommand),
@@ -70,6 +72,7 @@ fn main() -> anyhow::Result<()> {
         Command::Pretrain(args) => commands::pretrain(args),
         Command::Train(args) => commands::train(args),
         Command::Merge(args) => commands::merge(args),
+        Command::Export(args) => commands::export(args),
         Command::Sim(SimCommand::Demos(args)) => commands::demos(args),
         Command::Eval(args) => commands::eval(args),
         Command::Quickstart(args) => commands::quickstart(args),

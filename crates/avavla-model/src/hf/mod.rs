@@ -12,10 +12,13 @@
 //!   `predict_action` (the `"▁"` piece after `Out:`);
 //! - the inference image pre-processing ([`preprocess`]).
 //!
+//! [`export`] writes this layout from any checkpoint avavla loads.
+//!
 //! `dataset_statistics.json` sits next to these in OpenVLA's own layout and is read by the
 //! callers that (un)normalise, exactly as for avavla's checkpoints.
 
 pub mod config;
+pub mod export;
 pub mod pickle;
 pub mod preprocess;
 pub mod weights;

@@ -1,5 +1,6 @@
 //! PyTorch state dicts (`torch.save`'s zip of a pickle and raw storages), read without
-//! running any pickle code.
+//! running any pickle code, and written ([`write_state_dict`]) in the layout torch 2.x
+//! writes, naming only [`ALLOWED_GLOBALS`].
 //!
 //! candle's pickle reader interprets the opcodes into a tree of objects and never calls
 //! anything, but it skips entries it does not understand in silence. Here the tree is
@@ -9,11 +10,12 @@
 //! that names anything else (`posix.system`, `builtins.eval`, ...) is refused with the
 //! file and the global named.
 
-use std::io::{BufReader, Read};
+use std::io::{BufReader, Read, Write};
 use std::path::Path;
 
 use candle_core::pickle::{Object, PthTensors, Stack, TensorInfo};
-use candle_core::Tensor;
+use candle_core::{DType, Tensor};
+use safetensors::View;
 
 use crate::error::{ModelError, Result};
 
@@ -196,4 +198,167 @@ pub fn read_state_dict(path: &Path) -> Result<Vec<(String, Tensor)>> {
             }
         })
         .collect()
+}
+
+/// The storage class `torch.save` names for a dtype (one of [`ALLOWED_GLOBALS`]).
+fn storage_class(dtype: DType) -> Option<&'static str> {
+    match dtype {
+        DType::F32 => Some("FloatStorage"),
+        DType::BF16 => Some("BFloat16Storage"),
+        DType::F16 => Some("HalfStorage"),
+        DType::F64 => Some("DoubleStorage"),
+        _ => None,
+    }
+}
+
+/// The opcodes of pickle protocol 2 that a state dict of tensors needs, as CPython's
+/// `pickle` writes them (without the memo: every global is written out each time, which
+/// any unpickler reads the same).
+struct Pickler(Vec<u8>);
+
+impl Pickler {
+    const PROTO: u8 = 0x80;
+    const GLOBAL: u8 = b'c';
+    const MARK: u8 = b'(';
+    const TUPLE: u8 = b't';
+    const EMPTY_TUPLE: u8 = b')';
+    const REDUCE: u8 = b'R';
+    const SETITEMS: u8 = b'u';
+    const BINPERSID: u8 = b'Q';
+    const BINUNICODE: u8 = b'X';
+    const BININT1: u8 = b'K';
+    const BININT2: u8 = b'M';
+    const BININT: u8 = b'J';
+    const LONG1: u8 = 0x8a;
+    const NEWFALSE: u8 = 0x89;
+    const STOP: u8 = b'.';
+
+    fn global(&mut self, module: &str, name: &str) {
+        debug_assert!(ALLOWED_GLOBALS.contains(&(module, name)));
+        self.0.push(Self::GLOBAL);
+        self.0
+            .extend_from_slice(format!("{module}\n{name}\n").as_bytes());
+    }
+
+    fn str(&mut self, s: &str) {
+        self.0.push(Self::BINUNICODE);
+        self.0.extend_from_slice(&(s.len() as u32).to_le_bytes());
+        self.0.extend_from_slice(s.as_bytes());
+    }
+
+    fn int(&mut self, n: usize) {
+        if let Ok(n) = u8::try_from(n) {
+            self.0.extend_from_slice(&[Self::BININT1, n]);
+        } else if let Ok(n) = u16::try_from(n) {
+            self.0.push(Self::BININT2);
+            self.0.extend_from_slice(&n.to_le_bytes());
+        } else if let Ok(n) = i32::try_from(n) {
+            self.0.push(Self::BININT);
+            self.0.extend_from_slice(&n.to_le_bytes());
+        } else {
+            // Two's complement, little-endian, 8 bytes (the top bit of a usize below 2^63
+            // is clear, so the value stays positive).
+            self.0.extend_from_slice(&[Self::LONG1, 8]);
+            self.0.extend_from_slice(&(n as u64).to_le_bytes());
+        }
+    }
+
+    fn tuple_of_ints(&mut self, v: &[usize]) {
+        if v.is_empty() {
+            self.0.push(Self::EMPTY_TUPLE);
+            return;
+        }
+        self.0.push(Self::MARK);
+        v.iter().for_each(|&n| self.int(n));
+        self.0.push(Self::TUPLE);
+    }
+
+    /// `collections.OrderedDict()`.
+    fn empty_ordered_dict(&mut self) {
+        self.global("collections", "OrderedDict");
+        self.0.extend_from_slice(&[Self::EMPTY_TUPLE, Self::REDUCE]);
+    }
+
+    /// `torch._utils._rebuild_tensor_v2(storage, 0, size, stride, False, OrderedDict())`,
+    /// the storage being the persistent id `("storage", class, key, "cpu", numel)`.
+    fn tensor(&mut self, class: &str, key: &str, dims: &[usize]) {
+        self.global("torch._utils", "_rebuild_tensor_v2");
+        self.0.extend_from_slice(&[Self::MARK, Self::MARK]);
+        self.str("storage");
+        self.global("torch", class);
+        self.str(key);
+        self.str("cpu");
+        self.int(dims.iter().product());
+        self.0.extend_from_slice(&[Self::TUPLE, Self::BINPERSID]);
+        self.int(0);
+        self.tuple_of_ints(dims);
+        // Row-major (contiguous) strides.
+        let mut strides = vec![1; dims.len()];
+        for i in (0..dims.len().saturating_sub(1)).rev() {
+            strides[i] = strides[i + 1] * dims[i + 1];
+        }
+        self.tuple_of_ints(&strides);
+        self.0.push(Self::NEWFALSE);
+        self.empty_ordered_dict();
+        self.0.extend_from_slice(&[Self::TUPLE, Self::REDUCE]);
+    }
+}
+
+/// The pickle of an `OrderedDict` of `(name, storage class, dims)`, storage `i` under key
+/// `"i"`: what `torch.save(state_dict)` writes, less the `_metadata` attribute (module
+/// versions, which `load_state_dict` does without).
+fn state_dict_pickle(entries: &[(&str, &str, &[usize])]) -> Vec<u8> {
+    let mut p = Pickler(vec![Pickler::PROTO, 2]);
+    p.empty_ordered_dict();
+    p.0.push(Pickler::MARK);
+    for (i, (name, class, dims)) in entries.iter().enumerate() {
+        p.str(name);
+        p.tensor(class, &i.to_string(), dims);
+    }
+    p.0.extend_from_slice(&[Pickler::SETITEMS, Pickler::STOP]);
+    p.0
+}
+
+/// Writes `tensors` as `torch.save` (torch 2.x) writes a state dict: a zip of stored
+/// (uncompressed) entries under a folder named after the file, `data.pkl`,
+/// `.format_version`, `.storage_alignment`, `byteorder`, one `data/{i}` per tensor (its
+/// little-endian bytes, 64-byte aligned as torch aligns them) and `version`. (torch also
+/// writes a random `.data/serialization_id`, which its reader does not need.)
+pub fn write_state_dict(path: &Path, tensors: &[(String, Tensor)]) -> Result<()> {
+    let archive = path
+        .file_stem()
+        .map_or("archive".to_string(), |s| s.to_string_lossy().into_owned());
+    let mut entries = Vec::new();
+    for (name, t) in tensors {
+        let class = storage_class(t.dtype()).ok_or_else(|| {
+            refuse(
+                path,
+                format!("tensor {name}: dtype {:?} is not written", t.dtype()),
+            )
+        })?;
+        entries.push((name.as_str(), class, t.dims()));
+    }
+    let pickle = state_dict_pickle(&entries);
+    let file = std::fs::File::create(path).map_err(|e| ModelError::io(path, e))?;
+    let mut zip = zip::ZipWriter::new(std::io::BufWriter::new(file));
+    let opts = zip::write::SimpleFileOptions::default()
+        .compression_method(zip::CompressionMethod::Stored)
+        .with_alignment(64);
+    let write = || -> std::result::Result<(), zip::result::ZipError> {
+        let mut put = |name: String, bytes: &[u8]| {
+            zip.start_file(format!("{archive}/{name}"), opts)?;
+            zip.write_all(bytes).map_err(zip::result::ZipError::from)
+        };
+        put("data.pkl".into(), &pickle)?;
+        put(".format_version".into(), b"1")?;
+        put(".storage_alignment".into(), b"64")?;
+        put("byteorder".into(), b"little")?;
+        for (i, (_, t)) in tensors.iter().enumerate() {
+            let t = t.contiguous().map_err(std::io::Error::other)?;
+            put(format!("data/{i}"), &t.data())?;
+        }
+        put("version".into(), b"3\n")?;
+        zip.finish().map(|_| ())
+    };
+    write().map_err(|e| refuse(path, format!("writing the zip: {e}")))
 }
