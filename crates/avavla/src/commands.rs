@@ -180,7 +180,8 @@ pub struct ExportArgs {
     #[arg(long)]
     step: Option<u64>,
     /// dtype of the written tensors: f32 (the exported model is exactly this one) or bf16
-    /// (as finetune.py saves; rounds weights trained in f32).
+    /// (as finetune.py saves: model and action head bf16, proprio projector f32; rounds
+    /// weights trained in f32).
     #[arg(long, default_value = "f32", value_parser = ["f32", "bf16"])]
     dtype: String,
     /// Largest safetensors shard, in MB (HF's default: 5000).

@@ -23,7 +23,9 @@
 //! the recurrent-state MLP (OpenVLA-OFT has no equivalent, and the file names the AVA-VLA
 //! release gives them are not known here, so none is invented), FiLM, a Qwen2 LLM, another
 //! prompt convention than Llama's. The tensors are written in f32 by default (the exported
-//! model is then exactly ours; bf16, as finetune.py saves, rounds weights trained here).
+//! model is then exactly ours); bf16, as finetune.py saves (model and action head bf16, the
+//! proprio projector f32), rounds weights trained here in f32 but keeps an OFT source's
+//! bf16 weights exactly.
 
 use std::collections::{BTreeMap, HashMap};
 use std::path::Path;
@@ -63,6 +65,8 @@ const PLATFORMS: [(&str, usize, usize, usize); 3] = [
     ("ALOHA", 25, 14, 14),
     ("BRIDGE", 5, 7, 7),
 ];
+/// The component finetune.py saves in f32 whatever the model's dtype.
+const PROPRIO_PROJECTOR: &str = "proprio_projector";
 /// OpenVLA's `<PAD>` token, added after Llama-2's 32000 pieces.
 const PAD_TOKEN_ID: usize = 32000;
 
@@ -71,7 +75,8 @@ pub struct ExportOptions {
     /// Step in the `.pt` file names; `None` = the source's step (an OFT directory's newest,
     /// or 0 for avavla's own layout, which records none).
     pub step: Option<u64>,
-    /// dtype of every written tensor: F32 or BF16.
+    /// dtype of the written tensors: F32, or BF16 as finetune.py saves (the merged model and
+    /// the action head; the proprio projector stays f32).
     pub dtype: DType,
     /// Largest shard of the merged model, in bytes (HF's default is 5 GB).
     pub max_shard_bytes: u64,
@@ -428,17 +433,24 @@ pub fn export(src: &Path, out: &Path, opts: &ExportOptions) -> Result<ExportRepo
     let mut merged = BTreeMap::new();
     let mut components: Vec<Vec<(String, Tensor)>> = vec![Vec::new(); COMPONENTS.len()];
     for (name, t) in &source.tensors {
-        let t = t.to_dtype(opts.dtype)?;
         match COMPONENTS
             .iter()
             .position(|(_, prefix)| name.starts_with(&format!("{prefix}.")))
         {
             Some(i) => {
-                let key = &name[COMPONENTS[i].1.len() + 1..];
-                components[i].push((format!("module.{key}"), t));
+                let (stem, prefix) = COMPONENTS[i];
+                // finetune.py keeps the proprio projector in f32 (only the action head is
+                // made bf16 by `init_module(..., to_bf16=True)`).
+                let dtype = if stem == PROPRIO_PROJECTOR {
+                    DType::F32
+                } else {
+                    opts.dtype
+                };
+                let key = &name[prefix.len() + 1..];
+                components[i].push((format!("module.{key}"), t.to_dtype(dtype)?));
             }
             None => {
-                merged.insert(name.as_str(), t);
+                merged.insert(name.as_str(), t.to_dtype(opts.dtype)?);
             }
         }
     }

@@ -1,0 +1,236 @@
+//! `avavla export`, checked by loading what it wrote back.
+//!
+//! The OFT fixture (`tests/fixtures/oft-tiny`, written by the reference code) exported in
+//! f32 (in several shards) and bf16 (one file) must give back every tensor bit for bit and
+//! the same actions; an avavla-layout checkpoint whose weights are not bf16 values (the
+//! fixture's, moved as a training run moves them) exported in f32 must give back its own
+//! tensors and config. The other direction, the reference PyTorch code running an exported
+//! directory, is `tools/fixtures/check_export.py`; its recorded actions
+//! (`tests/fixtures/oft-export-check.json`) are compared with ours here.
+
+use std::collections::HashMap;
+use std::path::{Path, PathBuf};
+
+use avavla_model::checkpoint::{init_model, save_checkpoint, varmap_tensors};
+use avavla_model::hf::export::{export, ExportOptions};
+use avavla_model::hf::{HfCheckpoint, HfOptions};
+use avavla_model::{
+    CameraImage, EpisodeState, Observation, PromptTokenizer, StepOptions, VlaConfig, VlaModel,
+};
+use candle_core::{DType, Device, Tensor};
+use serde::Deserialize;
+
+fn fixture() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/oft-tiny")
+}
+
+fn tensors(dir: &Path) -> (VlaConfig, HashMap<String, Tensor>) {
+    let ckpt = HfCheckpoint::open(dir, &HfOptions::default()).unwrap();
+    let t = ckpt.tensors(&Device::Cpu).unwrap();
+    (ckpt.cfg, t)
+}
+
+/// Names of the tensors that differ in value (or are missing) between `a` and `b`.
+fn differing(a: &HashMap<String, Tensor>, b: &HashMap<String, Tensor>) -> Vec<String> {
+    let mut names: Vec<String> = a.keys().chain(b.keys()).cloned().collect();
+    names.sort();
+    names.dedup();
+    names
+        .into_iter()
+        .filter(|n| match (a.get(n), b.get(n)) {
+            (Some(x), Some(y)) => {
+                x.dims() != y.dims()
+                    || x.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+                        != y.flatten_all().unwrap().to_vec1::<f32>().unwrap()
+            }
+            _ => true,
+        })
+        .collect()
+}
+
+#[derive(Deserialize)]
+struct Reference {
+    observations: Vec<RefObservation>,
+}
+
+#[derive(Deserialize)]
+struct RefObservation {
+    instruction: String,
+    center_crop: bool,
+    proprio_normalized: Vec<f32>,
+}
+
+fn png(name: &str) -> CameraImage {
+    let img = image::open(fixture().join("observations").join(name))
+        .unwrap()
+        .to_rgb8();
+    CameraImage {
+        width: img.width() as usize,
+        height: img.height() as usize,
+        channels: 3,
+        pixels: img.into_raw(),
+    }
+}
+
+/// The normalised action chunks of `dir` for the fixture's observations (each with its
+/// own center-crop setting, as the reference ran them).
+fn actions(dir: &Path) -> Vec<Vec<Vec<f32>>> {
+    let text = std::fs::read_to_string(fixture().join("reference.json")).unwrap();
+    let r: Reference = serde_json::from_str(&text).unwrap();
+    r.observations
+        .iter()
+        .enumerate()
+        .map(|(i, o)| {
+            let opts = HfOptions {
+                center_crop: o.center_crop,
+                ..HfOptions::default()
+            };
+            let model = VlaModel::load_with(dir, &Device::Cpu, &opts).unwrap();
+            let obs = Observation {
+                images: vec![
+                    png(&format!("obs{i}_image.png")),
+                    png(&format!("obs{i}_wrist_image.png")),
+                ],
+                proprio: o.proprio_normalized.clone(),
+                instruction: o.instruction.clone(),
+            };
+            model
+                .step_batch(
+                    &[obs],
+                    &mut [EpisodeState::default()],
+                    &StepOptions::default(),
+                )
+                .unwrap()
+                .remove(0)
+                .actions
+        })
+        .collect()
+}
+
+fn max_diff(a: &[Vec<Vec<f32>>], b: &[Vec<Vec<f32>>]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    let rows = |x: &[Vec<Vec<f32>>]| x.iter().flatten().flatten().copied().collect::<Vec<_>>();
+    let (a, b) = (rows(a), rows(b));
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(&b)
+        .map(|(p, q)| (p - q).abs())
+        .fold(0.0, f32::max)
+}
+
+#[test]
+fn the_exported_fixture_loads_back_bit_for_bit() {
+    let (cfg, want) = tensors(&fixture());
+    let ours = actions(&fixture());
+    for (dtype, max_shard_bytes, shards) in [(DType::F32, 1_000_000, 5), (DType::BF16, u64::MAX, 1)]
+    {
+        let tmp = tempfile::tempdir().unwrap();
+        let out = tmp.path().join("exported");
+        let opts = ExportOptions {
+            dtype,
+            max_shard_bytes,
+            ..ExportOptions::default()
+        };
+        let report = export(&fixture(), &out, &opts).unwrap();
+        assert_eq!((report.step, report.shards), (100, shards), "{dtype:?}");
+        assert_eq!(report.platform, "LIBERO");
+        assert!(report.missing.is_empty(), "{:?}", report.missing);
+        assert_eq!(
+            out.join("model.safetensors.index.json").is_file(),
+            shards > 1
+        );
+        let (got_cfg, got) = tensors(&out);
+        assert_eq!(
+            VlaConfig {
+                name: cfg.name.clone(),
+                ..got_cfg
+            },
+            cfg,
+            "{dtype:?}: config"
+        );
+        // The fixture's weights are bf16 values: f32 and bf16 both hold them exactly.
+        assert_eq!(differing(&want, &got), Vec::<String>::new(), "{dtype:?}");
+        let d = max_diff(&actions(&out), &ours);
+        eprintln!("{dtype:?}: max |a_exported - a_fixture| = {d:e}");
+        assert_eq!(d, 0.0, "{dtype:?}: actions differ");
+    }
+}
+
+/// The fixture as an avavla training run leaves it: avavla's layout (`config.toml`,
+/// `model.safetensors`, `tokenizer.json`), every weight moved off the bf16 grid.
+fn trained_here(dir: &Path) -> (VlaConfig, HashMap<String, Tensor>) {
+    let ckpt = HfCheckpoint::open(&fixture(), &HfOptions::default()).unwrap();
+    let moved: HashMap<String, Tensor> = ckpt
+        .tensors(&Device::Cpu)
+        .unwrap()
+        .into_iter()
+        .map(|(k, t)| {
+            let step = (t.abs().unwrap() * 1e-3).unwrap() + 1e-7;
+            (k, (t + step.unwrap()).unwrap())
+        })
+        .collect();
+    save_checkpoint(dir, &ckpt.cfg, &moved, &ckpt.tokenizer).unwrap();
+    std::fs::copy(
+        fixture().join("dataset_statistics.json"),
+        dir.join("dataset_statistics.json"),
+    )
+    .unwrap();
+    (ckpt.cfg, moved)
+}
+
+#[test]
+fn a_checkpoint_trained_here_exports_in_f32_exactly() {
+    let tmp = tempfile::tempdir().unwrap();
+    let src = tmp.path().join("trained");
+    let (cfg, want) = trained_here(&src);
+    let out = tmp.path().join("exported");
+    let report = export(&src, &out, &ExportOptions::default()).unwrap();
+    assert_eq!((report.step, report.shards), (0, 1));
+    assert!(out.join("tokenizer_config.json").is_file());
+    let (got_cfg, got) = tensors(&out);
+    assert_eq!(
+        VlaConfig {
+            name: cfg.name.clone(),
+            ..got_cfg
+        },
+        cfg
+    );
+    assert_eq!(differing(&want, &got), Vec::<String>::new());
+    // In bf16 the same weights are rounded: the tensors differ (the export says so in its
+    // documentation; this keeps the f32 check above able to fail).
+    let bf16 = tmp.path().join("bf16");
+    let opts = ExportOptions {
+        dtype: DType::BF16,
+        ..ExportOptions::default()
+    };
+    export(&src, &bf16, &opts).unwrap();
+    assert!(!differing(&want, &tensors(&bf16).1).is_empty());
+}
+
+#[test]
+fn models_the_reference_cannot_rebuild_are_refused_before_writing() {
+    let mut cfg = VlaConfig::preset("tiny").unwrap();
+    cfg.use_ava = true;
+    let tokenizer = PromptTokenizer::word_level(["pick", "up", "the", "block"]).unwrap();
+    let (_, varmap) = init_model(&cfg, &tokenizer, 0, &Device::Cpu).unwrap();
+    let tmp = tempfile::tempdir().unwrap();
+    let src = tmp.path().join("ava");
+    save_checkpoint(&src, &cfg, &varmap_tensors(&varmap), &tokenizer).unwrap();
+    let out = tmp.path().join("exported");
+    let e = export(&src, &out, &ExportOptions::default())
+        .unwrap_err()
+        .to_string();
+    eprintln!("{e}");
+    assert!(
+        e.contains("the OpenVLA-OFT reference cannot rebuild"),
+        "{e}"
+    );
+    assert!(e.contains("use_ava = true"), "{e}");
+    assert!(e.contains("Llama-2 tokenizer"), "{e}");
+    assert!(!out.exists(), "nothing is written");
+    // The source cannot be its own output.
+    let e = export(&fixture(), &fixture(), &ExportOptions::default())
+        .unwrap_err()
+        .to_string();
+    assert!(e.contains("replace its own source"), "{e}");
+}
