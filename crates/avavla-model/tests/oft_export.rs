@@ -5,8 +5,9 @@
 //! the same actions; an avavla-layout checkpoint whose weights are not bf16 values (the
 //! fixture's, moved as a training run moves them) exported in f32 must give back its own
 //! tensors and config. The other direction, the reference PyTorch code running an exported
-//! directory, is `tools/fixtures/check_export.py`; its recorded actions
-//! (`tests/fixtures/oft-export-check.json`) are compared with ours here.
+//! directory, is `tools/fixtures/check_export.py`; its recorded actions on the same two
+//! f32 exports (`tests/fixtures/oft-export-check.json`; the exports are deterministic, so
+//! they are made again here) are compared with ours here.
 
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
@@ -107,6 +108,49 @@ fn actions(dir: &Path) -> Vec<Vec<Vec<f32>>> {
         .collect()
 }
 
+#[derive(Deserialize)]
+struct Check {
+    exports: HashMap<String, CheckedExport>,
+}
+
+#[derive(Deserialize)]
+struct CheckedExport {
+    observations: Vec<CheckedActions>,
+}
+
+#[derive(Deserialize)]
+struct CheckedActions {
+    actions_normalized: Vec<Vec<f32>>,
+}
+
+/// The reference's normalised actions on the export `name`, as check_export.py recorded them.
+fn reference_on_export(name: &str) -> Vec<Vec<Vec<f32>>> {
+    let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/oft-export-check.json");
+    let check: Check = serde_json::from_str(&std::fs::read_to_string(path).unwrap()).unwrap();
+    let export = check
+        .exports
+        .get(name)
+        .unwrap_or_else(|| panic!("no export {name} recorded"));
+    export
+        .observations
+        .iter()
+        .map(|o| o.actions_normalized.clone())
+        .collect()
+}
+
+/// Ours and the reference's float32 actions on one export: the fixture's tolerance of
+/// tests/oft_checkpoint.rs (measured there 2.9e-6 against the reference).
+const TOLERANCE: f32 = 2e-5;
+
+fn assert_matches_reference(dir: &Path, name: &str) {
+    let d = max_diff(&actions(dir), &reference_on_export(name));
+    eprintln!("{name}: max |a_avavla - a_reference| on the export = {d:e}");
+    assert!(
+        d < TOLERANCE,
+        "{name}: ours and the reference's differ by {d}"
+    );
+}
+
 fn max_diff(a: &[Vec<Vec<f32>>], b: &[Vec<Vec<f32>>]) -> f32 {
     assert_eq!(a.len(), b.len());
     let rows = |x: &[Vec<Vec<f32>>]| x.iter().flatten().flatten().copied().collect::<Vec<_>>();
@@ -153,6 +197,9 @@ fn the_exported_fixture_loads_back_bit_for_bit() {
         let d = max_diff(&actions(&out), &ours);
         eprintln!("{dtype:?}: max |a_exported - a_fixture| = {d:e}");
         assert_eq!(d, 0.0, "{dtype:?}: actions differ");
+        if dtype == DType::F32 {
+            assert_matches_reference(&out, "oft-tiny-f32");
+        }
     }
 }
 
@@ -178,12 +225,18 @@ fn trained_here(dir: &Path) -> (VlaConfig, HashMap<String, Tensor>) {
     (ckpt.cfg, moved)
 }
 
+const TRAINED_HERE: &str = "trained-here-f32";
+
 #[test]
 fn a_checkpoint_trained_here_exports_in_f32_exactly() {
     let tmp = tempfile::tempdir().unwrap();
     let src = tmp.path().join("trained");
     let (cfg, want) = trained_here(&src);
-    let out = tmp.path().join("exported");
+    // `AVAVLA_EXPORT_OUT` keeps the export for tools/fixtures/check_export.py.
+    let out = match std::env::var_os("AVAVLA_EXPORT_OUT") {
+        Some(dir) => PathBuf::from(dir).join(TRAINED_HERE),
+        None => tmp.path().join(TRAINED_HERE),
+    };
     let report = export(&src, &out, &ExportOptions::default()).unwrap();
     assert_eq!((report.step, report.shards), (0, 1));
     assert!(out.join("tokenizer_config.json").is_file());
@@ -196,6 +249,7 @@ fn a_checkpoint_trained_here_exports_in_f32_exactly() {
         cfg
     );
     assert_eq!(differing(&want, &got), Vec::<String>::new());
+    assert_matches_reference(&out, TRAINED_HERE);
     // In bf16 the same weights are rounded: the tensors differ (the export says so in its
     // documentation; this keeps the f32 check above able to fail).
     let bf16 = tmp.path().join("bf16");

@@ -393,6 +393,43 @@ fn write_shards(dir: &Path, tensors: &BTreeMap<&str, Tensor>, max: u64) -> Resul
     Ok(n)
 }
 
+/// The source's `tokenizer.json` (both layouts hold the one the source was read with), its
+/// BPE merges written as `"a b"` strings: tokenizers 0.20+ (avavla's, when it saves a
+/// checkpoint) writes them as `["a", "b"]` pairs, which the tokenizers 0.19 the reference
+/// pins cannot read ("data did not match any variant of untagged enum ModelWrapper").
+fn write_tokenizer_json(src: &Path, dst: &Path) -> Result<()> {
+    let path = src.join(TOKENIZER_FILE);
+    let text = std::fs::read_to_string(&path).map_err(|e| ModelError::io(&path, e))?;
+    let mut tok: Value =
+        serde_json::from_str(&text).map_err(|e| error(src, format!("{TOKENIZER_FILE}: {e}")))?;
+    if let Some(merges) = tok
+        .pointer_mut("/model/merges")
+        .and_then(Value::as_array_mut)
+    {
+        for m in merges.iter_mut() {
+            let Some(pair) = m.as_array() else { continue };
+            let pieces: Vec<&str> = pair.iter().filter_map(Value::as_str).collect();
+            let [a, b] = pieces.as_slice() else {
+                return Err(error(
+                    src,
+                    format!("{TOKENIZER_FILE}: merge {m} is not a pair of strings"),
+                ));
+            };
+            if a.contains(' ') || b.contains(' ') {
+                return Err(error(
+                    src,
+                    format!(
+                        "{TOKENIZER_FILE}: merge {m} has a piece with a space, which the \
+                         reference's tokenizers 0.19 cannot express"
+                    ),
+                ));
+            }
+            *m = Value::String(format!("{a} {b}"));
+        }
+    }
+    write_json(&dst.join(TOKENIZER_FILE), &tok)
+}
+
 /// Copies `name` from `src` to `dst` when `src` has it; whether it did.
 fn copy_if_present(src: &Path, dst: &Path, name: &str) -> Result<bool> {
     let from = src.join(name);
@@ -476,8 +513,7 @@ pub fn export(src: &Path, out: &Path, opts: &ExportOptions) -> Result<ExportRepo
             let path = dir.join(component_file(stem, Step::Number(step)));
             super::pickle::write_state_dict(&path, &tensors)?;
         }
-        // Both layouts hold the tokenizer.json the source was read with.
-        copy_if_present(src, dir, TOKENIZER_FILE)?;
+        write_tokenizer_json(src, dir)?;
         for name in TOKENIZER_EXTRAS {
             if !copy_if_present(src, dir, name)? && name == TOKENIZER_EXTRAS[0] {
                 write_json(&dir.join(name), &tokenizer_config_json())?;
