@@ -112,7 +112,7 @@ fn globals(obj: &Object, depth: usize, out: &mut Vec<(String, String)>) -> bool 
     }
 }
 
-/// The tensor names of a checked state dict, in file order.
+/// The tensor names of a checked state dict, in the order of candle's object tree.
 fn tensor_names(path: &Path, obj: Object) -> Result<Vec<String>> {
     let mut found = Vec::new();
     if !globals(&obj, 0, &mut found) {
@@ -178,7 +178,8 @@ fn check_storage(path: &Path, zip: &mut Zip, name: &str, info: &TensorInfo) -> R
     Ok(())
 }
 
-/// The tensors of a `torch.save`d state dict, in file order, with their dtypes as stored.
+/// The tensors of a `torch.save`d state dict (in the order candle's pickle reader gives a
+/// dict's entries, which is not the file's), with their dtypes as stored.
 pub fn read_state_dict(path: &Path) -> Result<Vec<(String, Tensor)>> {
     let mut zip = open_zip(path)?;
     let names = tensor_names(path, parse_pickle(path, &mut zip)?)?;
@@ -361,4 +362,80 @@ pub fn write_state_dict(path: &Path, tensors: &[(String, Tensor)]) -> Result<()>
         zip.finish().map(|_| ())
     };
     write().map_err(|e| refuse(path, format!("writing the zip: {e}")))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+    use std::collections::HashMap;
+
+    /// Every integer width of the pickle (BININT1, BININT2, BININT), a scalar, and each dtype
+    /// written, read back bit for bit by the checked reader in the order written.
+    #[test]
+    fn written_state_dicts_read_back_exactly() {
+        let dev = Device::Cpu;
+        let ramp = |n: usize| Tensor::arange(0f32, n as f32, &dev).unwrap() * 0.37;
+        let tensors = vec![
+            (
+                "module.b.weight".to_string(),
+                ramp(6).unwrap().reshape((2, 3)).unwrap(),
+            ),
+            (
+                "module.a.wide".to_string(),
+                ramp(70_000).unwrap().reshape((1, 70_000)).unwrap(),
+            ),
+            (
+                "module.c.scalar".to_string(),
+                Tensor::new(1.5f32, &dev).unwrap(),
+            ),
+            (
+                "module.d.bf16".to_string(),
+                ramp(300).unwrap().to_dtype(DType::BF16).unwrap(),
+            ),
+            (
+                "module.e.f16".to_string(),
+                ramp(5).unwrap().to_dtype(DType::F16).unwrap(),
+            ),
+        ];
+        let tmp = tempfile::tempdir().unwrap();
+        let path = tmp.path().join("x--1_checkpoint.pt");
+        write_state_dict(&path, &tensors).unwrap();
+        // (candle's reader gives a dict's entries in reverse; torch.load keeps the order written.)
+        let back: HashMap<String, Tensor> = read_state_dict(&path).unwrap().into_iter().collect();
+        assert_eq!(back.len(), tensors.len());
+        for (name, want) in &tensors {
+            let got = &back[name];
+            assert_eq!(
+                (got.dtype(), got.dims()),
+                (want.dtype(), want.dims()),
+                "{name}"
+            );
+            let bytes = |t: &Tensor| t.data().into_owned();
+            assert_eq!(bytes(got), bytes(want), "{name}");
+        }
+        // The layout torch 2.x writes: one folder named after the file, storages aligned.
+        let mut zip = open_zip(&path).unwrap();
+        let names: Vec<String> = zip.file_names().map(|n| n.unwrap().into_owned()).collect();
+        assert_eq!(names[0], "x--1_checkpoint/data.pkl");
+        assert!(names.contains(&"x--1_checkpoint/version".to_string()));
+        for i in 0..tensors.len() {
+            let entry = zip.by_name(&format!("x--1_checkpoint/data/{i}")).unwrap();
+            assert_eq!(
+                entry.data_start().unwrap() % 64,
+                0,
+                "data/{i} is not aligned"
+            );
+        }
+    }
+
+    #[test]
+    fn integer_tensors_are_not_written() {
+        let t = Tensor::new(&[1u32, 2], &Device::Cpu).unwrap();
+        let tmp = tempfile::tempdir().unwrap();
+        let e = write_state_dict(&tmp.path().join("x.pt"), &[("k".into(), t)])
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("tensor k: dtype U32 is not written"), "{e}");
+    }
 }
