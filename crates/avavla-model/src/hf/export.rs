@@ -9,8 +9,8 @@
 //!
 //! Only what the reference can rebuild is written. Its model classes construct:
 //! - the vision backbones from their timm ids (DINOv2 ViT-L/14 reg4 and SigLIP so400m/14),
-//!   whose sizes timm fixes: a checkpoint with other ViT widths or depths loads in the
-//!   reference only with timm's `create_model` patched to those sizes (as
+//!   whose sizes timm fixes: a checkpoint with other ViT widths, depths or MLP widths loads
+//!   in the reference only with timm's `create_model` patched to those sizes (as
 //!   `tools/fixtures/make_oft_fixture.py::shrink_timm` does for the tiny fixture); the
 //!   head size, registers, GELU and LayerNorm eps of each family are checked here;
 //! - the Llama LLM from `text_config` (any size);
@@ -167,21 +167,8 @@ fn read_source(dir: &Path, step: Option<u64>) -> Result<Source> {
     })
 }
 
-/// Everything about `cfg` that the reference cannot rebuild, one line each, and the
-/// platform its sizes match.
-fn reference_problems(cfg: &VlaConfig) -> (Vec<String>, Option<&'static str>) {
-    let mut p = Vec::new();
-    if cfg.use_ava || cfg.state_init {
-        p.push(format!(
-            "use_ava = {}, state_init = {}: the AVA module and the recurrent-state MLP have no \
-             OpenVLA-OFT equivalent (and the AVA-VLA release's file names for them are not known \
-             here), so they are not exported",
-            cfg.use_ava, cfg.state_init
-        ));
-    }
-    if cfg.film {
-        p.push("film = true: OFT+'s FiLM vision backbone is not exported".to_string());
-    }
+/// The vision checks of [`reference_problems`].
+fn vision_problems(cfg: &VlaConfig, p: &mut Vec<String>) {
     if cfg.vision.len() != 2 {
         p.push(format!(
             "{} vision branches: OFT's fused backbone has two (DINOv2, SigLIP)",
@@ -199,7 +186,7 @@ fn reference_problems(cfg: &VlaConfig) -> (Vec<String>, Option<&'static str>) {
         {
             p.push(format!(
                 "{prefix}: timm's {id} is a {kind:?} ViT with heads of {head}, {registers} registers, \
-                 exact GELU and LayerNorm eps 1e-6; found {:?}, {} heads of width {}, {} registers, \
+                 exact GELU and LayerNorm eps 1e-6; found {:?}, {} heads over width {}, {} registers, \
                  {:?} GELU, eps {}",
                 v.kind, v.heads, v.hidden, v.registers, v.gelu(), v.norm_eps
             ));
@@ -211,6 +198,24 @@ fn reference_problems(cfg: &VlaConfig) -> (Vec<String>, Option<&'static str>) {
             cfg.patch_size
         ));
     }
+}
+
+/// Everything about `cfg` that the reference cannot rebuild, one line each, and the
+/// platform its sizes match.
+fn reference_problems(cfg: &VlaConfig) -> (Vec<String>, Option<&'static str>) {
+    let mut p = Vec::new();
+    if cfg.use_ava || cfg.state_init {
+        p.push(format!(
+            "use_ava = {}, state_init = {}: the AVA module and the recurrent-state MLP have no \
+             OpenVLA-OFT equivalent (and the AVA-VLA release's file names for them are not known \
+             here), so they are not exported",
+            cfg.use_ava, cfg.state_init
+        ));
+    }
+    if cfg.film {
+        p.push("film = true: OFT+'s FiLM vision backbone is not exported".to_string());
+    }
+    vision_problems(cfg, &mut p);
     let fused: usize = cfg.vision.iter().map(|v| v.hidden).sum();
     if cfg.projector_hidden != 4 * fused {
         p.push(format!(
@@ -440,6 +445,38 @@ fn copy_if_present(src: &Path, dst: &Path, name: &str) -> Result<bool> {
     Ok(true)
 }
 
+/// The merged model's tensors, and each component's (keys as DDP saves them: `module.` +
+/// the name inside the component), in the dtypes they are written in.
+type Split<'a> = (BTreeMap<&'a str, Tensor>, Vec<Vec<(String, Tensor)>>);
+
+fn split(tensors: &HashMap<String, Tensor>, dtype: DType) -> Result<Split<'_>> {
+    let mut merged = BTreeMap::new();
+    let mut components: Vec<Vec<(String, Tensor)>> = vec![Vec::new(); COMPONENTS.len()];
+    for (name, t) in tensors {
+        let Some(i) = COMPONENTS
+            .iter()
+            .position(|(_, prefix)| name.starts_with(&format!("{prefix}.")))
+        else {
+            merged.insert(name.as_str(), t.to_dtype(dtype)?);
+            continue;
+        };
+        let (stem, prefix) = COMPONENTS[i];
+        // finetune.py keeps the proprio projector in f32 (only the action head is made bf16,
+        // by `init_module(..., to_bf16=True)`).
+        let dtype = if stem == PROPRIO_PROJECTOR {
+            DType::F32
+        } else {
+            dtype
+        };
+        let key = &name[prefix.len() + 1..];
+        components[i].push((format!("module.{key}"), t.to_dtype(dtype)?));
+    }
+    for c in &mut components {
+        c.sort_by(|a, b| a.0.cmp(&b.0));
+    }
+    Ok((merged, components))
+}
+
 /// Exports the checkpoint in `src` (avavla's layout or OpenVLA-OFT's) to `out`, atomically
 /// (a temporary sibling renamed into place; an existing `out` is replaced).
 pub fn export(src: &Path, out: &Path, opts: &ExportOptions) -> Result<ExportReport> {
@@ -467,30 +504,7 @@ pub fn export(src: &Path, out: &Path, opts: &ExportOptions) -> Result<ExportRepo
         )));
     };
     let step = source.step;
-    let mut merged = BTreeMap::new();
-    let mut components: Vec<Vec<(String, Tensor)>> = vec![Vec::new(); COMPONENTS.len()];
-    for (name, t) in &source.tensors {
-        match COMPONENTS
-            .iter()
-            .position(|(_, prefix)| name.starts_with(&format!("{prefix}.")))
-        {
-            Some(i) => {
-                let (stem, prefix) = COMPONENTS[i];
-                // finetune.py keeps the proprio projector in f32 (only the action head is
-                // made bf16 by `init_module(..., to_bf16=True)`).
-                let dtype = if stem == PROPRIO_PROJECTOR {
-                    DType::F32
-                } else {
-                    opts.dtype
-                };
-                let key = &name[prefix.len() + 1..];
-                components[i].push((format!("module.{key}"), t.to_dtype(dtype)?));
-            }
-            None => {
-                merged.insert(name.as_str(), t.to_dtype(opts.dtype)?);
-            }
-        }
-    }
+    let (merged, components) = split(&source.tensors, opts.dtype)?;
     let norm_stats = match std::fs::read_to_string(src.join(STATISTICS_FILE)) {
         Ok(text) => serde_json::from_str(&text)
             .map_err(|e| error(src, format!("{STATISTICS_FILE}: {e}")))?,
@@ -508,8 +522,7 @@ pub fn export(src: &Path, out: &Path, opts: &ExportOptions) -> Result<ExportRepo
             &preprocessor_json(&source.cfg),
         )?;
         shards = write_shards(dir, &merged, opts.max_shard_bytes)?;
-        for ((stem, _), mut tensors) in COMPONENTS.iter().zip(components) {
-            tensors.sort_by(|a, b| a.0.cmp(&b.0));
+        for ((stem, _), tensors) in COMPONENTS.iter().zip(components) {
             let path = dir.join(component_file(stem, Step::Number(step)));
             super::pickle::write_state_dict(&path, &tensors)?;
         }
