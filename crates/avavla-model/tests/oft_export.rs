@@ -14,6 +14,7 @@ use std::path::{Path, PathBuf};
 
 use avavla_model::checkpoint::{init_model, save_checkpoint, varmap_tensors};
 use avavla_model::hf::export::{export, ExportOptions};
+use avavla_model::hf::weights::Step;
 use avavla_model::hf::{HfCheckpoint, HfOptions};
 use avavla_model::{
     CameraImage, EpisodeState, Observation, PromptTokenizer, StepOptions, VlaConfig, VlaModel,
@@ -176,7 +177,11 @@ fn the_exported_fixture_loads_back_bit_for_bit() {
             ..ExportOptions::default()
         };
         let report = export(&fixture(), &out, &opts).unwrap();
-        assert_eq!((report.step, report.shards), (100, shards), "{dtype:?}");
+        assert_eq!(
+            (report.step, report.shards),
+            (Step::Number(100), shards),
+            "{dtype:?}"
+        );
         assert_eq!(report.platform, "LIBERO");
         assert!(report.missing.is_empty(), "{:?}", report.missing);
         assert_eq!(
@@ -238,7 +243,7 @@ fn a_checkpoint_trained_here_exports_in_f32_exactly() {
         None => tmp.path().join(TRAINED_HERE),
     };
     let report = export(&src, &out, &ExportOptions::default()).unwrap();
-    assert_eq!((report.step, report.shards), (0, 1));
+    assert_eq!((report.step, report.shards), (Step::Number(0), 1));
     assert!(out.join("tokenizer_config.json").is_file());
     let (got_cfg, got) = tensors(&out);
     assert_eq!(
@@ -287,4 +292,27 @@ fn models_the_reference_cannot_rebuild_are_refused_before_writing() {
         .unwrap_err()
         .to_string();
     assert!(e.contains("replace its own source"), "{e}");
+}
+
+#[test]
+fn an_older_step_is_exported_with_its_own_components() {
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("step50");
+    let opts = ExportOptions {
+        step: Some(50),
+        ..ExportOptions::default()
+    };
+    let report = export(&fixture(), &out, &opts).unwrap();
+    assert_eq!(report.step, Step::Number(50));
+    assert!(out.join("action_head--50_checkpoint.pt").is_file());
+    assert!(!out.join("action_head--100_checkpoint.pt").exists());
+    let older = HfOptions {
+        step: Some(50),
+        ..HfOptions::default()
+    };
+    let want = HfCheckpoint::open(&fixture(), &older)
+        .unwrap()
+        .tensors(&Device::Cpu)
+        .unwrap();
+    assert_eq!(differing(&want, &tensors(&out).1), Vec::<String>::new());
 }

@@ -175,8 +175,8 @@ pub struct ExportArgs {
     /// Output directory in OpenVLA-OFT's layout (replaced if it exists).
     #[arg(long)]
     out: PathBuf,
-    /// Step in the component file names (and, for an OFT source, the step read); default:
-    /// the source's newest step, 0 for avavla's layout.
+    /// For an OFT source, the step read (default: its newest); for avavla's layout, the
+    /// step in the component file names (default 0).
     #[arg(long)]
     step: Option<u64>,
     /// dtype of the written tensors: f32 (the exported model is exactly this one) or bf16

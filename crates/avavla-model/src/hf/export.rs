@@ -72,8 +72,9 @@ const PAD_TOKEN_ID: usize = 32000;
 
 #[derive(Debug, Clone)]
 pub struct ExportOptions {
-    /// Step in the `.pt` file names; `None` = the source's step (an OFT directory's newest,
-    /// or 0 for avavla's own layout, which records none).
+    /// For an OFT source, the step whose components are read (and named so); for avavla's
+    /// layout, which records none, the step in the `.pt` file names. `None`: an OFT
+    /// directory's newest step (`latest` when it has only those files), 0 for avavla's.
     pub step: Option<u64>,
     /// dtype of the written tensors: F32, or BF16 as finetune.py saves (the merged model and
     /// the action head; the proprio projector stays f32).
@@ -95,7 +96,8 @@ impl Default for ExportOptions {
 /// What was written.
 #[derive(Debug, Clone)]
 pub struct ExportReport {
-    pub step: u64,
+    /// The step in the component file names.
+    pub step: Step,
     pub shards: usize,
     pub tensors: usize,
     /// The platform of `prismatic/vla/constants.py` the sizes match.
@@ -109,7 +111,7 @@ pub struct ExportReport {
 struct Source {
     cfg: VlaConfig,
     tensors: HashMap<String, Tensor>,
-    step: u64,
+    step: Step,
 }
 
 fn error(dir: &Path, message: impl Into<String>) -> ModelError {
@@ -128,10 +130,7 @@ fn read_source(dir: &Path, step: Option<u64>) -> Result<Source> {
         };
         let ckpt = HfCheckpoint::open(dir, &opts)?;
         let tensors = ckpt.tensors(&dev)?;
-        let step = match ckpt.step {
-            Step::Number(n) => n,
-            Step::Latest => step.unwrap_or(0),
-        };
+        let step = ckpt.step;
         return Ok(Source {
             cfg: ckpt.cfg,
             tensors,
@@ -163,7 +162,7 @@ fn read_source(dir: &Path, step: Option<u64>) -> Result<Source> {
     Ok(Source {
         cfg,
         tensors,
-        step: step.unwrap_or(0),
+        step: Step::Number(step.unwrap_or(0)),
     })
 }
 
@@ -523,7 +522,7 @@ pub fn export(src: &Path, out: &Path, opts: &ExportOptions) -> Result<ExportRepo
         )?;
         shards = write_shards(dir, &merged, opts.max_shard_bytes)?;
         for ((stem, _), tensors) in COMPONENTS.iter().zip(components) {
-            let path = dir.join(component_file(stem, Step::Number(step)));
+            let path = dir.join(component_file(stem, step));
             super::pickle::write_state_dict(&path, &tensors)?;
         }
         write_tokenizer_json(src, dir)?;
