@@ -5,8 +5,8 @@
 //! the same actions; an avavla-layout checkpoint whose weights are not bf16 values (the
 //! fixture's, moved as a training run moves them) exported in f32 must give back its own
 //! tensors and config. The other direction, the reference PyTorch code running an exported
-//! directory, is `tools/fixtures/check_export.py`; its recorded actions on the same two
-//! f32 exports (`tests/fixtures/oft-export-check.json`; the exports are deterministic, so
+//! directory, is `tools/fixtures/check_export.py`; its recorded actions on the same three
+//! exports (`tests/fixtures/oft-export-check.json`; the exports are deterministic, so
 //! they are made again here) are compared with ours here.
 
 use std::collections::HashMap;
@@ -202,9 +202,12 @@ fn the_exported_fixture_loads_back_bit_for_bit() {
         let d = max_diff(&actions(&out), &ours);
         eprintln!("{dtype:?}: max |a_exported - a_fixture| = {d:e}");
         assert_eq!(d, 0.0, "{dtype:?}: actions differ");
-        if dtype == DType::F32 {
-            assert_matches_reference(&out, "oft-tiny-f32");
-        }
+        let name = if dtype == DType::F32 {
+            "oft-tiny-f32"
+        } else {
+            "oft-tiny-bf16"
+        };
+        assert_matches_reference(&out, name);
     }
 }
 
