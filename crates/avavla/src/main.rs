@@ -30,6 +30,8 @@ enum Command {
     Train(commands::TrainArgs),
     /// Merge a LoRA training checkpoint into a plain model checkpoint.
     Merge(commands::MergeArgs),
+    /// Write a checkpoint in OpenVLA-OFT's layout, for the reference PyTorch code.
+    Export(commands::ExportArgs),
     /// The built-in simulator.
     #[command(subcommand)]
     Sim(SimCommand),
@@ -81,6 +83,7 @@ fn main() -> anyhow::Result<()> {
         Command::Pretrain(args) => commands::pretrain(args),
         Command::Train(args) => commands::train(args),
         Command::Merge(args) => commands::merge(args),
+        Command::Export(args) => commands::export(args),
         Command::Sim(SimCommand::Demos(args)) => commands::demos(args),
         Command::Data(DataCommand::Info(args)) => commands::data_info(args),
         Command::Data(DataCommand::Check(args)) => commands::data_check(args),
