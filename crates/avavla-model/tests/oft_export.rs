@@ -16,6 +16,7 @@ use avavla_model::checkpoint::{init_model, save_checkpoint, varmap_tensors};
 use avavla_model::hf::export::{export, ExportOptions};
 use avavla_model::hf::weights::Step;
 use avavla_model::hf::{HfCheckpoint, HfOptions};
+use avavla_model::vit::unused_checkpoint_prefixes;
 use avavla_model::{
     CameraImage, EpisodeState, Observation, PromptTokenizer, StepOptions, VlaConfig, VlaModel,
 };
@@ -184,6 +185,7 @@ fn the_exported_fixture_loads_back_bit_for_bit() {
         );
         assert_eq!(report.platform, "LIBERO");
         assert!(report.missing.is_empty(), "{:?}", report.missing);
+        assert!(report.zero_filled.is_empty(), "{:?}", report.zero_filled);
         assert_eq!(
             out.join("model.safetensors.index.json").is_file(),
             shards > 1
@@ -212,13 +214,16 @@ fn the_exported_fixture_loads_back_bit_for_bit() {
 }
 
 /// The fixture as an avavla training run leaves it: avavla's layout (`config.toml`,
-/// `model.safetensors`, `tokenizer.json`), every weight moved off the bf16 grid.
+/// `model.safetensors`, `tokenizer.json`), without the tensors the model never runs (the
+/// trainer drops them), every weight moved off the bf16 grid.
 fn trained_here(dir: &Path) -> (VlaConfig, HashMap<String, Tensor>) {
     let ckpt = HfCheckpoint::open(&fixture(), &HfOptions::default()).unwrap();
+    let unused = unused_checkpoint_prefixes(&ckpt.cfg);
     let moved: HashMap<String, Tensor> = ckpt
         .tensors(&Device::Cpu)
         .unwrap()
         .into_iter()
+        .filter(|(k, _)| !unused.iter().any(|p| k.starts_with(p)))
         .map(|(k, t)| {
             let step = (t.abs().unwrap() * 1e-3).unwrap() + 1e-7;
             (k, (t + step.unwrap()).unwrap())
@@ -248,7 +253,33 @@ fn a_checkpoint_trained_here_exports_in_f32_exactly() {
     let report = export(&src, &out, &ExportOptions::default()).unwrap();
     assert_eq!((report.step, report.shards), (Step::Number(0), 1));
     assert!(out.join("tokenizer_config.json").is_file());
-    let (got_cfg, got) = tensors(&out);
+    let (got_cfg, mut got) = tensors(&out);
+    // What the trainer dropped is back, as zeros, and nothing else was added.
+    let (_, all) = tensors(&fixture());
+    let mut dropped: Vec<String> = all
+        .keys()
+        .filter(|k| !want.contains_key(*k))
+        .cloned()
+        .collect();
+    dropped.sort();
+    assert_eq!(report.zero_filled, dropped);
+    assert!(
+        dropped.iter().any(|n| n.contains("attn_pool"))
+            && dropped.iter().any(|n| n.contains("lm_head"))
+    );
+    for name in &dropped {
+        let t = got.remove(name).unwrap();
+        assert_eq!(t.dims(), all[name].dims(), "{name}");
+        assert_eq!(
+            t.abs()
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .to_scalar::<f32>()
+                .unwrap(),
+            0.0
+        );
+    }
     assert_eq!(
         VlaConfig {
             name: cfg.name.clone(),

@@ -209,6 +209,12 @@ pub fn export(args: ExportArgs) -> anyhow::Result<()> {
         args.dtype,
         report.platform
     );
+    if !report.zero_filled.is_empty() {
+        println!(
+            "{} tensors that no action depends on were not in the source and are zeros (the last ViT blocks, final norms, SigLIP's pooling head, lm_head)",
+            report.zero_filled.len()
+        );
+    }
     for name in &report.missing {
         println!(
             "warning: the source has no {name}; the reference needs it to unnormalise actions"

@@ -19,6 +19,10 @@
 //!   the proprio projector from the constants of one robot platform (`prismatic/vla/
 //!   constants.py`: chunk, action and proprio sizes of LIBERO, ALOHA or BRIDGE).
 //!
+//! Tensors the reference builds but no action depends on (the last ViT block, whose input
+//! is the features, the ViTs' final norms, SigLIP's pooling head, `lm_head`) are written as
+//! zeros when the source lacks them, as a checkpoint trained here does.
+//!
 //! Anything else is refused with what differs, before a file is written: the AVA module and
 //! the recurrent-state MLP (OpenVLA-OFT has no equivalent, and the file names the AVA-VLA
 //! release gives them are not known here, so none is invented), FiLM, a Qwen2 LLM, another
@@ -104,6 +108,10 @@ pub struct ExportReport {
     pub platform: &'static str,
     /// Files the reference reads that the source did not have (not written).
     pub missing: Vec<String>,
+    /// Tensors the reference builds but no action depends on (the last ViT blocks, the
+    /// ViTs' final norms and SigLIP's pooling head, `lm_head`), which the source did not
+    /// have and were written as zeros.
+    pub zero_filled: Vec<String>,
 }
 
 /// The source checkpoint (its config and tokenizer checked): config, every tensor (f32)
@@ -444,6 +452,70 @@ fn copy_if_present(src: &Path, dst: &Path, name: &str) -> Result<bool> {
     Ok(true)
 }
 
+/// Name and shape of every tensor the reference builds but avavla's model never runs: the
+/// last block of each ViT (features come from the one before; same shapes as block 0),
+/// the ViTs' final norms, SigLIP's attention-pool head and `lm_head`.
+fn unused_shapes(cfg: &VlaConfig, tensors: &HashMap<String, Tensor>) -> Vec<(String, Vec<usize>)> {
+    let mut out = Vec::new();
+    for (v, prefix) in cfg.vision.iter().zip(BRANCH_PREFIXES) {
+        let first = format!("{prefix}.blocks.0.");
+        let last = format!("{prefix}.blocks.{}.", v.layers - 1);
+        for (name, t) in tensors {
+            if let Some(rest) = name.strip_prefix(&first) {
+                out.push((format!("{last}{rest}"), t.dims().to_vec()));
+            }
+        }
+        let (d, m) = (v.hidden, v.mlp_hidden);
+        out.push((format!("{prefix}.norm.weight"), vec![d]));
+        out.push((format!("{prefix}.norm.bias"), vec![d]));
+        if v.kind == VitKind::Siglip {
+            let pool: [(&str, &[usize]); 13] = [
+                ("latent", &[1, 1, d]),
+                ("q.weight", &[d, d]),
+                ("q.bias", &[d]),
+                ("kv.weight", &[2 * d, d]),
+                ("kv.bias", &[2 * d]),
+                ("proj.weight", &[d, d]),
+                ("proj.bias", &[d]),
+                ("norm.weight", &[d]),
+                ("norm.bias", &[d]),
+                ("mlp.fc1.weight", &[m, d]),
+                ("mlp.fc1.bias", &[m]),
+                ("mlp.fc2.weight", &[d, m]),
+                ("mlp.fc2.bias", &[d]),
+            ];
+            out.extend(
+                pool.iter()
+                    .map(|(n, s)| (format!("{prefix}.attn_pool.{n}"), s.to_vec())),
+            );
+        }
+    }
+    out.push((
+        "language_model.lm_head.weight".to_string(),
+        vec![cfg.llm.vocab_size, cfg.llm.hidden],
+    ));
+    out
+}
+
+/// Adds zeros for the [`unused_shapes`] the source lacks (a checkpoint trained here keeps
+/// none of them: the trainer drops what the model does not run), so that the reference
+/// finds every tensor it builds and this loader counts the ViT blocks right; the names
+/// added, sorted. The values never reach an action.
+fn fill_unused(cfg: &VlaConfig, tensors: &mut HashMap<String, Tensor>) -> Result<Vec<String>> {
+    let mut added = Vec::new();
+    for (name, shape) in unused_shapes(cfg, tensors) {
+        if !tensors.contains_key(&name) {
+            tensors.insert(
+                name.clone(),
+                Tensor::zeros(shape, DType::F32, &Device::Cpu)?,
+            );
+            added.push(name);
+        }
+    }
+    added.sort();
+    Ok(added)
+}
+
 /// The merged model's tensors, and each component's (keys as DDP saves them: `module.` +
 /// the name inside the component), in the dtypes they are written in.
 type Split<'a> = (BTreeMap<&'a str, Tensor>, Vec<Vec<(String, Tensor)>>);
@@ -503,7 +575,9 @@ pub fn export(src: &Path, out: &Path, opts: &ExportOptions) -> Result<ExportRepo
         )));
     };
     let step = source.step;
-    let (merged, components) = split(&source.tensors, opts.dtype)?;
+    let mut tensors = source.tensors;
+    let zero_filled = fill_unused(&source.cfg, &mut tensors)?;
+    let (merged, components) = split(&tensors, opts.dtype)?;
     let norm_stats = match std::fs::read_to_string(src.join(STATISTICS_FILE)) {
         Ok(text) => serde_json::from_str(&text)
             .map_err(|e| error(src, format!("{STATISTICS_FILE}: {e}")))?,
@@ -539,8 +613,9 @@ pub fn export(src: &Path, out: &Path, opts: &ExportOptions) -> Result<ExportRepo
     Ok(ExportReport {
         step,
         shards,
-        tensors: source.tensors.len(),
+        tensors: tensors.len(),
         platform,
         missing,
+        zero_filled,
     })
 }
