@@ -9,6 +9,8 @@
 //! proprio, and the actions (normalised and in robot units) within 1e-4.
 //! `tests/fixtures/oft-corrupt` holds state dicts the loader must refuse.
 
+mod oft_fixture;
+
 use std::path::{Path, PathBuf};
 
 use avavla_data::DatasetStatistics;
@@ -18,15 +20,12 @@ use avavla_model::hf::{HfCheckpoint, HfOptions};
 use avavla_model::vit::pixel_mean_std;
 use avavla_model::{CameraImage, EpisodeState, Observation, StepOptions, VlaModel};
 use candle_core::{Device, Tensor};
+use oft_fixture::{fixture, png};
 use serde::Deserialize;
 
 /// The issue asks for 1e-4; measured here 2.9e-6. A tighter bound keeps the test able to
 /// fail on small mistakes: with SigLIP's GELU in its tanh form the actions differ by 8.8e-5.
 const TOLERANCE: f32 = 2e-5;
-
-fn fixture() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/oft-tiny")
-}
 
 fn corrupt(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -60,18 +59,6 @@ struct RefActions {
 fn reference() -> Reference {
     let text = std::fs::read_to_string(fixture().join("reference.json")).unwrap();
     serde_json::from_str(&text).unwrap()
-}
-
-fn png(name: &str) -> CameraImage {
-    let img = image::open(fixture().join("observations").join(name))
-        .unwrap()
-        .to_rgb8();
-    CameraImage {
-        width: img.width() as usize,
-        height: img.height() as usize,
-        channels: 3,
-        pixels: img.into_raw(),
-    }
 }
 
 fn max_diff(a: &[Vec<f32>], b: &[Vec<f32>]) -> f32 {

@@ -9,6 +9,8 @@
 //! exports (`tests/fixtures/oft-export-check.json`; the exports are deterministic, so
 //! they are made again here) are compared with ours here.
 
+mod oft_fixture;
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 
@@ -21,11 +23,8 @@ use avavla_model::{
     CameraImage, EpisodeState, Observation, PromptTokenizer, StepOptions, VlaConfig, VlaModel,
 };
 use candle_core::{DType, Device, Tensor};
+use oft_fixture::{fixture, png};
 use serde::Deserialize;
-
-fn fixture() -> PathBuf {
-    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/oft-tiny")
-}
 
 fn tensors(dir: &Path) -> (VlaConfig, HashMap<String, Tensor>) {
     let ckpt = HfCheckpoint::open(dir, &HfOptions::default()).unwrap();
@@ -61,18 +60,6 @@ struct RefObservation {
     instruction: String,
     center_crop: bool,
     proprio_normalized: Vec<f32>,
-}
-
-fn png(name: &str) -> CameraImage {
-    let img = image::open(fixture().join("observations").join(name))
-        .unwrap()
-        .to_rgb8();
-    CameraImage {
-        width: img.width() as usize,
-        height: img.height() as usize,
-        channels: 3,
-        pixels: img.into_raw(),
-    }
 }
 
 /// The normalised action chunks of `dir` for the fixture's observations (each with its
