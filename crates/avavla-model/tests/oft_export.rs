@@ -19,9 +19,7 @@ use avavla_model::hf::export::{export, ExportOptions};
 use avavla_model::hf::weights::Step;
 use avavla_model::hf::{HfCheckpoint, HfOptions};
 use avavla_model::vit::unused_checkpoint_prefixes;
-use avavla_model::{
-    CameraImage, EpisodeState, Observation, PromptTokenizer, StepOptions, VlaConfig, VlaModel,
-};
+use avavla_model::{EpisodeState, Observation, PromptTokenizer, StepOptions, VlaConfig, VlaModel};
 use candle_core::{DType, Device, Tensor};
 use oft_fixture::{fixture, png};
 use serde::Deserialize;
