@@ -6,9 +6,10 @@
 //! gradients. Each op here picks, per call, from `Tensor::track_op` (so there is one model
 //! code path for both): outside an autodiff graph (inference) candle's fused kernel; inside
 //! one on the CPU in f32 (training here) a kernel of [`kernels`] with a backward of its
-//! own; inside one elsewhere (CUDA) the composite, differentiable form. Every matrix
-//! product goes through [`matmul`], which adds its 2*m*n*k FLOPs to a process-wide
-//! counter: `bench` reports FLOPs measured from the shapes actually run (pruned sequences
+//! own; inside one elsewhere (CUDA) the composite, differentiable form. In a CPU graph, a
+//! linear layer and attention's scores-to-probabilities are single kernels too (see
+//! `kernels::matmul`). Every matrix product goes through [`matmul`] or counts itself,
+//! adding its 2*m*n*k FLOPs to a process-wide counter: `bench` reports FLOPs measured from the shapes actually run (pruned sequences
 //! included), not from a separate formula.
 
 use std::sync::atomic::{AtomicU64, Ordering};
@@ -29,9 +30,13 @@ pub fn flops_so_far() -> u64 {
 /// Batched matrix product `a @ b` over matching (or broadcast) leading dimensions.
 pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     let out = a.broadcast_matmul(b)?;
-    let k = a.dim(D::Minus1)? as u64;
-    FLOPS.fetch_add(2 * out.elem_count() as u64 * k, Ordering::Relaxed);
+    count_flops(out.elem_count(), a.dim(D::Minus1)?);
     Ok(out)
+}
+
+/// Adds the 2 * outputs * k FLOPs of a matrix product to [`flops_so_far`].
+fn count_flops(outputs: usize, k: usize) {
+    FLOPS.fetch_add(2 * (outputs * k) as u64, Ordering::Relaxed);
 }
 
 /// Init of freshly created embedding tables and prefix tokens: N(0, 0.02), as HF/timm.
@@ -130,10 +135,17 @@ impl Module for Linear {
         let in_dim = dims[dims.len() - 1];
         let rows: usize = dims[..dims.len() - 1].iter().product();
         let x2 = x.reshape((rows, in_dim))?;
-        let y = matmul(&x2, &self.weight.t()?)?;
-        let y = match &self.bias {
-            Some(b) => broadcast_add(&y, b)?,
-            None => y,
+        let mut inputs = vec![&x2, &self.weight];
+        inputs.extend(&self.bias);
+        let y = if in_kernel_graph(&inputs) {
+            count_flops(rows * self.weight.dim(0)?, in_dim);
+            kernels::linear(&x2, &self.weight, self.bias.as_ref())?
+        } else {
+            let y = matmul(&x2, &self.weight.t()?)?;
+            match &self.bias {
+                Some(b) => broadcast_add(&y, b)?,
+                None => y,
+            }
         };
         let mut out_dims = dims[..dims.len() - 1].to_vec();
         out_dims.push(self.weight.dim(0)?);
@@ -234,7 +246,7 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
 
 /// `act(x)` elementwise.
 pub fn activation(x: &Tensor, act: Activation) -> Result<Tensor> {
-    if x.track_op() && kernels::supported(&[x]) {
+    if in_kernel_graph(&[x]) {
         return kernels::activation(x, act);
     }
     match act {
@@ -247,7 +259,13 @@ pub fn activation(x: &Tensor, act: Activation) -> Result<Tensor> {
 /// Whether a broadcast of `a` and `b` runs as a kernel of [`kernels`]: in a graph, on the
 /// CPU in f32, `b` broadcast to `a`'s shape.
 fn broadcast_kernel(a: &Tensor, b: &Tensor) -> bool {
-    (a.track_op() || b.track_op()) && kernels::supported(&[a, b]) && kernels::broadcasts_to(a, b)
+    in_kernel_graph(&[a, b]) && kernels::broadcasts_to(a, b)
+}
+
+/// Whether an op over `inputs` is part of an autodiff graph that the kernels of
+/// [`kernels`] can run: some input is tracked, all are f32 on the CPU.
+fn in_kernel_graph(inputs: &[&Tensor]) -> bool {
+    inputs.iter().any(|t| t.track_op()) && kernels::supported(inputs)
 }
 
 /// `a + b`, `b` broadcast (candle's `broadcast_add`).
@@ -310,12 +328,32 @@ fn rope_composite(x: &Tensor, cos: &Tensor, sin: &Tensor) -> Result<Tensor> {
 /// `q`: (B, H, Lq, d); `k`, `v`: (B, H, Lk, d); `bias`: broadcastable to (B, H, Lq, Lk).
 pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, bias: Option<&Tensor>) -> Result<Tensor> {
     let scale = 1.0 / (q.dim(D::Minus1)? as f64).sqrt();
-    let scores = (matmul(&q.contiguous()?, &k.t()?.contiguous()?)? * scale)?;
-    let scores = match bias {
-        Some(b) => broadcast_add(&scores, b)?,
-        None => scores,
+    let probs = if fused_scores(q, k, bias)? {
+        let (b, h, lq, d) = q.dims4()?;
+        count_flops(b * h * lq * k.dim(2)?, d);
+        kernels::attention_probs(q, k, bias, scale)?
+    } else {
+        let scores = (matmul(&q.contiguous()?, &k.t()?.contiguous()?)? * scale)?;
+        let scores = match bias {
+            Some(b) => broadcast_add(&scores, b)?,
+            None => scores,
+        };
+        softmax_last_dim(&scores)?
     };
-    matmul(&softmax_last_dim(&scores)?, &v.contiguous()?)
+    matmul(&probs, &v.contiguous()?)
+}
+
+/// Whether attention's scores run as one kernel ([`kernels::attention_probs`]): in a
+/// graph, on the CPU in f32, (B, H, L, d) inputs and a rank-4 bias that broadcasts to the
+/// scores.
+fn fused_scores(q: &Tensor, k: &Tensor, bias: Option<&Tensor>) -> Result<bool> {
+    let mut inputs = vec![q, k];
+    inputs.extend(bias);
+    if !in_kernel_graph(&inputs) || q.rank() != 4 || k.rank() != 4 {
+        return Ok(false);
+    }
+    let scores = [q.dim(0)?, q.dim(1)?, q.dim(2)?, k.dim(2)?];
+    Ok(bias.is_none_or(|b| b.rank() == 4 && kernels::shape_broadcasts_to(&scores, b.dims())))
 }
 
 /// Splits (B, L, H * d) into (B, H, L, d).
@@ -532,6 +570,52 @@ mod tests {
                 tol,
             );
         }
+    }
+
+    #[test]
+    fn linear_matches_the_composite() {
+        let (x, w, b) = (var(&[6, 5], 12), var(&[3, 5], 13), var(&[3], 14));
+        let composite = |t: &[&Tensor]| {
+            let y = t[0].matmul(&t[1].t()?)?;
+            t.get(2).map_or(Ok(y.clone()), |b| y.broadcast_add(b))
+        };
+        check(
+            &[x.clone(), w.clone(), b],
+            |t| kernels::linear(t[0], t[1], Some(t[2])),
+            composite,
+            1e-5,
+        );
+        check(
+            &[x, w],
+            |t| kernels::linear(t[0], t[1], None),
+            composite,
+            1e-5,
+        );
+    }
+
+    #[test]
+    fn attention_probs_match_the_composite() {
+        // The LLM's bias (B, 1, L, L), one broadcast over all but the keys, and none.
+        let (q, k) = (var(&[2, 3, 5, 4], 15), var(&[2, 3, 7, 4], 16));
+        let composite = |t: &[&Tensor]| {
+            let s = (t[0].matmul(&t[1].t()?)? * 0.5)?;
+            let s = t.get(2).map_or(Ok(s.clone()), |b| s.broadcast_add(b))?;
+            candle_nn::ops::softmax(&s, D::Minus1)
+        };
+        for bias in [var(&[2, 1, 5, 7], 17), var(&[1, 1, 1, 7], 18)] {
+            check(
+                &[q.clone(), k.clone(), bias],
+                |t| kernels::attention_probs(t[0], t[1], Some(t[2]), 0.5),
+                composite,
+                1e-5,
+            );
+        }
+        check(
+            &[q, k],
+            |t| kernels::attention_probs(t[0], t[1], None, 0.5),
+            composite,
+            1e-5,
+        );
     }
 
     #[test]

@@ -14,6 +14,9 @@ use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Res
 use candle_core::{DType, Tensor};
 use std::f32::consts::FRAC_1_SQRT_2;
 
+mod matmul;
+pub use matmul::{attention_probs, linear};
+
 /// Whether the kernels here can run on all of `ts`: f32 tensors on the CPU.
 pub fn supported(ts: &[&Tensor]) -> bool {
     ts.iter()
@@ -51,18 +54,8 @@ impl CustomOp1 for Softmax {
     }
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
-        let x = data(s, l, self.name())?;
-        let mut y = x.to_vec();
-        for row in y.chunks_mut(last_dim(l)) {
-            let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-            let mut sum = 0.0;
-            for v in row.iter_mut() {
-                *v = (*v - max).exp();
-                sum += *v;
-            }
-            let inv = 1.0 / sum;
-            row.iter_mut().for_each(|v| *v *= inv);
-        }
+        let mut y = data(s, l, self.name())?.to_vec();
+        softmax_rows(&mut y, last_dim(l));
         Ok(out(y, l.shape()))
     }
 
@@ -70,6 +63,20 @@ impl CustomOp1 for Softmax {
         Ok(Some(
             y.apply_op2_no_bwd(&g.contiguous()?, &Backward::Softmax)?,
         ))
+    }
+}
+
+/// Softmax in place over each row of `n` of `y`.
+fn softmax_rows(y: &mut [f32], n: usize) {
+    for row in y.chunks_mut(n) {
+        let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
+        let mut sum = 0.0;
+        for v in row.iter_mut() {
+            *v = (*v - max).exp();
+            sum += *v;
+        }
+        let inv = 1.0 / sum;
+        row.iter_mut().for_each(|v| *v *= inv);
     }
 }
 
@@ -307,20 +314,24 @@ impl CustomOp3 for Rope {
 
 /// `a + b` where `b` broadcasts to `a`'s shape.
 pub fn broadcast_add(a: &Tensor, b: &Tensor) -> Result<Tensor> {
-    let op = Broadcast::new(a, b, false)?;
+    let op = Broadcast::new(a.shape(), b.shape(), false)?;
     a.contiguous()?.apply_op2(&b.contiguous()?, op)
 }
 
 /// `a * b` where `b` broadcasts to `a`'s shape.
 pub fn broadcast_mul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
-    let op = Broadcast::new(a, b, true)?;
+    let op = Broadcast::new(a.shape(), b.shape(), true)?;
     a.contiguous()?.apply_op2(&b.contiguous()?, op)
 }
 
 /// Whether `b` broadcasts to exactly `a`'s shape, `a` not a scalar (the kernels'
 /// precondition: they run over `a`'s rows).
 pub fn broadcasts_to(a: &Tensor, b: &Tensor) -> bool {
-    let (ad, bd) = (a.dims(), b.dims());
+    shape_broadcasts_to(a.dims(), b.dims())
+}
+
+/// [`broadcasts_to`] on dimensions.
+pub fn shape_broadcasts_to(ad: &[usize], bd: &[usize]) -> bool {
     !ad.is_empty()
         && bd.len() <= ad.len()
         && bd
@@ -342,8 +353,8 @@ struct Broadcast {
 }
 
 impl Broadcast {
-    fn new(a: &Tensor, b: &Tensor, mul: bool) -> Result<Self> {
-        if !broadcasts_to(a, b) {
+    fn new(a: &Shape, b: &Shape, mul: bool) -> Result<Self> {
+        if !shape_broadcasts_to(a.dims(), b.dims()) {
             bail!("broadcast of {:?} to {:?}", b.dims(), a.dims());
         }
         let dims = a.dims().to_vec();
@@ -360,7 +371,7 @@ impl Broadcast {
             mul,
             dims,
             strides,
-            b_shape: b.shape().clone(),
+            b_shape: b.clone(),
         })
     }
 

@@ -1,0 +1,359 @@
+//! Matrix products fused with their neighbours, each one node of the autodiff graph: a
+//! linear layer with its bias, and attention's scores with their scale, additive bias and
+//! softmax.
+//!
+//! Why: candle records a linear layer as `reshape`, `t`, `matmul` and the bias add, and
+//! attention's scores as two `contiguous` copies, `matmul`, the scale, the bias add and
+//! the softmax; its backward zero-fills and adds a gradient buffer for every input of every
+//! node, on the (B, H, L, L) score tensors the largest of the step (perf on the
+//! quickstart's training step: this bookkeeping was about a fifth of the time). The forward
+//! passes here call `gemm`, candle's own GEMM, with the bias written into the destination
+//! first; the backward passes are candle matrix products of the saved inputs.
+
+use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
+use gemm::Parallelism;
+
+use super::{data, out, softmax_rows, Backward, Broadcast};
+
+/// A strided matrix for [`gemm_into`]: element (i, j) is `data[i * rs + j * cs]`.
+#[derive(Clone, Copy)]
+struct View<'a> {
+    data: &'a [f32],
+    rs: usize,
+    cs: usize,
+}
+
+impl View<'_> {
+    /// Whether every element of a `rows` x `cols` matrix lies inside `data`.
+    fn covers(&self, rows: usize, cols: usize) -> bool {
+        rows == 0 || cols == 0 || (rows - 1) * self.rs + (cols - 1) * self.cs < self.data.len()
+    }
+}
+
+/// `dst = scale * lhs @ rhs` (`accumulate`: `dst += ...`) for a contiguous (m, n) `dst`,
+/// an (m, k) `lhs` and a (k, n) `rhs`, on candle's thread count.
+fn gemm_into(
+    dst: &mut [f32],
+    (m, n, k): (usize, usize, usize),
+    lhs: View,
+    rhs: View,
+    scale: f32,
+    accumulate: bool,
+) -> Result<()> {
+    if dst.len() != m * n || !lhs.covers(m, k) || !rhs.covers(k, n) {
+        bail!("gemm: operands do not cover an ({m}, {k}) x ({k}, {n}) product");
+    }
+    let threads = candle_core::utils::get_num_threads();
+    let parallelism = if threads > 1 {
+        Parallelism::Rayon(threads)
+    } else {
+        Parallelism::None
+    };
+    // SAFETY: the checks above keep every index gemm forms inside the three slices, and
+    // `dst` is borrowed mutably, so it aliases neither operand.
+    unsafe {
+        gemm::gemm(
+            m,
+            n,
+            k,
+            dst.as_mut_ptr(),
+            1,
+            n as isize,
+            accumulate,
+            lhs.data.as_ptr(),
+            lhs.cs as isize,
+            lhs.rs as isize,
+            rhs.data.as_ptr(),
+            rhs.cs as isize,
+            rhs.rs as isize,
+            1.0,
+            scale,
+            false,
+            false,
+            false,
+            parallelism,
+        );
+    }
+    Ok(())
+}
+
+// ---------------------------------------------------------------- linear
+
+/// `x W^T + b` for `x` (rows, in), `w` (out, in) and `b` (out): PyTorch's `nn.Linear`.
+pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
+    let (x, w) = (x.contiguous()?, w.contiguous()?);
+    match b {
+        Some(b) => x.apply_op3(&w, &b.contiguous()?, LinearOp),
+        None => x.apply_op2(&w, LinearOp),
+    }
+}
+
+struct LinearOp;
+
+impl LinearOp {
+    const NAME: &'static str = "avavla-linear";
+
+    fn forward(
+        (x, lx): (&[f32], &Layout),
+        (w, lw): (&[f32], &Layout),
+        b: Option<&[f32]>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (&[rows, inputs], &[outputs, w_inputs]) = (lx.dims(), lw.dims()) else {
+            bail!(
+                "{}: expects 2-D x and w, got {:?} and {:?}",
+                Self::NAME,
+                lx.dims(),
+                lw.dims()
+            );
+        };
+        if inputs != w_inputs || b.is_some_and(|b| b.len() != outputs) {
+            bail!(
+                "{}: x {:?}, w {:?} and a bias of {:?} do not fit",
+                Self::NAME,
+                lx.dims(),
+                lw.dims(),
+                b.map(|b| b.len())
+            );
+        }
+        let mut y = match b {
+            Some(b) => b.repeat(rows),
+            None => vec![0f32; rows * outputs],
+        };
+        let x = View {
+            data: x,
+            rs: inputs,
+            cs: 1,
+        };
+        let wt = View {
+            data: w,
+            rs: 1,
+            cs: inputs,
+        };
+        gemm_into(&mut y, (rows, outputs, inputs), x, wt, 1.0, b.is_some())?;
+        Ok(out(y, &Shape::from((rows, outputs))))
+    }
+
+    /// (dx, dw) = (g W, g^T x), outside the graph (as every backward pass here).
+    fn grads(x: &Tensor, w: &Tensor, g: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (x, w, g) = (x.detach(), w.detach(), g.detach().contiguous()?);
+        Ok((g.matmul(&w)?, g.t()?.matmul(&x)?))
+    }
+}
+
+impl CustomOp2 for LinearOp {
+    fn name(&self) -> &'static str {
+        Self::NAME
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, w) = (data(s1, l1, Self::NAME)?, data(s2, l2, Self::NAME)?);
+        Self::forward((x, l1), (w, l2), None)
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        _y: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw) = Self::grads(x, w, g)?;
+        Ok((Some(dx), Some(dw)))
+    }
+}
+
+impl CustomOp3 for LinearOp {
+    fn name(&self) -> &'static str {
+        Self::NAME
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (x, w) = (data(s1, l1, Self::NAME)?, data(s2, l2, Self::NAME)?);
+        Self::forward((x, l1), (w, l2), Some(data(s3, l3, Self::NAME)?))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        b: &Tensor,
+        _y: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let (dx, dw) = Self::grads(x, w, g)?;
+        // db, the sum of g's rows, by the broadcast kernel (candle's sum over dimension 0
+        // walks the rows element by element: 8 % of the training step in perf).
+        let g = g.contiguous()?;
+        let db = g.apply_op2_no_bwd(
+            &g,
+            &Backward::BroadcastOperand(Broadcast::new(g.shape(), b.shape(), false)?),
+        )?;
+        Ok((Some(dx), Some(dw), Some(db)))
+    }
+}
+
+// ---------------------------------------------------------------- attention scores
+
+/// `softmax(q k^T * scale + bias)` over the last dimension for `q` (B, H, Lq, d), `k`
+/// (B, H, Lk, d) and a `bias` that broadcasts to (B, H, Lq, Lk).
+pub fn attention_probs(
+    q: &Tensor,
+    k: &Tensor,
+    bias: Option<&Tensor>,
+    scale: f64,
+) -> Result<Tensor> {
+    let op = Scores {
+        scale: scale as f32,
+    };
+    let (q, k) = (q.contiguous()?, k.contiguous()?);
+    match bias {
+        Some(b) => q.apply_op3(&k, &b.contiguous()?, op),
+        None => q.apply_op2(&k, op),
+    }
+}
+
+#[derive(Clone, Copy)]
+struct Scores {
+    scale: f32,
+}
+
+impl Scores {
+    const NAME: &'static str = "avavla-attention-probs";
+
+    fn forward(
+        &self,
+        (q, lq): (&[f32], &Layout),
+        (k, lk): (&[f32], &Layout),
+        bias: Option<(&[f32], &Layout)>,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (&[b, h, len_q, d], &[kb, kh, len_k, kd]) = (lq.dims(), lk.dims()) else {
+            bail!(
+                "{}: expects (B, H, L, d) q and k, got {:?} and {:?}",
+                Self::NAME,
+                lq.dims(),
+                lk.dims()
+            );
+        };
+        if (kb, kh, kd) != (b, h, d) {
+            bail!(
+                "{}: q {:?} and k {:?} do not fit",
+                Self::NAME,
+                lq.dims(),
+                lk.dims()
+            );
+        }
+        let shape = Shape::from((b, h, len_q, len_k));
+        let mut p = vec![0f32; shape.elem_count()];
+        if let Some((bias, lb)) = bias {
+            Broadcast::new(&shape, lb.shape(), false)?.for_rows(|row, off, stride| {
+                let dst = &mut p[row * len_k..(row + 1) * len_k];
+                match stride {
+                    0 => dst.fill(bias[off]),
+                    _ => dst.copy_from_slice(&bias[off..off + len_k]),
+                }
+            });
+        }
+        let (q_size, k_size) = (len_q * d, len_k * d);
+        for (i, p) in p.chunks_mut(len_q * len_k).enumerate() {
+            let q = View {
+                data: &q[i * q_size..(i + 1) * q_size],
+                rs: d,
+                cs: 1,
+            };
+            let kt = View {
+                data: &k[i * k_size..(i + 1) * k_size],
+                rs: 1,
+                cs: d,
+            };
+            gemm_into(p, (len_q, len_k, d), q, kt, self.scale, bias.is_some())?;
+        }
+        softmax_rows(&mut p, len_k);
+        Ok(out(p, &shape))
+    }
+
+    /// (dq, dk, ds) from the probabilities `p` and their gradient `g`, where ds is the
+    /// gradient of the scores before the scale (the bias's, before its broadcast).
+    fn grads(&self, q: &Tensor, k: &Tensor, p: &Tensor, g: &Tensor) -> Result<[Tensor; 3]> {
+        let (q, k) = (q.detach(), k.detach());
+        let ds = p.apply_op2_no_bwd(&g.contiguous()?, &Backward::Softmax)?;
+        let scale = f64::from(self.scale);
+        let dq = (ds.matmul(&k)? * scale)?;
+        let dk = (ds.transpose(2, 3)?.matmul(&q)? * scale)?;
+        Ok([dq, dk, ds])
+    }
+}
+
+impl CustomOp2 for Scores {
+    fn name(&self) -> &'static str {
+        Self::NAME
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (q, k) = (data(s1, l1, Self::NAME)?, data(s2, l2, Self::NAME)?);
+        self.forward((q, l1), (k, l2), None)
+    }
+
+    fn bwd(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        p: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let [dq, dk, _] = self.grads(q, k, p, g)?;
+        Ok((Some(dq), Some(dk)))
+    }
+}
+
+impl CustomOp3 for Scores {
+    fn name(&self) -> &'static str {
+        Self::NAME
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (q, k) = (data(s1, l1, Self::NAME)?, data(s2, l2, Self::NAME)?);
+        self.forward((q, l1), (k, l2), Some((data(s3, l3, Self::NAME)?, l3)))
+    }
+
+    fn bwd(
+        &self,
+        q: &Tensor,
+        k: &Tensor,
+        bias: &Tensor,
+        p: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let [dq, dk, ds] = self.grads(q, k, p, g)?;
+        let reduce = Backward::BroadcastOperand(Broadcast::new(ds.shape(), bias.shape(), false)?);
+        let dbias = ds.apply_op2_no_bwd(&ds, &reduce)?;
+        Ok((Some(dq), Some(dk), Some(dbias)))
+    }
+}
