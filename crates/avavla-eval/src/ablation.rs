@@ -43,15 +43,17 @@ impl Plan {
             }
         } else {
             // Sized for the budget on 2 cores: two variants train side by side at about
-            // 3.6 (full) to 4.0 (OFT) steps per second each under Muon with the training
-            // kernels of `avavla_model::ops::kernels` (2.0 to 2.8 before them). 4,000
+            // 3.9 (full) to 4.3 (OFT) steps per second each under Muon with the training
+            // kernels of `avavla_model::ops::kernels`, the fused linear and attention
+            // ones included (3.4 to 3.8 before those, 2.0 to 2.8 before any). 4,000
             // episodes (about 100,000 frames, written in 10 s): fine-tuned from an
             // experimental base on 700 episodes the OFT variant reached mdp 16.7 %, on
             // 4,000 31.7 %; from the committed base, 1,600 steps instead of 800 took the
-            // full model's memory rate from 15 % to 65-76 % (one run each; README).
+            // full model's memory rate from 15 % to 65-76 %, 3,200 to 100 % and its mdp
+            // rate to 81.7 % (one run each; README). 2,200 is what fits in 20 minutes.
             Plan {
                 demo_episodes: 4000,
-                train_steps: 1600,
+                train_steps: 2200,
                 batch_size: 4,
                 eval_episodes_per_task: 20,
                 prune_episodes_per_task: 10,
