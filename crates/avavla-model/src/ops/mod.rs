@@ -134,18 +134,16 @@ impl Module for Linear {
         let dims = x.dims();
         let in_dim = dims[dims.len() - 1];
         let rows: usize = dims[..dims.len() - 1].iter().product();
-        let x2 = x.reshape((rows, in_dim))?;
-        let mut inputs = vec![&x2, &self.weight];
+        let mut inputs = vec![x, &self.weight];
         inputs.extend(&self.bias);
-        let y = if in_kernel_graph(&inputs) {
+        if in_kernel_graph(&inputs) {
             count_flops(rows * self.weight.dim(0)?, in_dim);
-            kernels::linear(&x2, &self.weight, self.bias.as_ref())?
-        } else {
-            let y = matmul(&x2, &self.weight.t()?)?;
-            match &self.bias {
-                Some(b) => broadcast_add(&y, b)?,
-                None => y,
-            }
+            return kernels::linear(x, &self.weight, self.bias.as_ref());
+        }
+        let y = matmul(&x.reshape((rows, in_dim))?, &self.weight.t()?)?;
+        let y = match &self.bias {
+            Some(b) => broadcast_add(&y, b)?,
+            None => y,
         };
         let mut out_dims = dims[..dims.len() - 1].to_vec();
         out_dims.push(self.weight.dim(0)?);
@@ -574,9 +572,10 @@ mod tests {
 
     #[test]
     fn linear_matches_the_composite() {
-        let (x, w, b) = (var(&[6, 5], 12), var(&[3, 5], 13), var(&[3], 14));
+        // x with leading dimensions (2, 3): they are rows of the one product.
+        let (x, w, b) = (var(&[2, 3, 5], 12), var(&[3, 5], 13), var(&[3], 14));
         let composite = |t: &[&Tensor]| {
-            let y = t[0].matmul(&t[1].t()?)?;
+            let y = t[0].broadcast_matmul(&t[1].t()?)?;
             t.get(2).map_or(Ok(y.clone()), |b| y.broadcast_add(b))
         };
         check(

@@ -79,7 +79,8 @@ fn gemm_into(
 
 // ---------------------------------------------------------------- linear
 
-/// `x W^T + b` for `x` (rows, in), `w` (out, in) and `b` (out): PyTorch's `nn.Linear`.
+/// `x W^T + b` over the last dimension of `x` (..., in), for `w` (out, in) and `b` (out):
+/// PyTorch's `nn.Linear`. Any leading dimensions are rows (no reshape nodes around it).
 pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
     let (x, w) = (x.contiguous()?, w.contiguous()?);
     match b {
@@ -98,14 +99,16 @@ impl LinearOp {
         (w, lw): (&[f32], &Layout),
         b: Option<&[f32]>,
     ) -> Result<(CpuStorage, Shape)> {
-        let (&[rows, inputs], &[outputs, w_inputs]) = (lx.dims(), lw.dims()) else {
+        let (Some((&inputs, lead)), &[outputs, w_inputs]) = (lx.dims().split_last(), lw.dims())
+        else {
             bail!(
-                "{}: expects 2-D x and w, got {:?} and {:?}",
+                "{}: expects x (..., in) and a 2-D w, got {:?} and {:?}",
                 Self::NAME,
                 lx.dims(),
                 lw.dims()
             );
         };
+        let rows = lead.iter().product::<usize>();
         if inputs != w_inputs || b.is_some_and(|b| b.len() != outputs) {
             bail!(
                 "{}: x {:?}, w {:?} and a bias of {:?} do not fit",
@@ -130,13 +133,18 @@ impl LinearOp {
             cs: inputs,
         };
         gemm_into(&mut y, (rows, outputs, inputs), x, wt, 1.0, b.is_some())?;
-        Ok(out(y, &Shape::from((rows, outputs))))
+        Ok(out(y, &Shape::from([lead, &[outputs]].concat())))
     }
 
-    /// (dx, dw) = (g W, g^T x), outside the graph (as every backward pass here).
-    fn grads(x: &Tensor, w: &Tensor, g: &Tensor) -> Result<(Tensor, Tensor)> {
-        let (x, w, g) = (x.detach(), w.detach(), g.detach().contiguous()?);
-        Ok((g.matmul(&w)?, g.t()?.matmul(&x)?))
+    /// (dx, dw) = (g W, g^T x) over the rows, outside the graph (as every backward pass
+    /// here); also g as (rows, out), for the bias's gradient.
+    fn grads(x: &Tensor, w: &Tensor, g: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+        let (outputs, inputs) = w.dims2()?;
+        let rows = x.elem_count() / inputs.max(1);
+        let x2 = x.detach().reshape((rows, inputs))?;
+        let g = g.detach().contiguous()?.reshape((rows, outputs))?;
+        let dx = g.matmul(&w.detach())?.reshape(x.shape())?;
+        Ok((dx, g.t()?.matmul(&x2)?, g))
     }
 }
 
@@ -163,7 +171,7 @@ impl CustomOp2 for LinearOp {
         _y: &Tensor,
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let (dx, dw) = Self::grads(x, w, g)?;
+        let (dx, dw, _) = Self::grads(x, w, g)?;
         Ok((Some(dx), Some(dw)))
     }
 }
@@ -194,10 +202,9 @@ impl CustomOp3 for LinearOp {
         _y: &Tensor,
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let (dx, dw) = Self::grads(x, w, g)?;
+        let (dx, dw, g) = Self::grads(x, w, g)?;
         // db, the sum of g's rows, by the broadcast kernel (candle's sum over dimension 0
         // walks the rows element by element: 8 % of the training step in perf).
-        let g = g.contiguous()?;
         let db = g.apply_op2_no_bwd(
             &g,
             &Backward::BroadcastOperand(Broadcast::new(g.shape(), b.shape(), false)?),
