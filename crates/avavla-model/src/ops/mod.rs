@@ -9,8 +9,8 @@
 //! own; inside one elsewhere (CUDA) the composite, differentiable form. In a CPU graph, a
 //! linear layer and attention's scores-to-probabilities are single kernels too (see
 //! `kernels::matmul`). Every matrix product goes through [`matmul`] or counts itself,
-//! adding its 2*m*n*k FLOPs to a process-wide counter: `bench` reports FLOPs measured from the shapes actually run (pruned sequences
-//! included), not from a separate formula.
+//! adding its 2*m*n*k FLOPs to a process-wide counter: `bench` reports FLOPs measured
+//! from the shapes actually run (pruned sequences included), not from a separate formula.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 
