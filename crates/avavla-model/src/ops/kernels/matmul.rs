@@ -264,16 +264,20 @@ impl Scores {
             );
         }
         let shape = Shape::from((b, h, len_q, len_k));
-        let mut p = vec![0f32; shape.elem_count()];
-        if let Some((bias, lb)) = bias {
-            Broadcast::new(&shape, lb.shape(), false)?.for_rows(|row, off, stride| {
-                let dst = &mut p[row * len_k..(row + 1) * len_k];
-                match stride {
-                    0 => dst.fill(bias[off]),
-                    _ => dst.copy_from_slice(&bias[off..off + len_k]),
-                }
-            });
-        }
+        // The scores start as the bias, row by row in order (no zero-fill first), or zero.
+        let mut p = match bias {
+            Some((bias, lb)) => {
+                let mut p = Vec::with_capacity(shape.elem_count());
+                Broadcast::new(&shape, lb.shape(), false)?.for_rows(
+                    |_, off, stride| match stride {
+                        0 => p.extend(std::iter::repeat_n(bias[off], len_k)),
+                        _ => p.extend_from_slice(&bias[off..off + len_k]),
+                    },
+                );
+                p
+            }
+            None => vec![0f32; shape.elem_count()],
+        };
         let (q_size, k_size) = (len_q * d, len_k * d);
         for (i, p) in p.chunks_mut(len_q * len_k).enumerate() {
             let q = View {
