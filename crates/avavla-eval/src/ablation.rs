@@ -25,6 +25,10 @@ pub const VARIANTS: [(&str, bool, bool); 4] = [
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct Plan {
     pub demo_episodes: usize,
+    /// Tasks that get more demonstration episodes than the others (see
+    /// [`DEMO_TASK_WEIGHTS`]); written to the report as `{task: weight}`.
+    #[serde(serialize_with = "as_map")]
+    pub demo_task_weights: &'static [(&'static str, usize)],
     pub train_steps: usize,
     pub batch_size: usize,
     pub eval_episodes_per_task: usize,
@@ -36,6 +40,7 @@ impl Plan {
         if quick {
             Plan {
                 demo_episodes: 14,
+                demo_task_weights: &DEMO_TASK_WEIGHTS,
                 train_steps: 4,
                 batch_size: 2,
                 eval_episodes_per_task: 2,
@@ -53,6 +58,7 @@ impl Plan {
             // rate to 81.7 % (one run each; README). 2,200 is what fits in 20 minutes.
             Plan {
                 demo_episodes: 4000,
+                demo_task_weights: &DEMO_TASK_WEIGHTS,
                 train_steps: 2200,
                 batch_size: 4,
                 eval_episodes_per_task: 20,
@@ -60,6 +66,21 @@ impl Plan {
             }
         }
     }
+}
+
+/// The demonstration mix: pick_place, the one long task of the mdp suite (grasp a 5 cm
+/// block to within 2 cm, carry it, release it over the named bowl), gets three times the
+/// episodes of each other task, so a third of the training windows. With the default
+/// plan's 2,200 steps and one episode per task it reached 0-15 % for every variant while
+/// the other mdp tasks reached 90-100 %; with this mix 60 % (full) and 75 % (OFT), one
+/// run each (README). The same data for every variant.
+pub const DEMO_TASK_WEIGHTS: [(&str, usize); 1] = [("pick_place", 3)];
+
+fn as_map<S: serde::Serializer>(
+    weights: &&'static [(&'static str, usize)],
+    s: S,
+) -> Result<S::Ok, S::Error> {
+    s.collect_map(weights.iter().copied())
 }
 
 /// The training recipe every variant shares: a fine-tune of the pretrained base `base`

@@ -22,7 +22,7 @@ use indicatif::{ProgressBar, ProgressStyle};
 
 use crate::ablation::{train_config, Plan, PRESET, PRUNE_RATIOS, VARIANTS};
 use crate::closed_loop::{evaluate, EvalOptions, SuiteResult, EVAL_SEED_BASE};
-use crate::demos::write_demos;
+use crate::demos::{task_cycle, write_demos};
 use crate::report::{self, PruneRow, Report, TrainingRow};
 
 /// How many variants train (and evaluate) side by side: one per core, at most four.
@@ -157,7 +157,8 @@ impl Job<'_> {
             image_size: avavla_model::VlaConfig::preset(PRESET)?.image_size,
             ..SimConfig::default()
         };
-        write_demos(&Suite::ALL, self.plan.demo_episodes, &sim, &data_dir, false)?;
+        let tasks = task_cycle(&Suite::ALL, self.plan.demo_task_weights)?;
+        write_demos(&tasks, self.plan.demo_episodes, &sim, &data_dir, false)?;
         let base = crate::pretrain::write_base(&self.out.join("base"))?;
         self.bar.inc(self.plan.demo_episodes as u64);
         Ok((Dataset::open(&data_dir, &FeatureMap::default())?, base))

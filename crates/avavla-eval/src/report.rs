@@ -57,16 +57,30 @@ fn pct(x: f64) -> String {
     format!("{:.1}", 100.0 * x)
 }
 
+/// ` (pick_place x3)`: the tasks weighted in the demonstrations, if any.
+fn demo_mix(plan: &Plan) -> String {
+    if plan.demo_task_weights.is_empty() {
+        return String::new();
+    }
+    let parts: Vec<_> = plan
+        .demo_task_weights
+        .iter()
+        .map(|(t, w)| format!("{t} x{w}"))
+        .collect();
+    format!(" ({} per round of the others)", parts.join(", "))
+}
+
 /// `report.md`: the ablation table, the per-task tables and the prune sweep.
 pub fn markdown(r: &Report) -> String {
     let mut s = String::new();
     let _ = writeln!(s, "# avavla quickstart report\n");
     let _ = writeln!(
         s,
-        "Preset `{}`; {} demonstration episodes; every variant trained {} steps at batch {} \
+        "Preset `{}`; {} demonstration episodes{}; every variant trained {} steps at batch {} \
          on the same windows; {} evaluation episodes per task (prune sweep: {}). Wall time {:.0} s.\n",
         r.preset,
         r.plan.demo_episodes,
+        demo_mix(&r.plan),
         r.plan.train_steps,
         r.plan.batch_size,
         r.plan.eval_episodes_per_task,

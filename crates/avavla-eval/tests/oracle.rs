@@ -21,7 +21,7 @@ use avavla_eval::ablation::{Plan, PRESET};
 use avavla_eval::closed_loop::{
     evaluate_policy, wilson95, Chunk, ChunkPolicy, EvalOptions, SuiteResult, EVAL_SEED_BASE,
 };
-use avavla_eval::demos::write_demos;
+use avavla_eval::demos::{task_cycle, write_demos};
 use avavla_model::{Observation, VlaConfig};
 use avavla_sim::{
     record_expert_episode, record_expert_episode_with_answer, Env, Episode, SimConfig, Suite,
@@ -56,8 +56,9 @@ fn statistics() -> &'static UnnormStatistics {
     STATS.get_or_init(|| {
         let dir = tempfile::tempdir().unwrap();
         let data = dir.path().join("data");
-        let episodes = Plan::new(false).demo_episodes;
-        write_demos(&Suite::ALL, episodes, &sim(), &data, false).unwrap();
+        let plan = Plan::new(false);
+        let tasks = task_cycle(&Suite::ALL, plan.demo_task_weights).unwrap();
+        write_demos(&tasks, plan.demo_episodes, &sim(), &data, false).unwrap();
         let dataset = Dataset::open(&data, &FeatureMap::default()).unwrap();
         let mask = TrainConfig::for_preset(PRESET, 1, 1).data.action_mask;
         DatasetStatistics::from_dataset(&dataset, "sim", mask)

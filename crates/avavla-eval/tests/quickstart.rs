@@ -161,7 +161,20 @@ fn quick_quickstart_writes_the_report_files_with_the_documented_schema() {
         "eval_episodes_per_task",
         "prune_episodes_per_task",
     ];
-    assert_keys(object(plan, "plan"), &plan_keys, "plan");
+    let weights = object(&plan["demo_task_weights"], "plan.demo_task_weights");
+    for (task, w) in weights {
+        assert!(
+            avavla_sim::task_by_name(task).is_some(),
+            "plan.demo_task_weights: {task}"
+        );
+        assert!(uint(w, &format!("plan.demo_task_weights.{task}")) >= 1);
+    }
+    let all_keys: Vec<_> = plan_keys
+        .iter()
+        .chain(&["demo_task_weights"])
+        .copied()
+        .collect();
+    assert_keys(object(plan, "plan"), &all_keys, "plan");
     for key in plan_keys {
         assert!(uint(&plan[key], &format!("plan.{key}")) > 0, "plan.{key}");
     }

@@ -237,6 +237,20 @@ pub struct DemosArgs {
     /// Camera resolution in pixels.
     #[arg(long, default_value_t = avavla_sim::SimConfig::default().image_size)]
     image_size: usize,
+    /// `TASK=N`: TASK gets N episodes per round of the round-robin instead of one
+    /// (repeatable; the quickstart's mix is `--weight pick_place=3`).
+    #[arg(long = "weight", value_parser = parse_task_weight)]
+    weights: Vec<(String, usize)>,
+}
+
+fn parse_task_weight(arg: &str) -> Result<(String, usize), String> {
+    let (task, n) = arg
+        .split_once('=')
+        .ok_or_else(|| format!("{arg:?}: expected TASK=N, e.g. pick_place=3"))?;
+    let n = n
+        .parse()
+        .map_err(|e| format!("{arg:?}: the weight {n:?} is not a whole number ({e})"))?;
+    Ok((task.to_string(), n))
 }
 
 #[derive(Args)]
@@ -305,7 +319,8 @@ pub fn demos(args: DemosArgs) -> anyhow::Result<()> {
         ..Default::default()
     };
     let t = std::time::Instant::now();
-    let frames = avavla_eval::demos::write_demos(&suites, args.episodes, &sim, &args.out, true)?;
+    let tasks = avavla_eval::demos::task_cycle(&suites, &args.weights)?;
+    let frames = avavla_eval::demos::write_demos(&tasks, args.episodes, &sim, &args.out, true)?;
     println!(
         "wrote {} episodes, {frames} frames to {} in {:.1} s",
         args.episodes,
