@@ -104,6 +104,7 @@ pub fn train_config(
     cfg.model.state_init = Some(state_init);
     cfg.window = WINDOW;
     cfg.lr = LR;
+    cfg.max_grad_norm = MAX_GRAD_NORM;
     cfg.data.start_stride = usize::MAX;
     cfg.data.allow_partial = true;
     cfg.checkpoint_every = 0;
@@ -138,5 +139,15 @@ pub const GROUNDING_WEIGHT: f64 = 1.0;
 
 /// Policy steps per training window (see [`train_config`]).
 pub const WINDOW: usize = 6;
+/// No gradient clipping, as OpenVLA-OFT's `finetune.py` (the trainer's default, 1.0, is
+/// prismatic's). With AVA on, the score head's and the state encoder's gradients grow as
+/// the Gumbel temperature anneals (global norm 40 at the start, 120-150 at the end against
+/// 9-10 for OFT), so a global clip at 1.0 scales every other parameter's gradient down by
+/// a factor that keeps shrinking, and AdamW's second moment (a 1,000-step memory) turns
+/// that into a shrinking step. Measured on the same data, one run each: the full model's
+/// mdp / memory rates went from 51.7 / 57.5 % clipped to 90.0 / 95.0 % unclipped (OFT 83.3
+/// / 27.5 % and 83.3 / 25.0 %).
+pub const MAX_GRAD_NORM: f64 = 0.0;
+
 /// Peak learning rate of the shared recipe (3e-3 trained slower in a side-by-side run).
 pub const LR: f64 = 1e-3;
