@@ -48,14 +48,13 @@ impl Plan {
             }
         } else {
             // Sized for the budget on 2 cores: two variants train side by side at about
-            // 3.9 (full) to 4.3 (OFT) steps per second each under Muon with the training
-            // kernels of `avavla_model::ops::kernels`, the fused linear and attention
-            // ones included (3.4 to 3.8 before those, 2.0 to 2.8 before any). 4,000
-            // episodes (about 100,000 frames, written in 10 s): fine-tuned from an
-            // experimental base on 700 episodes the OFT variant reached mdp 16.7 %, on
-            // 4,000 31.7 %; from the committed base, 1,600 steps instead of 800 took the
-            // full model's memory rate from 15 % to 65-76 %, 3,200 to 100 % and its mdp
-            // rate to 81.7 % (one run each; README). 2,200 is what fits in 20 minutes.
+            // 3.7-4.3 (AVA on) and 4.3-4.7 (off) steps per second each under Muon with the
+            // training kernels of `avavla_model::ops::kernels`; the default run took
+            // 1,050-1,140 s of its 1,200. 4,000 episodes (about 114,000 frames): fine-tuned
+            // from an experimental base on 700 episodes the OFT variant reached mdp 16.7 %,
+            // on 4,000 31.7 %; from the committed base, 1,600 steps instead of 800 took the
+            // full model's memory rate from 15 % to 65-76 %, 2,200 with the mix and no
+            // clipping to 95 % and every variant's mdp rate to 80 % or more (README).
             Plan {
                 demo_episodes: 4000,
                 demo_task_weights: &DEMO_TASK_WEIGHTS,
@@ -72,8 +71,8 @@ impl Plan {
 /// block to within 2 cm, carry it, release it over the named bowl), gets three times the
 /// episodes of each other task, so a third of the training windows. With the default
 /// plan's 2,200 steps and one episode per task it reached 0-15 % for every variant while
-/// the other mdp tasks reached 90-100 %; with this mix 60 % (full) and 75 % (OFT), one
-/// run each (README). The same data for every variant.
+/// the other mdp tasks reached 90-100 %; with this mix 55-80 % (README). The same data
+/// for every variant.
 pub const DEMO_TASK_WEIGHTS: [(&str, usize); 1] = [("pick_place", 3)];
 
 fn as_map<S: serde::Serializer>(
