@@ -1,8 +1,9 @@
 #!/usr/bin/env bash
 # avavla against its PyTorch eager peer (benches/torch_peer.py), one kernel thread each,
 # in one run: the policy step of each preset (avavla bench) and the training step of the
-# quickstart preset (the trainer's own window step, benches/train_step.toml). Prints the
-# ratios (avavla / PyTorch; below 1 is faster). Needs a release build and torch:
+# quickstart and small presets (the trainer's own window step, benches/train_step.toml and
+# train_step_small.toml), with each side's peak RSS. Prints the ratios (avavla / PyTorch;
+# below 1 is faster). Needs a release build and torch:
 #   cargo build --release -p avavla
 #   python3 -m venv .venv-torch && .venv-torch/bin/pip install torch
 #   benches/side_by_side.sh [PYTHON] [PRESET ...]    (default: .venv-torch/bin/python quickstart small)
@@ -19,9 +20,20 @@ for p in $PRESETS; do
   "$BIN" bench --preset "$p" --iters 30 --json > "$WORK/rust_$p.json"
   "$PY" benches/torch_peer.py --preset "$p" --iters 30 --threads 1 --json --train-iters 0 > "$WORK/torch_$p.json"
 done
-"$BIN" sim demos --suite all --episodes 140 --image-size 32 --out "$WORK/demos" > /dev/null
-"$BIN" train --config benches/train_step.toml --data "$WORK/demos" --out "$WORK/train" > /dev/null 2>&1
-"$PY" benches/torch_peer.py --preset quickstart --iters 1 --threads 1 --json --train-iters 10 > "$WORK/torch_train.json"
+# Training rows: (preset, image size, avavla config, PyTorch optimiser steps). Each avavla
+# run is its own process, so its peak RSS (ru_maxrss, read by the Python driver below) is
+# the training's alone.
+TRAIN_ROWS="quickstart:32:train_step.toml:10 small:64:train_step_small.toml:4"
+for row in $TRAIN_ROWS; do
+  IFS=: read -r p size config iters <<< "$row"
+  "$BIN" sim demos --suite all --episodes 140 --image-size "$size" --out "$WORK/demos_$p" > /dev/null
+  "$PY" -c 'import resource, subprocess, sys
+subprocess.run(sys.argv[2:], check=True, stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL)
+open(sys.argv[1], "w").write(str(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss / 1024))' \
+    "$WORK/rss_$p" "$BIN" train --config "benches/$config" --data "$WORK/demos_$p" --out "$WORK/train_$p"
+  "$PY" benches/torch_peer.py --preset "$p" --train-preset "$p" --iters 1 --threads 1 --json \
+    --train-iters "$iters" > "$WORK/torch_train_$p.json"
+done
 "$PY" - "$WORK" $PRESETS <<'PYEOF'
 import json, statistics, sys
 work, presets = sys.argv[1], sys.argv[2:]
@@ -34,9 +46,15 @@ for p in presets:
         row = f"AVA, {r['prune_ratio']:.0%} pruned" if r["ava"] else "OFT baseline"
         print(f"| {p} | {row} | {r['gflops_per_step']:.3f} | {r['step_ms_median']:.2f} | "
               f"{t['step_ms_median']:.2f} | {r['step_ms_median'] / t['step_ms_median']:.2f}x |")
-rates = [json.loads(l)["steps_per_s"] for l in open(f"{work}/train/metrics.jsonl")][1:]
-rust_s = statistics.median(1 / r for r in rates)
-t = json.load(open(f"{work}/torch_train.json"))["train"]
-print(f"| quickstart | training step (T 6, batch 4, AdamW) | {t['forward_gflops_per_window']:.2f} fwd | "
-      f"{1000 * rust_s:.0f} | {1000 * t['step_s_median']:.0f} | {rust_s / t['step_s_median']:.2f}x |")
+print()
+print("| preset | training step (T 6, batch 4, AdamW) | GFLOP fwd | avavla ms | PyTorch ms | ratio | avavla peak RSS MB | PyTorch peak RSS MB |")
+print("|---|---|---|---|---|---|---|---|")
+for p in ["quickstart", "small"]:
+    rates = [json.loads(l)["steps_per_s"] for l in open(f"{work}/train_{p}/metrics.jsonl")][1:]
+    rust_s = statistics.median(1 / r for r in rates)
+    rss = float(open(f"{work}/rss_{p}").read())
+    t = json.load(open(f"{work}/torch_train_{p}.json"))["train"]
+    print(f"| {p} | window step | {t['forward_gflops_per_window']:.2f} | {1000 * rust_s:.0f} | "
+          f"{1000 * t['step_s_median']:.0f} | {rust_s / t['step_s_median']:.2f}x | {rss:.0f} | "
+          f"{t['peak_rss_mb']:.0f} |")
 PYEOF
