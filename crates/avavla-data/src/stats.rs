@@ -245,6 +245,29 @@ impl DatasetStatistics {
         })
     }
 
+    /// The entry a policy runs with: `key` when given, else the file's only entry (the one
+    /// place that chooses, for eval and serve); the error names the keys there are.
+    pub fn select(&self, key: Option<&str>) -> Result<&UnnormStatistics> {
+        let keys = || self.0.keys().cloned().collect::<Vec<_>>().join(", ");
+        match key {
+            Some(k) => self.0.get(k).ok_or_else(|| {
+                DataError::input(
+                    "--unnorm-key",
+                    format!("{k:?} is not in {STATISTICS_FILE} (keys: {})", keys()),
+                )
+            }),
+            None if self.0.len() == 1 => Ok(self.0.values().next().expect("one entry")),
+            None => Err(DataError::input(
+                "--unnorm-key",
+                format!(
+                    "{STATISTICS_FILE} has {} entries ({}); choose one with --unnorm-key",
+                    self.0.len(),
+                    keys()
+                ),
+            )),
+        }
+    }
+
     /// Reads a `dataset_statistics.json` (OpenVLA's or ours) and checks its lengths.
     pub fn load(path: impl AsRef<Path>) -> Result<Self> {
         let path = path.as_ref();

@@ -23,7 +23,8 @@ use std::path::Path;
 use anyhow::Context;
 use avavla_data::{DatasetStatistics, UnnormStatistics, STATISTICS_FILE};
 
-/// The statistics stored next to a checkpoint: `key`, or the file's only key.
+/// The statistics stored next to a checkpoint: `key`, or the file's only key (see
+/// [`DatasetStatistics::select`]).
 pub fn checkpoint_statistics_for(
     dir: &Path,
     key: Option<&str>,
@@ -31,20 +32,10 @@ pub fn checkpoint_statistics_for(
     let path = dir.join(STATISTICS_FILE);
     let stats = DatasetStatistics::load(&path)
         .with_context(|| format!("checkpoint {} has no usable statistics", dir.display()))?;
-    let key = match key {
-        Some(k) => k.to_string(),
-        None => {
-            anyhow::ensure!(
-                stats.0.len() == 1,
-                "{}: holds {} keys ({}); choose one with --unnorm-key",
-                path.display(),
-                stats.0.len(),
-                stats.0.keys().cloned().collect::<Vec<_>>().join(", ")
-            );
-            stats.0.keys().next().cloned().unwrap_or_default()
-        }
-    };
-    Ok(stats.get(&key)?.clone())
+    let chosen = stats
+        .select(key)
+        .with_context(|| format!("checkpoint {}", dir.display()))?;
+    Ok(chosen.clone())
 }
 
 /// [`checkpoint_statistics_for`] with the file's only key.

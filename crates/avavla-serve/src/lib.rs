@@ -38,28 +38,6 @@ pub use observation::ObservationMapping;
 pub use options::{OftArgs, ServeOptions, ServerConfig};
 pub use server::{Server, ShutdownHandle};
 
-/// Picks one entry of a statistics file: `key` when given, else the only entry.
-pub fn select_statistics(
-    stats: &DatasetStatistics,
-    key: Option<&str>,
-) -> Result<UnnormStatistics, ServeError> {
-    let keys = || stats.0.keys().cloned().collect::<Vec<_>>().join(", ");
-    match key {
-        Some(k) => stats.0.get(k).cloned().ok_or_else(|| {
-            ServeError::Config(format!(
-                "--unnorm-key {k:?} is not in {STATISTICS_FILE} (keys: {})",
-                keys()
-            ))
-        }),
-        None if stats.0.len() == 1 => Ok(stats.0.values().next().expect("one entry").clone()),
-        None => Err(ServeError::Config(format!(
-            "{STATISTICS_FILE} has {} entries ({}); choose one with --unnorm-key",
-            stats.0.len(),
-            keys()
-        ))),
-    }
-}
-
 /// Loads a checkpoint directory onto `device` and its statistics when present (a missing
 /// file is logged as a warning: actions are then served normalised).
 pub fn load_checkpoint(
@@ -87,7 +65,10 @@ pub fn load_checkpoint_with(
             path: path.clone(),
             source: Box::new(source),
         })?;
-        Some(select_statistics(&all, unnorm_key)?)
+        let chosen = all
+            .select(unnorm_key)
+            .map_err(|e| ServeError::Config(e.to_string()))?;
+        Some(chosen.clone())
     } else {
         if unnorm_key.is_some() {
             return Err(ServeError::Config(format!(

@@ -168,3 +168,27 @@ fn dataset_statistics_layout_and_file_round_trip() {
         "{err}"
     );
 }
+
+/// `select`: the named key, or the only one; otherwise an error naming the keys.
+#[test]
+fn selecting_the_entry_a_policy_runs_with() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds_dir = dir.path().join("ds");
+    crate::common::write_small(&ds_dir, None);
+    let ds = avavla_data::Dataset::open(&ds_dir, &avavla_data::FeatureMap::default()).unwrap();
+    let one = DatasetStatistics::from_dataset(&ds, "a", None).unwrap();
+    assert_eq!(one.select(None).unwrap(), one.get("a").unwrap());
+    let mut two = one.clone();
+    two.0.insert("b".into(), one.get("a").unwrap().clone());
+    assert_eq!(two.select(Some("b")).unwrap(), two.get("b").unwrap());
+    let err = two.select(None).unwrap_err().to_string();
+    assert!(
+        err.contains("has 2 entries (a, b); choose one with --unnorm-key"),
+        "{err}"
+    );
+    let err = two.select(Some("c")).unwrap_err().to_string();
+    assert!(
+        err.contains("\"c\" is not in dataset_statistics.json (keys: a, b)"),
+        "{err}"
+    );
+}
