@@ -32,6 +32,11 @@ pub struct ModelSource {
     /// freshly initialised, so an OpenVLA-OFT checkpoint can start an AVA-VLA run.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub init_checkpoint: Option<PathBuf>,
+    /// Training step of an OpenVLA-OFT `init_checkpoint`'s `.pt` components
+    /// (`action_head--{step}_checkpoint.pt`, ...), as `--step` is for `serve`, `eval` and
+    /// `bench`; default: the newest saved.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub init_checkpoint_step: Option<u64>,
     /// Overrides the model config's `use_ava`.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub use_ava: Option<bool>,
@@ -355,6 +360,9 @@ impl TrainConfig {
                 problems.push("model: one of preset or init_checkpoint is needed".to_string())
             }
             _ => {}
+        }
+        if self.model.init_checkpoint_step.is_some() && self.model.init_checkpoint.is_none() {
+            problems.push("model: init_checkpoint_step needs an init_checkpoint".to_string());
         }
         self.schedule_problems(&mut problems);
         self.optimiser_problems(&mut problems);

@@ -277,15 +277,29 @@ impl ParamStore {
 }
 
 /// Config, tokenizer and every tensor of an init checkpoint, avavla's directory or
-/// OpenVLA-OFT's (its newest step), and the path the tensors' errors name.
+/// OpenVLA-OFT's (at `step`, else its newest), and the path the tensors' errors name.
 fn read_init_checkpoint(
     dir: &Path,
+    step: Option<u64>,
     device: &Device,
 ) -> Result<(VlaConfig, PromptTokenizer, HashMap<String, Tensor>, PathBuf)> {
     if hf::is_hf_checkpoint(dir) {
-        let ckpt = hf::HfCheckpoint::open(dir, &hf::HfOptions::default())?;
+        let opts = hf::HfOptions {
+            step,
+            ..Default::default()
+        };
+        let ckpt = hf::HfCheckpoint::open(dir, &opts)?;
         let tensors = ckpt.tensors(device)?;
         return Ok((ckpt.cfg, ckpt.tokenizer, tensors, dir.to_path_buf()));
+    }
+    if let Some(step) = step {
+        return Err(TrainError::checkpoint(
+            dir,
+            format!(
+                "model.init_checkpoint_step = {step}, but this is avavla's layout (one \
+                 {WEIGHTS_FILE}, no steps); the step applies to an OpenVLA-OFT directory"
+            ),
+        ));
     }
     let (cfg, tokenizer) = read_config_and_tokenizer(dir)?;
     let weights = dir.join(WEIGHTS_FILE);
@@ -361,7 +375,8 @@ pub fn initial_parameters(
             "a LoRA training checkpoint: merge it first (avavla merge) to start a run from it",
         ));
     }
-    let (mut model_cfg, tokenizer, mut loaded, weights) = read_init_checkpoint(dir, device)?;
+    let (mut model_cfg, tokenizer, mut loaded, weights) =
+        read_init_checkpoint(dir, cfg.model.init_checkpoint_step, device)?;
     cfg.model.apply_overrides(&mut model_cfg)?;
     // Parameters the checkpoint lacks come from a seeded init, but only the parts added
     // on top of it: AVA's, and FiLM's when `film` is switched on for the run (OFT+).

@@ -769,6 +769,80 @@ fn an_openvla_oft_directory_starts_an_ava_run() {
     assert!(params.keys().any(|k| avavla_model::vla::is_ava_addition(k)));
 }
 
+/// `init_checkpoint_step` picks the OFT directory's `.pt` components of that step (the
+/// fixture saved steps 50 and 100, with different action heads); an unknown step and a
+/// step for avavla's own layout are refused, naming what is wrong.
+#[test]
+fn init_checkpoint_step_picks_the_oft_components_of_that_step() {
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../avavla-model/tests/fixtures/oft-tiny");
+    let dev = Device::Cpu;
+    let config = |step: &str, dir: &Path| {
+        let text = format!(
+            "steps = 1\nbatch_size = 1\n[model]\ninit_checkpoint = \"{}\"\n{step}",
+            dir.display()
+        );
+        TrainConfig::from_toml(&text, "step test").unwrap()
+    };
+    let head = "action_head.model.fc2.weight";
+    let at = |step: u64| {
+        let opts = avavla_model::hf::HfOptions {
+            step: Some(step),
+            ..Default::default()
+        };
+        avavla_model::hf::HfCheckpoint::open(&dir, &opts)
+            .unwrap()
+            .tensors(&dev)
+            .unwrap()[head]
+            .clone()
+    };
+    let (early, late) = (at(50), at(100));
+    assert!(max_diff(&early, &late) > 0.0, "the fixture's steps differ");
+    let (_, _, params) =
+        initial_parameters(&config("init_checkpoint_step = 50", &dir), &[], &dev).unwrap();
+    assert_eq!(max_diff(&params[head], &early), 0.0);
+    let (_, _, params) = initial_parameters(&config("", &dir), &[], &dev).unwrap();
+    assert_eq!(
+        max_diff(&params[head], &late),
+        0.0,
+        "the newest step by default"
+    );
+
+    let e = initial_parameters(&config("init_checkpoint_step = 77", &dir), &[], &dev)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("77") && e.contains("50") && e.contains("100"),
+        "{e}"
+    );
+
+    let tmp = tempfile::tempdir().unwrap();
+    let ours = tmp.path().join("ours");
+    let cfg = tiny_config(1, 1);
+    let (model_cfg, tok, params) = initial_parameters(&cfg, &[], &dev).unwrap();
+    save_checkpoint(&ours, &model_cfg, &params, &tok).unwrap();
+    let e = initial_parameters(&config("init_checkpoint_step = 50", &ours), &[], &dev)
+        .err()
+        .unwrap()
+        .to_string();
+    assert!(
+        e.contains("init_checkpoint_step = 50") && e.contains("OpenVLA-OFT"),
+        "{e}"
+    );
+
+    let e = TrainConfig::from_toml(
+        "steps = 1\nbatch_size = 1\n[model]\npreset = \"tiny\"\ninit_checkpoint_step = 5\n",
+        "step test",
+    )
+    .err()
+    .unwrap()
+    .to_string();
+    assert!(
+        e.contains("init_checkpoint_step needs an init_checkpoint"),
+        "{e}"
+    );
+}
+
 /// On the simulator's own frames the grounding targets mark the named objects: every
 /// first frame shows the instruction's first colour (the scene starts with every object
 /// in view of the third-person camera), a second channel is live exactly for the
