@@ -57,7 +57,8 @@ fn pct(x: f64) -> String {
     format!("{:.1}", 100.0 * x)
 }
 
-/// ` (pick_place x3)`: the tasks weighted in the demonstrations, if any.
+/// ` (pick_place x3 per round of the others)`: the tasks weighted in the demonstrations,
+/// if any.
 fn demo_mix(plan: &Plan) -> String {
     if plan.demo_task_weights.is_empty() {
         return String::new();
