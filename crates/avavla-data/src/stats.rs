@@ -14,7 +14,7 @@
 //! computed in [`crate::summary`], with the same quantiles.
 
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
 
@@ -273,11 +273,52 @@ impl DatasetStatistics {
         let path = path.as_ref();
         let text =
             std::fs::read_to_string(path).map_err(missing_or_io(path, "dataset statistics"))?;
-        let mut stats: DatasetStatistics =
-            serde_json::from_str(&text).map_err(|e| DataError::json(path, e))?;
+        let stats = serde_json::from_str(&text).map_err(|e| DataError::json(path, e))?;
+        Self::validated(stats, path, "")
+    }
+
+    /// The statistics a checkpoint directory carries and the file they came from: its
+    /// `dataset_statistics.json`, else (as OpenVLA-OFT's `get_vla` falls back to
+    /// `vla.norm_stats`) the `norm_stats` of its HF `config.json`; `None` when it has
+    /// neither (a `config.json` without `norm_stats`, or no `config.json`).
+    pub fn for_checkpoint(dir: &Path) -> Result<Option<(Self, PathBuf)>> {
+        let path = dir.join(STATISTICS_FILE);
+        if path.exists() {
+            return Ok(Some((Self::load(&path)?, path)));
+        }
+        let config = dir.join("config.json");
+        if !config.is_file() {
+            return Ok(None);
+        }
+        let text = std::fs::read_to_string(&config).map_err(missing_or_io(&config, "config"))?;
+        let mut doc: serde_json::Value =
+            serde_json::from_str(&text).map_err(|e| DataError::json(&config, e))?;
+        let Some(norm_stats) = doc.get_mut("norm_stats").map(serde_json::Value::take) else {
+            return Ok(None);
+        };
+        let stats = serde_json::from_value(norm_stats).map_err(|e| {
+            DataError::invalid(
+                &config,
+                "norm_stats",
+                "OpenVLA's statistics layout",
+                e.to_string(),
+            )
+        })?;
+        Ok(Some((
+            Self::validated(stats, &config, "norm_stats.")?,
+            config,
+        )))
+    }
+
+    /// `stats` with every entry's lengths checked; errors name `path` and `prefix` + key.
+    fn validated(mut stats: Self, path: &Path, prefix: &str) -> Result<Self> {
         for (key, entry) in &mut stats.0 {
-            entry.action.validate(path, &format!("{key}.action"))?;
-            entry.proprio.validate(path, &format!("{key}.proprio"))?;
+            entry
+                .action
+                .validate(path, &format!("{prefix}{key}.action"))?;
+            entry
+                .proprio
+                .validate(path, &format!("{prefix}{key}.proprio"))?;
         }
         Ok(stats)
     }

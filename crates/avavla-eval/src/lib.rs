@@ -29,9 +29,14 @@ pub fn checkpoint_statistics_for(
     dir: &Path,
     key: Option<&str>,
 ) -> anyhow::Result<UnnormStatistics> {
-    let path = dir.join(STATISTICS_FILE);
-    let stats = DatasetStatistics::load(&path)
+    let stats = DatasetStatistics::for_checkpoint(dir)
         .with_context(|| format!("checkpoint {} has no usable statistics", dir.display()))?;
+    let Some((stats, _)) = stats else {
+        anyhow::bail!(
+            "checkpoint {} has no {STATISTICS_FILE} (nor a config.json with norm_stats)",
+            dir.display()
+        );
+    };
     let chosen = stats
         .select(key)
         .with_context(|| format!("checkpoint {}", dir.display()))?;

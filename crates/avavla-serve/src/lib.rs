@@ -38,8 +38,9 @@ pub use observation::ObservationMapping;
 pub use options::{OftArgs, ServeOptions, ServerConfig};
 pub use server::{Server, ShutdownHandle};
 
-/// Loads a checkpoint directory onto `device` and its statistics when present (a missing
-/// file is logged as a warning: actions are then served normalised).
+/// Loads a checkpoint directory onto `device` and its statistics when present (see
+/// [`DatasetStatistics::for_checkpoint`]; none is logged as a warning: actions are then
+/// served normalised).
 pub fn load_checkpoint(
     dir: &Path,
     unnorm_key: Option<&str>,
@@ -59,17 +60,18 @@ pub fn load_checkpoint_with(
         dir: dir.to_path_buf(),
         source: Box::new(source),
     })?;
-    let path = dir.join(STATISTICS_FILE);
-    let stats = if path.exists() {
-        let all = DatasetStatistics::load(&path).map_err(|source| ServeError::Statistics {
-            path: path.clone(),
+    let found =
+        DatasetStatistics::for_checkpoint(dir).map_err(|source| ServeError::Statistics {
+            path: dir.join(STATISTICS_FILE),
             source: Box::new(source),
         })?;
+    let stats = if let Some((all, path)) = found {
         let chosen = all
             .select(unnorm_key)
-            .map_err(|e| ServeError::Config(e.to_string()))?;
+            .map_err(|e| ServeError::Config(format!("{}: {e}", path.display())))?;
         Some(chosen.clone())
     } else {
+        let path = dir.join(STATISTICS_FILE);
         if unnorm_key.is_some() {
             return Err(ServeError::Config(format!(
                 "--unnorm-key given but {} does not exist",

@@ -192,3 +192,48 @@ fn selecting_the_entry_a_policy_runs_with() {
         "{err}"
     );
 }
+
+/// `for_checkpoint`: the directory's `dataset_statistics.json`, else its HF
+/// `config.json`'s `norm_stats` (OpenVLA-OFT's fallback), else nothing; a malformed
+/// `norm_stats` is named.
+#[test]
+fn a_checkpoint_falls_back_to_the_norm_stats_of_its_config_json() {
+    let dir = tempfile::tempdir().unwrap();
+    let ds_dir = dir.path().join("ds");
+    crate::common::write_small(&ds_dir, None);
+    let ds = avavla_data::Dataset::open(&ds_dir, &avavla_data::FeatureMap::default()).unwrap();
+    let stats = DatasetStatistics::from_dataset(&ds, "libero_spatial", None).unwrap();
+    let ckpt = dir.path().join("ckpt");
+    std::fs::create_dir(&ckpt).unwrap();
+    assert!(DatasetStatistics::for_checkpoint(&ckpt).unwrap().is_none());
+
+    let config = ckpt.join("config.json");
+    std::fs::write(&config, r#"{"model_type": "openvla"}"#).unwrap();
+    assert!(DatasetStatistics::for_checkpoint(&ckpt).unwrap().is_none());
+    let doc = serde_json::json!({"model_type": "openvla", "norm_stats": &stats});
+    std::fs::write(&config, doc.to_string()).unwrap();
+    let (found, path) = DatasetStatistics::for_checkpoint(&ckpt).unwrap().unwrap();
+    assert_eq!((found, path), (stats.clone(), config.clone()));
+
+    let mut other = stats.clone();
+    let entry = other.0.remove("libero_spatial").unwrap();
+    other.0.insert("mine".into(), entry);
+    other.save(ckpt.join("dataset_statistics.json")).unwrap();
+    let (found, path) = DatasetStatistics::for_checkpoint(&ckpt).unwrap().unwrap();
+    assert_eq!(found, other, "dataset_statistics.json comes first");
+    assert!(path.ends_with("dataset_statistics.json"));
+
+    std::fs::remove_file(ckpt.join("dataset_statistics.json")).unwrap();
+    std::fs::write(
+        &config,
+        r#"{"norm_stats": {"bridge_orig": {"action": {"q01": [0]}}}}"#,
+    )
+    .unwrap();
+    let err = DatasetStatistics::for_checkpoint(&ckpt)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("config.json") && err.contains("norm_stats"),
+        "{err}"
+    );
+}
