@@ -116,15 +116,20 @@ fn normalise_round_trip_and_mask() {
     assert!(s.normalize(&mut [0.0; 5]).is_err());
 }
 
+/// The statistics of the small test dataset (written under `dir`) under `key`.
+fn small_statistics(dir: &std::path::Path, key: &str) -> DatasetStatistics {
+    let ds_dir = dir.join("ds");
+    crate::common::write_small(&ds_dir, None);
+    let ds = avavla_data::Dataset::open(&ds_dir, &avavla_data::FeatureMap::default()).unwrap();
+    DatasetStatistics::from_dataset(&ds, key, None).unwrap()
+}
+
 /// Purpose: dataset_statistics.json has OpenVLA's layout, survives save/load, and a file
 /// without masks (as OpenVLA's proprio) loads with all-true masks.
 #[test]
 fn dataset_statistics_layout_and_file_round_trip() {
     let dir = tempfile::tempdir().unwrap();
-    let ds_dir = dir.path().join("ds");
-    crate::common::write_small(&ds_dir, None);
-    let ds = avavla_data::Dataset::open(&ds_dir, &avavla_data::FeatureMap::default()).unwrap();
-    let stats = DatasetStatistics::from_dataset(&ds, "my_task_set", None).unwrap();
+    let stats = small_statistics(dir.path(), "my_task_set");
     let e = stats.get("my_task_set").unwrap();
     assert_eq!((e.num_transitions, e.num_trajectories), (17, 3));
     assert_eq!(e.action.dim(), 7);
@@ -173,10 +178,7 @@ fn dataset_statistics_layout_and_file_round_trip() {
 #[test]
 fn selecting_the_entry_a_policy_runs_with() {
     let dir = tempfile::tempdir().unwrap();
-    let ds_dir = dir.path().join("ds");
-    crate::common::write_small(&ds_dir, None);
-    let ds = avavla_data::Dataset::open(&ds_dir, &avavla_data::FeatureMap::default()).unwrap();
-    let one = DatasetStatistics::from_dataset(&ds, "a", None).unwrap();
+    let one = small_statistics(dir.path(), "a");
     assert_eq!(one.select(None).unwrap(), one.get("a").unwrap());
     let mut two = one.clone();
     two.0.insert("b".into(), one.get("a").unwrap().clone());
@@ -199,10 +201,7 @@ fn selecting_the_entry_a_policy_runs_with() {
 #[test]
 fn a_checkpoint_falls_back_to_the_norm_stats_of_its_config_json() {
     let dir = tempfile::tempdir().unwrap();
-    let ds_dir = dir.path().join("ds");
-    crate::common::write_small(&ds_dir, None);
-    let ds = avavla_data::Dataset::open(&ds_dir, &avavla_data::FeatureMap::default()).unwrap();
-    let stats = DatasetStatistics::from_dataset(&ds, "libero_spatial", None).unwrap();
+    let stats = small_statistics(dir.path(), "libero_spatial");
     let ckpt = dir.path().join("ckpt");
     std::fs::create_dir(&ckpt).unwrap();
     assert!(DatasetStatistics::for_checkpoint(&ckpt).unwrap().is_none());
