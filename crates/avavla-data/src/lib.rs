@@ -1,7 +1,7 @@
 //! `avavla_data`: episode datasets for AVA-VLA training.
 //!
 //! - [`lerobot`]: reader and writer of the LeRobot v3.0 on-disk format (parquet with PNG
-//!   images), with a [`FeatureMap`] naming which features are the cameras, the proprio
+//!   images; the reader also decodes video cameras with the `video` feature), with a [`FeatureMap`] naming which features are the cameras, the proprio
 //!   state and the action.
 //! - [`windows`]: training windows of `T` consecutive policy steps, one every `L_c` frames,
 //!   each with its chunk target and padding mask; deterministic shuffling and batching.
@@ -18,7 +18,8 @@ pub(crate) mod summary;
 pub mod windows;
 
 pub use error::{DataError, Result};
-pub use lerobot::reader::{Dataset, EpisodeData, ReadOptions, RgbImage};
+pub use lerobot::reader::{CameraFrames, Dataset, EpisodeData, ReadOptions, RgbImage};
+pub use lerobot::video::VideoSegment;
 pub use lerobot::writer::{CameraSpec, FrameRecord, LeRobotWriter, WriterConfig};
 pub use lerobot::{Feature, FeatureMap, Info};
 pub use stats::{DatasetStatistics, FeatureStats, UnnormStatistics, STATISTICS_FILE};

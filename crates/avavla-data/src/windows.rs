@@ -203,7 +203,13 @@ impl<'a> WindowSampler<'a> {
         }
         let (lc, dim) = (self.config.chunk, ep.action_dim);
         let last = ep.frames - 1;
-        let with_images = ep.images.iter().all(|c| c.len() == ep.frames) && !ep.images.is_empty();
+        let frames: Vec<usize> = (0..self.config.steps)
+            .map(|t| (w.start + t * lc).min(last))
+            .collect();
+        let mut images = match ep.has_images() {
+            true => ep.images_of(&frames)?.into_iter(),
+            false => Vec::new().into_iter(),
+        };
         let mut steps = Vec::with_capacity(self.config.steps);
         for t in 0..self.config.steps {
             let at = w.start + t * lc;
@@ -222,11 +228,7 @@ impl<'a> WindowSampler<'a> {
                 valid,
                 task_index,
                 instruction: self.dataset.tasks[task_index].clone(),
-                images: if with_images {
-                    ep.images_at(frame)?
-                } else {
-                    Vec::new()
-                },
+                images: images.next().unwrap_or_default(),
                 state: ep.state(frame).to_vec(),
                 actions,
                 mask,

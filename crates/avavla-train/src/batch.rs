@@ -100,7 +100,7 @@ impl PreparedData {
             .iter()
             .map(|e| {
                 let mut e = e.clone();
-                e.images = Vec::new();
+                e.cameras = Vec::new();
                 e
             })
             .collect();
@@ -305,7 +305,7 @@ fn check_dataset(ds: &Dataset, model: &VlaConfig) -> Result<()> {
     if ds
         .episodes
         .iter()
-        .any(|e| e.images.len() != ds.num_cameras())
+        .any(|e| e.cameras.len() != ds.num_cameras())
     {
         problems.push("the dataset was opened without images".to_string());
     }
@@ -350,8 +350,9 @@ fn decode_all(ds: &Dataset, size: usize) -> Result<Vec<Vec<u8>>> {
 fn decode_episode(ds: &Dataset, e: usize, size: usize) -> Result<Vec<u8>> {
     let ep = &ds.episodes[e];
     let mut buf = Vec::new();
-    for f in 0..ep.frames {
-        for img in ep.images_at(f)? {
+    let all: Vec<usize> = (0..ep.frames).collect();
+    for (f, images) in ep.images_of(&all)?.into_iter().enumerate() {
+        for img in images {
             let (h, w, n) = (img.height, img.width, img.data.len());
             let img = img.resized(size).ok_or_else(|| {
                 TrainError::mismatch(

@@ -921,3 +921,49 @@ fn grounding_targets_mark_the_named_colour_in_sim_frames() {
     let w = &head.vars()["grounding_head.weight"];
     assert!(grads.get(w.as_tensor()).is_some());
 }
+
+/// The lerobot-written AV1 dataset of avavla-data's fixtures (64x48 frames, episodes of 5
+/// to 7 frames).
+#[cfg(feature = "video")]
+fn lerobot_video_fixture() -> std::path::PathBuf {
+    std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
+        .join("../avavla-data/tests/fixtures/lerobot_v30_av1")
+}
+
+#[cfg(feature = "video")]
+#[test]
+fn a_lerobot_video_dataset_trains_and_a_broken_one_does_not_start() {
+    // Frames decoded from AV1, resized from 64x48 to the tiny preset's 32 px; windows past
+    // the episodes' ends are masked (the episodes are shorter than T = 4 chunks).
+    common::single_threaded();
+    let tmp = tempfile::tempdir().unwrap();
+    let mut cfg = tiny_config(2, 2);
+    cfg.data.allow_partial = true;
+    cfg.data.start_stride = 1;
+    let summary = train(
+        &cfg,
+        &lerobot_video_fixture(),
+        &tmp.path().join("ok"),
+        &quiet(),
+    )
+    .unwrap();
+    assert!(summary.final_loss.is_finite());
+
+    // The same dataset with its wrist video cut short: refused before the first step,
+    // naming the file, the episode and the frame; no checkpoint is written.
+    let broken = tmp.path().join("broken");
+    copy_dir(&lerobot_video_fixture(), &broken);
+    let video = broken.join("videos/observation.images.wrist_image/chunk-000/file-000.mp4");
+    let bytes = std::fs::read(&video).unwrap();
+    std::fs::write(&video, &bytes[..bytes.len() * 9 / 10]).unwrap();
+    let out = tmp.path().join("out");
+    let err = train(&cfg, &broken, &out, &quiet())
+        .unwrap_err()
+        .to_string();
+    eprintln!("{err}");
+    assert!(
+        err.contains("file-000.mp4") && err.contains("episode 2 frame"),
+        "{err}"
+    );
+    assert!(!out.join(FINAL_DIR).exists());
+}

@@ -129,6 +129,18 @@ impl<'a> Batch<'a> {
         floats(self.path, name, self.column(name)?)
     }
 
+    /// A float scalar column as `f64` (double; float accepted): times in a video file,
+    /// which outgrow `f32`'s precision within a long packed file.
+    pub(super) fn doubles(&self, name: &str) -> Result<Vec<f64>> {
+        let (path, arr) = (self.path, self.column(name)?);
+        no_nulls(path, name, arr)?;
+        Ok(match arr.data_type() {
+            DataType::Float64 => arr.as_primitive::<Float64Type>().values().to_vec(),
+            DataType::Float32 => convert::<Float32Type, _>(arr, f64::from),
+            other => return Err(type_error(path, name, "double", other)),
+        })
+    }
+
     /// A vector feature column of `dim` floats per row, frame-major.
     pub(super) fn vectors(&self, name: &str, dim: usize) -> Result<Vec<f32>> {
         vectors(self.path, name, self.column(name)?, dim)

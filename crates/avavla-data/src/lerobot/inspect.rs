@@ -12,11 +12,10 @@ use std::fmt;
 use std::path::{Path, PathBuf};
 
 use crate::error::Result;
-use crate::lerobot::reader::{read_episode_metas, read_tasks, Dataset, EpisodeData, ReadOptions};
-use crate::lerobot::{FeatureMap, Info, INFO_PATH, TASKS_PATH};
-
-/// LeRobot's default `tolerance_s` for a frame's timestamp against `frame_index / fps`.
-pub const TIMESTAMP_TOLERANCE_S: f64 = 1e-4;
+use crate::lerobot::reader::{
+    read_episode_metas, read_tasks, CameraFrames, Dataset, EpisodeData, ReadOptions,
+};
+use crate::lerobot::{FeatureMap, Info, INFO_PATH, TASKS_PATH, TOLERANCE_S};
 
 /// Tasks listed by [`Contents`]'s display before it only counts the rest.
 const TASKS_SHOWN: usize = 10;
@@ -34,7 +33,7 @@ pub struct Contents {
 pub fn contents(root: &Path) -> Result<Contents> {
     let info = Info::load(&root.join(INFO_PATH))?;
     let tasks = read_tasks(&root.join(TASKS_PATH))?;
-    let episode_lengths = read_episode_metas(root)?
+    let episode_lengths = read_episode_metas(root, &[])?
         .iter()
         .map(|m| m.length.max(0) as u64)
         .collect();
@@ -189,14 +188,14 @@ fn episode_problems(episode: &EpisodeData, fps: f64) -> Vec<String> {
     };
     let expected = |k: usize| k as f64 / fps;
     let late: Vec<usize> = (0..episode.len())
-        .filter(|&k| (episode.timestamps[k] as f64 - expected(k)).abs() > TIMESTAMP_TOLERANCE_S)
+        .filter(|&k| (episode.timestamps[k] as f64 - expected(k)).abs() > TOLERANCE_S)
         .collect();
     report(late, &|k| {
         format!(
             "frame {k}: timestamp {} s, expected {:.6} s (frame_index / fps, tolerance {} s)",
             episode.timestamps[k],
             expected(k),
-            TIMESTAMP_TOLERANCE_S
+            TOLERANCE_S
         )
     });
     report(non_finite(&episode.states, episode.state_dim), &|k| {
@@ -205,7 +204,16 @@ fn episode_problems(episode: &EpisodeData, fps: f64) -> Vec<String> {
     report(non_finite(&episode.actions, episode.action_dim), &|k| {
         format!("frame {k}: non-finite action {:?}", episode.action(k))
     });
-    for camera in 0..episode.images.len() {
+    for (camera, frames) in episode.cameras.iter().enumerate() {
+        if matches!(frames, CameraFrames::Video(_)) {
+            // One pass over the episode's part of the file; it stops at the first frame
+            // that does not decode or is not where its timestamp says.
+            let all: Vec<usize> = (0..episode.len()).collect();
+            if let Err(e) = episode.camera_images(camera, &all) {
+                problems.push(format!("{e} (decoding this camera stopped there)"));
+            }
+            continue;
+        }
         let broken: Vec<(usize, String)> = (0..episode.len())
             .filter_map(|k| episode.image(camera, k).err().map(|e| (k, e.to_string())))
             .collect();

@@ -17,6 +17,7 @@
 mod columns;
 pub mod inspect;
 pub mod reader;
+pub mod video;
 pub mod writer;
 
 use std::collections::BTreeMap;
@@ -37,7 +38,12 @@ pub const EPISODES_DIR: &str = "meta/episodes";
 pub const DEFAULT_DATA_PATH: &str = "data/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
 pub const DEFAULT_EPISODES_PATH: &str =
     "meta/episodes/chunk-{chunk_index:03d}/file-{file_index:03d}.parquet";
+pub const DEFAULT_VIDEO_PATH: &str =
+    "videos/{video_key}/chunk-{chunk_index:03d}/file-{file_index:03d}.mp4";
 pub const DEFAULT_CHUNKS_SIZE: u64 = 1000;
+/// LeRobot's default `tolerance_s`: how far a frame's timestamp may be from
+/// `frame_index / fps`, and a video frame from the time asked for.
+pub const TOLERANCE_S: f64 = 1e-4;
 
 /// Per-frame bookkeeping columns every LeRobot data file has, besides the features.
 pub const INDEX_COLUMNS: [&str; 5] = [
@@ -243,7 +249,20 @@ impl Info {
     /// The data file path of `(chunk, file)` relative to the dataset root, from the
     /// `data_path` template; on failure the offending template text.
     pub(crate) fn data_file(&self, chunk: u64, file: u64) -> std::result::Result<String, String> {
-        format_template(&self.data_path, chunk, file)
+        format_template(&self.data_path, &chunk_file(chunk, file))
+    }
+
+    /// The video file of camera `key` at `(chunk, file)` relative to the dataset root, from
+    /// the `video_path` template; on failure the offending template text.
+    pub(crate) fn video_file(
+        &self,
+        key: &str,
+        chunk: u64,
+        file: u64,
+    ) -> std::result::Result<String, String> {
+        let template = self.video_path.as_deref().ok_or("null")?;
+        let [c, f] = chunk_file(chunk, file);
+        format_template(template, &[("video_key", Slot::Str(key)), c, f])
     }
 }
 
@@ -379,16 +398,24 @@ impl<'a> JsonObject<'a> {
     }
 }
 
-/// Expands Python-style `{chunk_index:03d}` / `{file_index:03d}` placeholders. On failure
-/// returns the offending template text.
+/// A value for a placeholder of a path template.
+#[derive(Debug, Clone, Copy)]
+pub(crate) enum Slot<'a> {
+    Int(u64),
+    Str(&'a str),
+}
+
+/// Expands a Python `str.format` path template with the named `slots`
+/// (`{chunk_index:03d}`, `{video_key}`, ...). Every slot must appear in the template (so
+/// that distinct values give distinct paths), and every placeholder must be a slot. On
+/// failure returns the offending template text.
 pub(crate) fn format_template(
     template: &str,
-    chunk: u64,
-    file: u64,
+    slots: &[(&str, Slot)],
 ) -> std::result::Result<String, String> {
     let mut out = String::new();
     let mut rest = template;
-    let (mut saw_chunk, mut saw_file) = (false, false);
+    let mut seen = vec![false; slots.len()];
     while let Some(open) = rest.find('{') {
         out.push_str(&rest[..open]);
         let close = rest[open..]
@@ -397,35 +424,44 @@ pub(crate) fn format_template(
             + open;
         let spec = &rest[open + 1..close];
         let (name, fmt) = spec.split_once(':').unwrap_or((spec, ""));
-        let value = match name {
-            "chunk_index" => {
-                saw_chunk = true;
-                chunk
+        let k = slots
+            .iter()
+            .position(|(n, _)| *n == name)
+            .ok_or_else(|| format!("\"{template}\" (unknown placeholder \"{name}\")"))?;
+        seen[k] = true;
+        let unsupported = || format!("\"{template}\" (unsupported format \"{fmt}\")");
+        match slots[k].1 {
+            Slot::Str(v) if fmt.is_empty() => out.push_str(v),
+            Slot::Str(_) => return Err(unsupported()),
+            Slot::Int(v) => {
+                let width = match fmt.strip_suffix('d') {
+                    _ if fmt.is_empty() => 0,
+                    Some("") => 0,
+                    Some(w) => w.parse::<usize>().map_err(|_| unsupported())?,
+                    None => return Err(unsupported()),
+                };
+                out.push_str(&format!("{v:0width$}"));
             }
-            "file_index" => {
-                saw_file = true;
-                file
-            }
-            other => return Err(format!("\"{template}\" (unknown placeholder \"{other}\")")),
-        };
-        let width = match fmt.strip_suffix('d') {
-            _ if fmt.is_empty() => 0,
-            Some("") => 0,
-            Some(w) => w
-                .parse::<usize>()
-                .map_err(|_| format!("\"{template}\" (unsupported format \"{fmt}\")"))?,
-            None => return Err(format!("\"{template}\" (unsupported format \"{fmt}\")")),
-        };
-        out.push_str(&format!("{value:0width$}"));
+        }
         rest = &rest[close + 1..];
     }
     out.push_str(rest);
-    if !(saw_chunk && saw_file) {
+    if seen.iter().any(|s| !s) {
+        let names: Vec<&str> = slots.iter().map(|(n, _)| *n).collect();
         return Err(format!(
-            "\"{template}\" (needs both chunk_index and file_index)"
+            "\"{template}\" (needs each of {})",
+            names.join(", ")
         ));
     }
     Ok(out)
+}
+
+/// The slots of a v3.0 file template: `chunk_index` and `file_index`.
+pub(crate) fn chunk_file(chunk: u64, file: u64) -> [(&'static str, Slot<'static>); 2] {
+    [
+        ("chunk_index", Slot::Int(chunk)),
+        ("file_index", Slot::Int(file)),
+    ]
 }
 
 /// Which features feed the model: the cameras (feature keys, in the model's camera order),
@@ -536,15 +572,23 @@ mod tests {
 
     #[test]
     fn template_expands_python_format_specs() {
+        let t = |template: &str, chunk, file| format_template(template, &chunk_file(chunk, file));
         assert_eq!(
-            format_template(DEFAULT_DATA_PATH, 2, 17).unwrap(),
+            t(DEFAULT_DATA_PATH, 2, 17).unwrap(),
             "data/chunk-002/file-017.parquet"
         );
         assert_eq!(
-            format_template("d/{chunk_index}/{file_index:05d}.parquet", 1, 3).unwrap(),
+            t("d/{chunk_index}/{file_index:05d}.parquet", 1, 3).unwrap(),
             "d/1/00003.parquet"
         );
-        assert!(format_template("data/{episode_index}.parquet", 0, 0).is_err());
-        assert!(format_template("data/{chunk_index:03x}/{file_index}.parquet", 0, 0).is_err());
+        assert!(t("data/{episode_index}.parquet", 0, 0).is_err());
+        assert!(t("data/{chunk_index:03x}/{file_index}.parquet", 0, 0).is_err());
+        assert!(t("data/{chunk_index}.parquet", 0, 0).is_err());
+        let video = [("video_key", Slot::Str("observation.images.image"))];
+        let slots: Vec<_> = video.into_iter().chain(chunk_file(0, 4)).collect();
+        assert_eq!(
+            format_template(DEFAULT_VIDEO_PATH, &slots).unwrap(),
+            "videos/observation.images.image/chunk-000/file-004.mp4"
+        );
     }
 }

@@ -1,17 +1,22 @@
-//! Reader of LeRobot v3.0 datasets with image (PNG) features.
+//! Reader of LeRobot v3.0 datasets with image (PNG) or video (MP4) camera features.
 //!
 //! [`Dataset::open`] reads `meta/info.json`, `meta/tasks.parquet`, every
 //! `meta/episodes/chunk-*/file-*.parquet` and the data files those rows point to, and keeps
 //! only the features the [`FeatureMap`] names. States, actions, timestamps and task indices
-//! are held decoded (`f32`, frame-major); images are held as the PNG bytes found in the
-//! parquet and decoded to HWC `u8` RGB on access ([`EpisodeData::image`]), so memory is
-//! about the size of the image columns on disk rather than of raw pixels. Every PNG header
-//! is checked at open time (signature and size against `info.json`), so a bad image is
-//! reported up front with its episode and frame. [`ReadOptions::images`] = false skips the
-//! image columns entirely, for statistics over datasets too large to hold.
+//! are held decoded (`f32`, frame-major). A camera's frames ([`CameraFrames`]) are either
+//! the PNG bytes found in the parquet, or the episode's segment of a video file (its
+//! `from_timestamp` in `meta/episodes`); both are decoded to HWC `u8` RGB on access
+//! ([`EpisodeData::image`], [`EpisodeData::images_of`]), so memory is about the size of
+//! the image columns on disk (nothing, for video) rather than of raw pixels. Every PNG
+//! header is checked at open time (signature and size against `info.json`), and so is
+//! every video file's header (stream size, fps, and that each episode's frames lie within
+//! its duration), so a bad file is reported up front with its episode and frame.
+//! [`ReadOptions::images`] = false skips the cameras entirely, for statistics over
+//! datasets too large to hold.
 //!
-//! Not supported yet (each a clear error): codebase versions other than v3.0, `video`
-//! (MP4) features among the mapped cameras, images stored by `path` instead of bytes.
+//! Not supported yet (each a clear error): codebase versions other than v3.0, video
+//! features in a build without the `video` feature, images stored by `path` instead of
+//! bytes.
 //!
 //! This module assembles episodes from the tables; decoding the Arrow columns of the
 //! parquet files is the job of the private `columns` module beside it.
@@ -23,13 +28,16 @@ use std::path::{Path, PathBuf};
 use arrow::datatypes::DataType;
 
 use super::columns::{check_vector_type, is_string, open_parquet, read_parquet, Batch};
+use super::video::{self, FrameError, VideoSegment};
+use super::TOLERANCE_S;
 use super::{arrow_type_name, Feature, FeatureMap, Info, EPISODES_DIR, INFO_PATH, TASKS_PATH};
 use crate::error::{DataError, Result};
 
 /// What [`Dataset::open_with`] loads.
 #[derive(Debug, Clone, PartialEq, Eq)]
 pub struct ReadOptions {
-    /// Load the camera columns (PNG bytes). False leaves [`EpisodeData::images`] empty.
+    /// Load the cameras (PNG bytes, video segments). False leaves
+    /// [`EpisodeData::cameras`] empty.
     pub images: bool,
     /// Refuse a dataset whose `info.json` totals disagree with what the files hold
     /// (`lerobot::inspect::check` reports them itself and reads on).
@@ -94,7 +102,17 @@ pub struct Dataset {
     pub image_shapes: Vec<(usize, usize)>,
 }
 
-/// One episode: per-frame state, action, task and timestamp, and per-camera PNG bytes.
+/// Where one camera's frames of an episode are.
+#[derive(Debug, Clone, PartialEq)]
+pub enum CameraFrames {
+    /// The PNG bytes of every frame, from the data file's image column.
+    Png(Vec<Vec<u8>>),
+    /// The episode's part of a video file, decoded on access.
+    Video(VideoSegment),
+}
+
+/// One episode: per-frame state, action, task and timestamp, and where each camera's
+/// frames are.
 #[derive(Debug, Clone)]
 pub struct EpisodeData {
     /// The dataset's `episode_index`.
@@ -112,8 +130,8 @@ pub struct EpisodeData {
     pub states: Vec<f32>,
     /// `frames * action_dim` values, frame-major.
     pub actions: Vec<f32>,
-    /// `images[camera][frame]`: PNG bytes; empty when images were not loaded.
-    pub images: Vec<Vec<Vec<u8>>>,
+    /// Per camera, in feature-map order; empty when images were not loaded.
+    pub cameras: Vec<CameraFrames>,
     data_file: PathBuf,
     camera_keys: Vec<String>,
     image_shapes: Vec<(usize, usize)>,
@@ -143,47 +161,23 @@ impl EpisodeData {
         &self.actions[frame * self.action_dim..(frame + 1) * self.action_dim]
     }
 
-    /// The PNG bytes of `camera` at `frame`, if images were loaded.
+    /// Whether the cameras were loaded ([`ReadOptions::images`]).
+    pub fn has_images(&self) -> bool {
+        !self.cameras.is_empty()
+    }
+
+    /// The PNG bytes of `camera` at `frame`, if that camera holds PNG images.
     pub fn png(&self, camera: usize, frame: usize) -> Option<&[u8]> {
-        self.images.get(camera)?.get(frame).map(Vec::as_slice)
+        match self.cameras.get(camera)? {
+            CameraFrames::Png(frames) => frames.get(frame).map(Vec::as_slice),
+            CameraFrames::Video(_) => None,
+        }
     }
 
     /// Decodes the image of `camera` at `frame` to HWC RGB.
     pub fn image(&self, camera: usize, frame: usize) -> Result<RgbImage> {
-        let column = self
-            .camera_keys
-            .get(camera)
-            .cloned()
-            .unwrap_or_else(|| format!("camera {camera}"));
-        let bytes = self.png(camera, frame).ok_or_else(|| DataError::Image {
-            path: self.data_file.clone(),
-            column: column.clone(),
-            episode: self.index,
-            frame,
-            message: "no such image (images not loaded, or camera/frame out of range)".into(),
-        })?;
-        let err = |message: String| DataError::Image {
-            path: self.data_file.clone(),
-            column: column.clone(),
-            episode: self.index,
-            frame,
-            message,
-        };
-        let decoded = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
-            .map_err(|e| err(format!("PNG does not decode: {e}")))?
-            .to_rgb8();
-        let (w, h) = (decoded.width() as usize, decoded.height() as usize);
-        let (eh, ew) = self.image_shapes[camera];
-        if (h, w) != (eh, ew) {
-            return Err(err(format!(
-                "expected a {eh}x{ew} image (meta/info.json shape), found {h}x{w}"
-            )));
-        }
-        Ok(RgbImage {
-            height: h,
-            width: w,
-            data: decoded.into_raw(),
-        })
+        let mut one = self.camera_images(camera, &[frame])?;
+        Ok(one.pop().expect("one frame asked, one decoded"))
     }
 
     /// All cameras' images at `frame`, in feature-map order.
@@ -192,6 +186,91 @@ impl EpisodeData {
             .map(|c| self.image(c, frame))
             .collect()
     }
+
+    /// The images of every camera at each of `frames`: `[frame][camera]`, decoding each
+    /// camera's video once for all of them.
+    pub fn images_of(&self, frames: &[usize]) -> Result<Vec<Vec<RgbImage>>> {
+        let mut by_frame: Vec<Vec<RgbImage>> = frames.iter().map(|_| Vec::new()).collect();
+        for c in 0..self.camera_keys.len() {
+            for (slot, img) in by_frame.iter_mut().zip(self.camera_images(c, frames)?) {
+                slot.push(img);
+            }
+        }
+        Ok(by_frame)
+    }
+
+    /// The images of `camera` at each of `frames`, checked against the camera's size.
+    pub fn camera_images(&self, camera: usize, frames: &[usize]) -> Result<Vec<RgbImage>> {
+        let column = self
+            .camera_keys
+            .get(camera)
+            .cloned()
+            .unwrap_or_else(|| format!("camera {camera}"));
+        let err = |path: &Path, frame: usize, message: String| DataError::Image {
+            path: path.to_path_buf(),
+            column: column.clone(),
+            episode: self.index,
+            frame,
+            message,
+        };
+        let source = self.cameras.get(camera);
+        if let Some(&f) = frames.iter().find(|&&f| f >= self.frames) {
+            return Err(err(
+                &self.data_file,
+                f,
+                format!("no such frame ({} frames)", self.frames),
+            ));
+        }
+        let images = match source {
+            None => {
+                let f = frames.first().copied().unwrap_or(0);
+                let message = "no such image (images not loaded, or camera out of range)";
+                return Err(err(&self.data_file, f, message.into()));
+            }
+            Some(CameraFrames::Png(pngs)) => frames
+                .iter()
+                .map(|&f| decode_png(&pngs[f]).map_err(|m| err(&self.data_file, f, m)))
+                .collect::<Result<Vec<_>>>()?,
+            Some(CameraFrames::Video(seg)) => {
+                let times: Vec<f64> = frames
+                    .iter()
+                    .map(|&f| seg.from_timestamp + f64::from(self.timestamps[f]))
+                    .collect();
+                video::decode_frames(&seg.path, &times, TOLERANCE_S).map_err(
+                    |FrameError { query, message }| {
+                        let f = frames[query.unwrap_or(0)];
+                        err(&seg.path, f, message)
+                    },
+                )?
+            }
+        };
+        let path = match source {
+            Some(CameraFrames::Video(seg)) => &seg.path,
+            _ => &self.data_file,
+        };
+        let (eh, ew) = self.image_shapes[camera];
+        for (img, &f) in images.iter().zip(frames) {
+            if (img.height, img.width) != (eh, ew) {
+                let (h, w) = (img.height, img.width);
+                let message =
+                    format!("expected a {eh}x{ew} image (meta/info.json shape), found {h}x{w}");
+                return Err(err(path, f, message));
+            }
+        }
+        Ok(images)
+    }
+}
+
+/// A PNG image as HWC RGB.
+fn decode_png(bytes: &[u8]) -> std::result::Result<RgbImage, String> {
+    let decoded = image::load_from_memory_with_format(bytes, image::ImageFormat::Png)
+        .map_err(|e| format!("PNG does not decode: {e}"))?
+        .to_rgb8();
+    Ok(RgbImage {
+        height: decoded.height() as usize,
+        width: decoded.width() as usize,
+        data: decoded.into_raw(),
+    })
 }
 
 /// One row of `meta/episodes/.../file-*.parquet`.
@@ -201,6 +280,17 @@ pub(crate) struct EpisodeMeta {
     pub(crate) length: i64,
     data_chunk: i64,
     data_file: i64,
+    /// Where the episode lies in each video camera's files, in the order asked for.
+    videos: Vec<VideoPlace>,
+}
+
+/// An episode's `videos/<key>/...` columns of `meta/episodes`.
+#[derive(Debug, Clone, Copy)]
+struct VideoPlace {
+    chunk: i64,
+    file: i64,
+    from_timestamp: f64,
+    to_timestamp: f64,
 }
 
 /// The rows of one episode, gathered from its data file in file order.
@@ -217,10 +307,27 @@ struct EpisodeBuilder {
 /// What is read of every episode: the feature map, the cameras whose images are loaded and
 /// the sizes of the mapped features.
 struct Layout<'a> {
+    root: &'a Path,
+    info: &'a Info,
     map: &'a FeatureMap,
     /// The mapped cameras, or none when images are not loaded.
     cameras: &'a [String],
     shapes: MappedShapes,
+}
+
+impl Layout<'_> {
+    /// Whether loaded camera `c` is a video feature.
+    fn is_video(&self, c: usize) -> bool {
+        self.shapes.video[c]
+    }
+
+    /// The loaded cameras that are video features, in camera order.
+    fn video_keys(&self) -> Vec<&str> {
+        (0..self.cameras.len())
+            .filter(|&c| self.is_video(c))
+            .map(|c| self.cameras[c].as_str())
+            .collect()
+    }
 }
 
 impl Dataset {
@@ -239,12 +346,14 @@ impl Dataset {
         let info_path = root.join(INFO_PATH);
         let info = Info::load(&info_path)?;
         let layout = Layout {
+            root: &root,
+            info: &info,
             map,
             cameras: if options.images { &map.cameras } else { &[] },
             shapes: check_feature_map(&info_path, &info, map)?,
         };
         let tasks = read_tasks(&root.join(TASKS_PATH))?;
-        let metas = read_episode_metas(&root)?;
+        let metas = read_episode_metas(&root, &layout.video_keys())?;
         let (builders, files) = read_data_files(&root, &info_path, &info, &metas, &layout)?;
         let episodes = metas
             .iter()
@@ -255,10 +364,12 @@ impl Dataset {
         if options.totals {
             check_totals(&info_path, &info, &episodes)?;
         }
+        check_videos(&info, &episodes, &layout)?;
         let MappedShapes {
             state_dim,
             action_dim,
             images: image_shapes,
+            ..
         } = layout.shapes;
         Ok(Dataset {
             root,
@@ -310,6 +421,8 @@ struct MappedShapes {
     action_dim: usize,
     /// `(H, W)` per camera.
     images: Vec<(usize, usize)>,
+    /// Per camera: a video feature (else PNG images).
+    video: Vec<bool>,
 }
 
 /// Checks that every feature-map key is a usable feature and returns its size.
@@ -326,9 +439,11 @@ fn check_feature_map(info_path: &Path, info: &Info, map: &FeatureMap) -> Result<
             })
     };
     let mut images = Vec::new();
+    let mut video = Vec::new();
     for (i, key) in map.cameras.iter().enumerate() {
         let f = lookup(&format!("camera {i}"), key)?;
         images.push(image_shape(info_path, key, f)?);
+        video.push(f.dtype == "video");
     }
     let state_dim = vector_dim(info_path, &map.state, lookup("state", &map.state)?)?;
     let action_dim = vector_dim(info_path, &map.action, lookup("action", &map.action)?)?;
@@ -336,24 +451,24 @@ fn check_feature_map(info_path: &Path, info: &Info, map: &FeatureMap) -> Result<
         state_dim,
         action_dim,
         images,
+        video,
     })
 }
 
-/// `(H, W)` of the camera feature `key`, which must be an image (not a video).
+/// `(H, W)` of the camera feature `key`, which must be an image or a video.
 fn image_shape(info_path: &Path, key: &str, f: &Feature) -> Result<(usize, usize)> {
-    if f.dtype == "video" {
+    if f.dtype == "video" && !video::SUPPORTED {
         return Err(DataError::Unsupported {
             path: info_path.to_path_buf(),
             feature: key.to_string(),
-            what: "dtype \"video\" (MP4-encoded frames; re-encode the dataset with image features)"
-                .into(),
+            what: video::FEATURE_OFF.into(),
         });
     }
-    if f.dtype != "image" {
+    if f.dtype != "image" && f.dtype != "video" {
         return Err(DataError::invalid(
             info_path,
             format!("features.\"{key}\".dtype"),
-            "\"image\"",
+            "\"image\" or \"video\"",
             format!("\"{}\"", f.dtype),
         ));
     }
@@ -463,8 +578,9 @@ fn tasks_by_index(path: &Path, pairs: Vec<(i64, String)>) -> Result<Vec<String>>
     Ok(tasks.into_iter().map(Option::unwrap_or_default).collect())
 }
 
-/// All rows of `meta/episodes/chunk-*/file-*.parquet`, sorted by `episode_index`.
-pub(crate) fn read_episode_metas(root: &Path) -> Result<Vec<EpisodeMeta>> {
+/// All rows of `meta/episodes/chunk-*/file-*.parquet`, sorted by `episode_index`, with
+/// where each lies in the videos of the cameras `video_keys`.
+pub(crate) fn read_episode_metas(root: &Path, video_keys: &[&str]) -> Result<Vec<EpisodeMeta>> {
     let dir = root.join(EPISODES_DIR);
     let files = chunk_files(&dir)?;
     if files.is_empty() {
@@ -475,7 +591,7 @@ pub(crate) fn read_episode_metas(root: &Path) -> Result<Vec<EpisodeMeta>> {
     }
     let mut metas = Vec::new();
     for path in files {
-        metas.extend(read_episode_file(&path)?);
+        metas.extend(read_episode_file(&path, video_keys)?);
     }
     metas.sort_by_key(|m| m.index);
     let mut seen = BTreeSet::new();
@@ -492,16 +608,30 @@ pub(crate) fn read_episode_metas(root: &Path) -> Result<Vec<EpisodeMeta>> {
     Ok(metas)
 }
 
+/// The `videos/<key>/...` columns of the episode table for camera `key`.
+fn video_columns(key: &str) -> [String; 4] {
+    [
+        "chunk_index",
+        "file_index",
+        "from_timestamp",
+        "to_timestamp",
+    ]
+    .map(|c| format!("videos/{key}/{c}"))
+}
+
 /// The rows of one file of the episode table.
-fn read_episode_file(path: &Path) -> Result<Vec<EpisodeMeta>> {
+fn read_episode_file(path: &Path, video_keys: &[&str]) -> Result<Vec<EpisodeMeta>> {
+    let video_cols: Vec<[String; 4]> = video_keys.iter().map(|k| video_columns(k)).collect();
+    let mut required = vec![
+        "episode_index",
+        "length",
+        "data/chunk_index",
+        "data/file_index",
+    ];
+    required.extend(video_cols.iter().flatten().map(String::as_str));
     let (schema, batches) = read_parquet(
         path,
-        &[
-            "episode_index",
-            "length",
-            "data/chunk_index",
-            "data/file_index",
-        ],
+        &required,
         &["tasks", "dataset_from_index", "dataset_to_index"],
         |_| Ok(()),
     )?;
@@ -510,9 +640,48 @@ fn read_episode_file(path: &Path) -> Result<Vec<EpisodeMeta>> {
     let has_range = has("dataset_from_index") && has("dataset_to_index");
     let mut metas = Vec::new();
     for b in &batches {
-        metas.extend(episode_rows(Batch::new(path, b), has_tasks, has_range)?);
+        let b = Batch::new(path, b);
+        let mut rows = episode_rows(b, has_tasks, has_range)?;
+        for cols in &video_cols {
+            let places = video_places(b, cols)?;
+            for (m, place) in rows.iter_mut().zip(places) {
+                m.videos.push(place);
+            }
+        }
+        metas.extend(rows);
     }
     Ok(metas)
+}
+
+/// One camera's video places of a batch of episode rows, checked: non-negative indices and
+/// `from_timestamp <= to_timestamp`.
+fn video_places(b: Batch, cols: &[String; 4]) -> Result<Vec<VideoPlace>> {
+    let (chunk, file) = (b.ints(&cols[0])?, b.ints(&cols[1])?);
+    let (from, to) = (b.doubles(&cols[2])?, b.doubles(&cols[3])?);
+    (0..chunk.len())
+        .map(|r| {
+            let place = VideoPlace {
+                chunk: chunk[r],
+                file: file[r],
+                from_timestamp: from[r],
+                to_timestamp: to[r],
+            };
+            let ok = place.chunk >= 0
+                && place.file >= 0
+                && place.from_timestamp >= 0.0
+                && place.from_timestamp <= place.to_timestamp;
+            if ok {
+                Ok(place)
+            } else {
+                Err(DataError::invalid(
+                    b.path(),
+                    format!("episode row {r}: {}", cols.join(", ")),
+                    "non-negative indices and 0 <= from_timestamp <= to_timestamp",
+                    format!("{place:?}"),
+                ))
+            }
+        })
+        .collect()
 }
 
 /// The episode rows of one batch, checked: non-negative indices and length, and where the
@@ -549,6 +718,7 @@ fn episode_rows(b: Batch, has_tasks: bool, has_range: bool) -> Result<Vec<Episod
             length: length[r],
             data_chunk: chunk[r],
             data_file: file[r],
+            videos: Vec::new(),
         });
     }
     Ok(metas)
@@ -662,7 +832,11 @@ fn read_data_file(
         &map.state,
         &map.action,
     ];
-    wanted.extend(layout.cameras.iter().map(String::as_str));
+    wanted.extend(
+        (0..layout.cameras.len())
+            .filter(|&c| !layout.is_video(c))
+            .map(|c| layout.cameras[c].as_str()),
+    );
     let (_, batches) = read_parquet(path, &wanted, &[], |schema| {
         let check = |name: &str, dim: usize| {
             let dt = schema
@@ -701,7 +875,8 @@ struct FrameRows {
     states: Vec<f32>,
     /// `rows * action_dim` values, frame-major.
     actions: Vec<f32>,
-    /// `images[camera][row]`: PNG bytes (`None` where null), for the loaded cameras.
+    /// `images[camera][row]`: PNG bytes (`None` where null), for the loaded cameras (no
+    /// rows for a video camera).
     images: Vec<Vec<Option<Vec<u8>>>>,
 }
 
@@ -715,10 +890,11 @@ impl FrameRows {
             timestamp: b.floats("timestamp")?,
             states: b.vectors(&map.state, shapes.state_dim)?,
             actions: b.vectors(&map.action, shapes.action_dim)?,
-            images: layout
-                .cameras
-                .iter()
-                .map(|cam| b.image_bytes(cam))
+            images: (0..layout.cameras.len())
+                .map(|c| match layout.is_video(c) {
+                    true => Ok(Vec::new()),
+                    false => b.image_bytes(&layout.cameras[c]),
+                })
                 .collect::<Result<_>>()?,
         })
     }
@@ -745,6 +921,9 @@ impl FrameRows {
         }
         let (episode, frame) = (self.episode[r], self.frame[r]);
         for (c, col) in self.images.iter_mut().enumerate() {
+            if layout.is_video(c) {
+                continue;
+            }
             let bytes = col[r].take().ok_or_else(|| DataError::Image {
                 path: path.to_path_buf(),
                 column: cameras[c].clone(),
@@ -776,7 +955,7 @@ impl EpisodeBuilder {
         self.actions = permute_rows(&self.actions, action_dim);
         self.timestamps = permute_rows(&self.timestamps, 1);
         self.task_index = order.iter().map(|&i| self.task_index[i]).collect();
-        for cam in &mut self.images {
+        for cam in self.images.iter_mut().filter(|cam| !cam.is_empty()) {
             let mut taken: Vec<Option<Vec<u8>>> = cam.drain(..).map(Some).collect();
             *cam = order
                 .iter()
@@ -818,9 +997,21 @@ fn finish_episode(
     };
     check_png_headers(&data_file, meta, &b.images, layout)?;
     // An episode without rows never got its per-camera lists; give it empty ones so that
-    // `images[camera]` exists whenever images were loaded.
-    let mut images = b.images;
-    images.resize_with(layout.cameras.len(), Vec::new);
+    // every loaded camera has its frames.
+    let mut pngs = b.images;
+    pngs.resize_with(layout.cameras.len(), Vec::new);
+    let mut places = meta.videos.iter();
+    let cameras = pngs
+        .into_iter()
+        .enumerate()
+        .map(|(c, frames)| {
+            if !layout.is_video(c) {
+                return Ok(CameraFrames::Png(frames));
+            }
+            let place = places.next().expect("one place per video camera");
+            video_segment(layout, &layout.cameras[c], place)
+        })
+        .collect::<Result<Vec<_>>>()?;
     Ok(EpisodeData {
         index: meta.index as u64,
         task,
@@ -831,7 +1022,7 @@ fn finish_episode(
         action_dim: shapes.action_dim,
         states: b.states,
         actions: b.actions,
-        images,
+        cameras,
         data_file,
         camera_keys: layout.map.cameras.clone(),
         image_shapes: shapes.images.clone(),
@@ -879,6 +1070,94 @@ fn check_task_indices(
                 })
         })
         .collect()
+}
+
+/// Camera `key`'s video segment at `place`, its file from `info.json`'s `video_path`.
+fn video_segment(layout: &Layout, key: &str, place: &VideoPlace) -> Result<CameraFrames> {
+    let info_path = layout.root.join(INFO_PATH);
+    let rel = layout
+        .info
+        .video_file(key, place.chunk as u64, place.file as u64)
+        .map_err(|found| {
+            DataError::invalid(
+                &info_path,
+                "video_path",
+                "a template with {video_key}, {chunk_index:03d} and {file_index:03d}",
+                found,
+            )
+        })?;
+    Ok(CameraFrames::Video(VideoSegment {
+        path: layout.root.join(rel),
+        from_timestamp: place.from_timestamp,
+        to_timestamp: Some(place.to_timestamp),
+    }))
+}
+
+/// Checks every video file the episodes use from its header: it opens, its stream has the
+/// camera's size and the dataset's fps, and each episode's frames lie within the file and
+/// within its `to_timestamp`.
+fn check_videos(info: &Info, episodes: &[EpisodeData], layout: &Layout) -> Result<()> {
+    let mut streams: HashMap<PathBuf, video::StreamInfo> = HashMap::new();
+    for ep in episodes {
+        for (c, cam) in ep.cameras.iter().enumerate() {
+            let CameraFrames::Video(seg) = cam else {
+                continue;
+            };
+            let err = |frame: usize, message: String| DataError::Image {
+                path: seg.path.clone(),
+                column: layout.cameras[c].clone(),
+                episode: ep.index,
+                frame,
+                message,
+            };
+            if !streams.contains_key(&seg.path) {
+                let stream = video::stream_info(&seg.path).map_err(|e| err(0, e.message))?;
+                check_stream(info, layout.shapes.images[c], &stream).map_err(|m| err(0, m))?;
+                streams.insert(seg.path.clone(), stream);
+            }
+            let stream = &streams[&seg.path];
+            let Some(last) = ep.frames.checked_sub(1) else {
+                continue;
+            };
+            let t = seg.from_timestamp + f64::from(ep.timestamps[last]);
+            let end = seg.to_timestamp.unwrap_or(f64::INFINITY);
+            if stream.duration_s > 0.0 && t >= stream.duration_s + TOLERANCE_S {
+                let message = format!(
+                    "frame at t = {t:.6} s in the file, past the end of the video ({:.6} s)",
+                    stream.duration_s
+                );
+                return Err(err(last, message));
+            }
+            if t >= end + TOLERANCE_S {
+                let message = format!(
+                    "frame at t = {t:.6} s in the file, past the episode's to_timestamp ({end:.6} s)"
+                );
+                return Err(err(last, message));
+            }
+        }
+    }
+    Ok(())
+}
+
+/// A video stream's size and rate against the camera's `info.json` shape and the fps.
+fn check_stream(
+    info: &Info,
+    (h, w): (usize, usize),
+    stream: &video::StreamInfo,
+) -> std::result::Result<(), String> {
+    if (stream.height, stream.width) != (h, w) {
+        return Err(format!(
+            "expected a {h}x{w} video (meta/info.json shape), found {}x{} ({})",
+            stream.height, stream.width, stream.codec
+        ));
+    }
+    if stream.fps > 0.0 && (stream.fps - info.fps).abs() > 1e-3 * info.fps {
+        return Err(format!(
+            "the video runs at {:.3} fps, meta/info.json says {} fps",
+            stream.fps, info.fps
+        ));
+    }
+    Ok(())
 }
 
 /// Checks the PNG header of every image of an episode against its camera's size.

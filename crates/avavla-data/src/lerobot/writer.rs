@@ -32,8 +32,8 @@ use parquet::file::properties::WriterProperties;
 use serde_json::{json, Map, Value};
 
 use super::{
-    format_template, Feature, Info, CODEBASE_VERSION, DEFAULT_CHUNKS_SIZE, DEFAULT_DATA_PATH,
-    DEFAULT_EPISODES_PATH, INDEX_COLUMNS, INFO_PATH, STATS_PATH, TASKS_PATH,
+    chunk_file, format_template, Feature, Info, CODEBASE_VERSION, DEFAULT_CHUNKS_SIZE,
+    DEFAULT_DATA_PATH, DEFAULT_EPISODES_PATH, INDEX_COLUMNS, INFO_PATH, STATS_PATH, TASKS_PATH,
 };
 use crate::error::{arrow_error, parquet_error, DataError, Result};
 use crate::summary::{PixelStats, VectorStats};
@@ -432,7 +432,7 @@ impl LeRobotWriter {
             return Ok(());
         }
         let p = std::mem::take(&mut self.pending);
-        let rel = format_template(DEFAULT_DATA_PATH, self.chunk, self.file)
+        let rel = format_template(DEFAULT_DATA_PATH, &chunk_file(self.chunk, self.file))
             .map_err(|t| DataError::input("data_path", t))?;
         let path = self.root.join(rel);
         let cfg = &self.config;
@@ -559,7 +559,7 @@ impl LeRobotWriter {
     }
 
     fn write_episodes(&self) -> Result<()> {
-        let rel = format_template(DEFAULT_EPISODES_PATH, 0, 0)
+        let rel = format_template(DEFAULT_EPISODES_PATH, &chunk_file(0, 0))
             .map_err(|t| DataError::input("episodes path", t))?;
         let eps = &self.episodes;
         let mut cols = Columns::default();

@@ -16,7 +16,7 @@ use crate::common::*;
 
 const DATA: &str = "data/chunk-000/file-000.parquet";
 
-fn assert_has(msg: &str, parts: &[&str]) {
+pub(crate) fn assert_has(msg: &str, parts: &[&str]) {
     eprintln!("error message: {msg}");
     for p in parts {
         assert!(msg.contains(p), "expected {p:?} in: {msg}");
@@ -24,14 +24,14 @@ fn assert_has(msg: &str, parts: &[&str]) {
 }
 
 /// Opening `dir` with the default feature map fails, with every one of `parts` in the message.
-fn assert_open_fails(dir: &Path, parts: &[&str]) {
+pub(crate) fn assert_open_fails(dir: &Path, parts: &[&str]) {
     let msg = Dataset::open(dir, &FeatureMap::default())
         .unwrap_err()
         .to_string();
     assert_has(&msg, parts);
 }
 
-fn edit_info(dir: &Path, f: impl FnOnce(&mut serde_json::Value)) {
+pub(crate) fn edit_info(dir: &Path, f: impl FnOnce(&mut serde_json::Value)) {
     let path = dir.join("meta/info.json");
     let mut v: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
@@ -53,7 +53,7 @@ fn rewrite_file(path: &Path, f: impl FnOnce(RecordBatch) -> RecordBatch) {
 }
 
 /// Rewrites one parquet file with column `name` replaced by `f(column)`.
-fn rewrite_column(path: &Path, name: &str, f: impl FnOnce(&ArrayRef) -> ArrayRef) {
+pub(crate) fn rewrite_column(path: &Path, name: &str, f: impl FnOnce(&ArrayRef) -> ArrayRef) {
     rewrite_file(path, |batch| {
         let i = batch.schema().index_of(name).unwrap();
         let mut cols = batch.columns().to_vec();
@@ -231,9 +231,11 @@ fn info_json_missing_key_and_old_version() {
     assert_open_fails(dir.path(), &["meta/info.json", "invalid JSON"]);
 }
 
-/// Purpose: a mapped camera stored as MP4 video is refused, naming the feature.
+/// Purpose: in a build without the `video` feature, a mapped camera stored as video is
+/// refused, naming the feature and the cargo feature that reads it.
+#[cfg(not(feature = "video"))]
 #[test]
-fn video_feature_is_not_supported_yet() {
+fn video_feature_needs_the_cargo_feature() {
     let dir = fresh();
     edit_info(dir.path(), |v| {
         v["features"][CAM_WRIST]["dtype"] = "video".into()
@@ -244,7 +246,7 @@ fn video_feature_is_not_supported_yet() {
             "meta/info.json",
             &format!("feature \"{CAM_WRIST}\""),
             "\"video\"",
-            "not supported yet",
+            "`video` cargo feature",
         ],
     );
 }
@@ -310,7 +312,7 @@ fn rows_are_ordered_by_frame_index() {
         assert_eq!(a.states, b.states);
         assert_eq!(a.actions, b.actions);
         assert_eq!(a.timestamps, b.timestamps);
-        assert_eq!(a.images, b.images);
+        assert_eq!(a.cameras, b.cameras);
     }
 
     rewrite_column(&dir.path().join(DATA), "frame_index", |col| {

@@ -1,6 +1,6 @@
 //! Integration tests of `avavla_data`, one binary (link time on 2 cores matters):
 //! round trip through the writer and reader, the Python-made lerobot-like fixture,
-//! training windows, statistics and normalisation, and the error messages of bad input.
+//! the lerobot-written video datasets against lerobot's own frames, training windows, statistics and normalisation, and the error messages of bad input.
 
 mod common;
 mod errors;
@@ -9,4 +9,6 @@ mod inspect;
 mod resize;
 mod roundtrip;
 mod stats;
+#[cfg(feature = "video")]
+mod video;
 mod windows;
