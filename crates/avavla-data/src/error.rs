@@ -36,9 +36,9 @@ pub enum DataError {
 
     /// The dataset declares a LeRobot codebase version this reader does not read.
     #[error(
-        "{}: codebase_version: expected \"v3.0\", found \"{found}\" \
+        "{}: codebase_version: expected \"v3.0\" or \"v2.1\", found \"{found}\" \
          (LeRobot {found} datasets are not supported yet; convert them with lerobot's \
-         v2.1 -> v3.0 converter)",
+         converters to v3.0)",
         path.display()
     )]
     UnsupportedVersion { path: PathBuf, found: String },

@@ -15,7 +15,7 @@ use crate::error::Result;
 use crate::lerobot::reader::{
     read_episode_metas, read_tasks, CameraFrames, Dataset, EpisodeData, ReadOptions,
 };
-use crate::lerobot::{FeatureMap, Info, INFO_PATH, TASKS_PATH, TOLERANCE_S};
+use crate::lerobot::{FeatureMap, Info, INFO_PATH, TOLERANCE_S};
 
 /// Tasks listed by [`Contents`]'s display before it only counts the rest.
 const TASKS_SHOWN: usize = 10;
@@ -32,8 +32,8 @@ pub struct Contents {
 /// Reads the metadata of the dataset at `root` (no data file is opened).
 pub fn contents(root: &Path) -> Result<Contents> {
     let info = Info::load(&root.join(INFO_PATH))?;
-    let tasks = read_tasks(&root.join(TASKS_PATH))?;
-    let episode_lengths = read_episode_metas(root, &[])?
+    let tasks = read_tasks(root, &info)?;
+    let episode_lengths = read_episode_metas(root, &info, &[])?
         .iter()
         .map(|m| m.length.max(0) as u64)
         .collect();

@@ -1,4 +1,5 @@
-//! The LeRobot v3.0 dataset format: the pieces shared by the reader and the writer.
+//! The LeRobot v3.0 dataset format (and v2.1's, which the reader also reads): the pieces
+//! shared by the reader and the writer.
 //!
 //! This module owns the parsed `meta/info.json` ([`Info`], [`Feature`]), the path templates
 //! and fixed file names of the layout, the [`FeatureMap`] that says which features feed the
@@ -12,11 +13,18 @@
 //! meta/tasks.parquet                          task_index: int64, task: string
 //! meta/episodes/chunk-000/file-000.parquet    one row per episode
 //! data/chunk-XXX/file-XXX.parquet             one row per frame, many episodes per file
+//! videos/<camera>/chunk-XXX/file-XXX.mp4      video cameras, many episodes per file
 //! ```
+//!
+//! v2.1 (lerobot < 0.4) keeps `meta/tasks.jsonl` and `meta/episodes.jsonl` (JSON lines)
+//! instead of the two tables, and one file per episode:
+//! `data/chunk-{episode_chunk:03d}/episode_{episode_index:06d}.parquet` and
+//! `videos/chunk-{episode_chunk:03d}/{video_key}/episode_{episode_index:06d}.mp4`.
 
 mod columns;
 pub mod inspect;
 pub mod reader;
+mod v21;
 pub mod video;
 pub mod writer;
 
@@ -29,8 +37,13 @@ use serde_json::{Map, Value};
 
 use crate::error::{DataError, Result};
 
-/// The only codebase version read and written.
+/// The codebase version written.
 pub const CODEBASE_VERSION: &str = "v3.0";
+/// The codebase version of lerobot before 0.4, also read: one data file and one video
+/// file per episode, JSON-lines metadata.
+pub const CODEBASE_VERSION_V21: &str = "v2.1";
+pub const TASKS_JSONL_PATH: &str = "meta/tasks.jsonl";
+pub const EPISODES_JSONL_PATH: &str = "meta/episodes.jsonl";
 pub const INFO_PATH: &str = "meta/info.json";
 pub const STATS_PATH: &str = "meta/stats.json";
 pub const TASKS_PATH: &str = "meta/tasks.parquet";
@@ -158,7 +171,7 @@ impl Info {
             .ok_or_else(|| DataError::invalid(path, "(document)", "a JSON object", kind(value)))?;
         let doc = JsonObject::new(path, obj, "");
         let version = doc.required_str("codebase_version")?;
-        if version != CODEBASE_VERSION {
+        if version != CODEBASE_VERSION && version != CODEBASE_VERSION_V21 {
             return Err(DataError::UnsupportedVersion {
                 path: path.to_path_buf(),
                 found: version.to_string(),
@@ -246,10 +259,28 @@ impl Info {
         Value::Object(obj)
     }
 
+    /// Whether this is a v2.1 dataset (one file per episode; see [`CODEBASE_VERSION_V21`]).
+    pub fn is_v21(&self) -> bool {
+        self.codebase_version == CODEBASE_VERSION_V21
+    }
+
+    /// The slots of the file templates: v3.0's `chunk_index` and `file_index`, or v2.1's
+    /// `episode_chunk` and `episode_index` (there, `file` is the episode index).
+    fn file_slots(&self, chunk: u64, file: u64) -> [(&'static str, Slot<'static>); 2] {
+        if self.is_v21() {
+            [
+                ("episode_chunk", Slot::Int(chunk)),
+                ("episode_index", Slot::Int(file)),
+            ]
+        } else {
+            chunk_file(chunk, file)
+        }
+    }
+
     /// The data file path of `(chunk, file)` relative to the dataset root, from the
     /// `data_path` template; on failure the offending template text.
     pub(crate) fn data_file(&self, chunk: u64, file: u64) -> std::result::Result<String, String> {
-        format_template(&self.data_path, &chunk_file(chunk, file))
+        format_template(&self.data_path, &self.file_slots(chunk, file))
     }
 
     /// The video file of camera `key` at `(chunk, file)` relative to the dataset root, from
@@ -261,7 +292,7 @@ impl Info {
         file: u64,
     ) -> std::result::Result<String, String> {
         let template = self.video_path.as_deref().ok_or("null")?;
-        let [c, f] = chunk_file(chunk, file);
+        let [c, f] = self.file_slots(chunk, file);
         format_template(template, &[("video_key", Slot::Str(key)), c, f])
     }
 }

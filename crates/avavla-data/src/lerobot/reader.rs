@@ -1,4 +1,5 @@
-//! Reader of LeRobot v3.0 datasets with image (PNG) or video (MP4) camera features.
+//! Reader of LeRobot v3.0 (and v2.1) datasets with image (PNG) or video (MP4) camera
+//! features.
 //!
 //! [`Dataset::open`] reads `meta/info.json`, `meta/tasks.parquet`, every
 //! `meta/episodes/chunk-*/file-*.parquet` and the data files those rows point to, and keeps
@@ -14,7 +15,11 @@
 //! [`ReadOptions::images`] = false skips the cameras entirely, for statistics over
 //! datasets too large to hold.
 //!
-//! Not supported yet (each a clear error): codebase versions other than v3.0, video
+//! A v2.1 dataset's JSON-lines metadata is read by the `v21` module beside this one; its
+//! per-episode files then read as v3.0's (their templates take the episode instead of a
+//! file index).
+//!
+//! Not supported yet (each a clear error): codebase versions other than v3.0 and v2.1, video
 //! features in a build without the `video` feature, images stored by `path` instead of
 //! bytes.
 //!
@@ -28,9 +33,10 @@ use std::path::{Path, PathBuf};
 use arrow::datatypes::DataType;
 
 use super::columns::{check_vector_type, is_string, open_parquet, read_parquet, Batch};
+use super::v21;
 use super::video::{self, FrameError, VideoSegment};
-use super::TOLERANCE_S;
 use super::{arrow_type_name, Feature, FeatureMap, Info, EPISODES_DIR, INFO_PATH, TASKS_PATH};
+use super::{EPISODES_JSONL_PATH, TASKS_JSONL_PATH, TOLERANCE_S};
 use crate::error::{DataError, Result};
 
 /// What [`Dataset::open_with`] loads.
@@ -275,22 +281,24 @@ fn decode_png(bytes: &[u8]) -> std::result::Result<RgbImage, String> {
 
 /// One row of `meta/episodes/.../file-*.parquet`.
 pub(crate) struct EpisodeMeta {
-    index: i64,
-    tasks: Vec<String>,
+    pub(super) index: i64,
+    pub(super) tasks: Vec<String>,
     pub(crate) length: i64,
-    data_chunk: i64,
-    data_file: i64,
+    pub(super) data_chunk: i64,
+    /// v3.0: the data file's index in its chunk; v2.1: the episode index.
+    pub(super) data_file: i64,
     /// Where the episode lies in each video camera's files, in the order asked for.
-    videos: Vec<VideoPlace>,
+    pub(super) videos: Vec<VideoPlace>,
 }
 
-/// An episode's `videos/<key>/...` columns of `meta/episodes`.
+/// An episode's `videos/<key>/...` columns of `meta/episodes` (v2.1: its own file, from 0).
 #[derive(Debug, Clone, Copy)]
-struct VideoPlace {
-    chunk: i64,
-    file: i64,
-    from_timestamp: f64,
-    to_timestamp: f64,
+pub(super) struct VideoPlace {
+    pub(super) chunk: i64,
+    pub(super) file: i64,
+    pub(super) from_timestamp: f64,
+    /// v3.0's `to_timestamp`; v2.1 has none.
+    pub(super) to_timestamp: Option<f64>,
 }
 
 /// The rows of one episode, gathered from its data file in file order.
@@ -352,8 +360,8 @@ impl Dataset {
             cameras: if options.images { &map.cameras } else { &[] },
             shapes: check_feature_map(&info_path, &info, map)?,
         };
-        let tasks = read_tasks(&root.join(TASKS_PATH))?;
-        let metas = read_episode_metas(&root, &layout.video_keys())?;
+        let tasks = read_tasks(&root, &info)?;
+        let metas = read_episode_metas(&root, &info, &layout.video_keys())?;
         let (builders, files) = read_data_files(&root, &info_path, &info, &metas, &layout)?;
         let episodes = metas
             .iter()
@@ -503,9 +511,19 @@ fn vector_dim(info_path: &Path, key: &str, f: &Feature) -> Result<usize> {
     }
 }
 
+/// The task strings in `task_index` order, from `meta/tasks.parquet` (v2.1:
+/// `meta/tasks.jsonl`).
+pub(crate) fn read_tasks(root: &Path, info: &Info) -> Result<Vec<String>> {
+    if info.is_v21() {
+        v21::read_tasks(&root.join(TASKS_JSONL_PATH))
+    } else {
+        read_task_table(&root.join(TASKS_PATH))
+    }
+}
+
 /// `meta/tasks.parquet`: `task_index` plus the task string, either as a `task` column
 /// (lerobot 0.6) or as the pandas index (`__index_level_0__`, older writers).
-pub(crate) fn read_tasks(path: &Path) -> Result<Vec<String>> {
+fn read_task_table(path: &Path) -> Result<Vec<String>> {
     let task_col = task_column(path)?;
     let (_, batches) = read_parquet(path, &["task_index", &task_col], &[], |_| Ok(()))?;
     let mut pairs = Vec::new();
@@ -551,7 +569,7 @@ fn task_column(path: &Path) -> Result<String> {
 
 /// The task strings in `task_index` order, from `(task_index, task)` rows whose indices
 /// must be `0..n`, each once.
-fn tasks_by_index(path: &Path, pairs: Vec<(i64, String)>) -> Result<Vec<String>> {
+pub(super) fn tasks_by_index(path: &Path, pairs: Vec<(i64, String)>) -> Result<Vec<String>> {
     let mut tasks = vec![None; pairs.len()];
     for (i, name) in pairs {
         let slot = usize::try_from(i)
@@ -580,19 +598,31 @@ fn tasks_by_index(path: &Path, pairs: Vec<(i64, String)>) -> Result<Vec<String>>
 
 /// All rows of `meta/episodes/chunk-*/file-*.parquet`, sorted by `episode_index`, with
 /// where each lies in the videos of the cameras `video_keys`.
-pub(crate) fn read_episode_metas(root: &Path, video_keys: &[&str]) -> Result<Vec<EpisodeMeta>> {
-    let dir = root.join(EPISODES_DIR);
-    let files = chunk_files(&dir)?;
-    if files.is_empty() {
-        return Err(DataError::MissingFile {
-            path: dir.join("chunk-000/file-000.parquet"),
-            what: "the episode table (no meta/episodes/chunk-*/file-*.parquet)".into(),
-        });
-    }
-    let mut metas = Vec::new();
-    for path in files {
-        metas.extend(read_episode_file(&path, video_keys)?);
-    }
+/// (v2.1: the rows of `meta/episodes.jsonl`, each episode in files of its own).
+pub(crate) fn read_episode_metas(
+    root: &Path,
+    info: &Info,
+    video_keys: &[&str],
+) -> Result<Vec<EpisodeMeta>> {
+    let (dir, mut metas) = if info.is_v21() {
+        let path = root.join(EPISODES_JSONL_PATH);
+        let metas = v21::read_episodes(&path, info.chunks_size, video_keys.len())?;
+        (path, metas)
+    } else {
+        let dir = root.join(EPISODES_DIR);
+        let files = chunk_files(&dir)?;
+        if files.is_empty() {
+            return Err(DataError::MissingFile {
+                path: dir.join("chunk-000/file-000.parquet"),
+                what: "the episode table (no meta/episodes/chunk-*/file-*.parquet)".into(),
+            });
+        }
+        let mut metas = Vec::new();
+        for path in files {
+            metas.extend(read_episode_file(&path, video_keys)?);
+        }
+        (dir, metas)
+    };
     metas.sort_by_key(|m| m.index);
     let mut seen = BTreeSet::new();
     for m in &metas {
@@ -664,12 +694,12 @@ fn video_places(b: Batch, cols: &[String; 4]) -> Result<Vec<VideoPlace>> {
                 chunk: chunk[r],
                 file: file[r],
                 from_timestamp: from[r],
-                to_timestamp: to[r],
+                to_timestamp: Some(to[r]),
             };
             let ok = place.chunk >= 0
                 && place.file >= 0
                 && place.from_timestamp >= 0.0
-                && place.from_timestamp <= place.to_timestamp;
+                && place.from_timestamp <= to[r];
             if ok {
                 Ok(place)
             } else {
@@ -1089,7 +1119,7 @@ fn video_segment(layout: &Layout, key: &str, place: &VideoPlace) -> Result<Camer
     Ok(CameraFrames::Video(VideoSegment {
         path: layout.root.join(rel),
         from_timestamp: place.from_timestamp,
-        to_timestamp: Some(place.to_timestamp),
+        to_timestamp: place.to_timestamp,
     }))
 }
 

@@ -215,13 +215,13 @@ fn info_json_missing_key_and_old_version() {
     assert_open_fails(dir.path(), &["meta/info.json: missing key \"features\""]);
 
     let dir = fresh();
-    edit_info(dir.path(), |v| v["codebase_version"] = "v2.1".into());
+    edit_info(dir.path(), |v| v["codebase_version"] = "v2.0".into());
     assert_open_fails(
         dir.path(),
         &[
             "meta/info.json",
             "codebase_version",
-            "v2.1",
+            "v2.0",
             "not supported yet",
         ],
     );

@@ -9,6 +9,7 @@ use std::sync::Arc;
 
 use arrow::array::{AsArray, Float64Array};
 use arrow::datatypes::Float64Type;
+use avavla_data::lerobot::inspect::check;
 use avavla_data::{CameraFrames, Dataset, FeatureMap};
 use safetensors::SafeTensors;
 
@@ -75,7 +76,30 @@ fn max_difference(name: &str) -> u8 {
 fn video_frames_match_lerobots_loader() {
     for name in ["lerobot_v30_av1", "lerobot_v30_h264", "lerobot_v30_hevc"] {
         assert_eq!(max_difference(name), 0, "{name}");
+        let problems = check(&fixture(name), &FeatureMap::default());
+        assert!(problems.is_empty(), "{name}: {problems:?}");
     }
+}
+
+/// Purpose: a LeRobot v2.1 dataset (written by lerobot 0.3.3: JSON-lines metadata, one
+/// data file and one AV1 video per episode and camera) reads to lerobot's frames, states
+/// and actions, and `check` finds nothing wrong in it.
+#[test]
+fn v21_dataset_matches_lerobots_loader() {
+    assert_eq!(max_difference("lerobot_v21_av1"), 0);
+    let ds = Dataset::open(fixture("lerobot_v21_av1"), &FeatureMap::default()).unwrap();
+    assert_eq!(ds.info.codebase_version, "v2.1");
+    assert_eq!(ds.tasks, ["put the bowl on the plate", "open the drawer"]);
+    let tasks: Vec<&str> = ds.episodes.iter().map(|e| e.task.as_str()).collect();
+    assert_eq!(tasks, [&ds.tasks[0], &ds.tasks[1], &ds.tasks[0]]);
+    let CameraFrames::Video(seg) = &ds.episodes[1].cameras[0] else {
+        panic!("a video camera")
+    };
+    assert!(seg
+        .path
+        .ends_with("videos/chunk-000/observation.images.image/episode_000001.mp4"));
+    let problems = check(&fixture("lerobot_v21_av1"), &FeatureMap::default());
+    assert!(problems.is_empty(), "{problems:?}");
 }
 
 /// Purpose: the same dataset written with `use_videos=False` (PNG in parquet) reads to
