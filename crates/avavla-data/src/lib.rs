@@ -5,6 +5,7 @@
 //!   state and the action.
 //! - [`windows`]: training windows of `T` consecutive policy steps, one every `L_c` frames,
 //!   each with its chunk target and padding mask; deterministic shuffling and batching.
+//! - [`rgb`]: decoded camera frames ([`RgbImage`]) and their resize.
 //! - [`stats`]: q01/q99 (and min/max/mean/std) statistics in OpenVLA's
 //!   `dataset_statistics.json` layout, and the q01/q99 normalisation of OpenVLA-OFT.
 //! - `summary` (crate-private): the per-feature statistics LeRobot records about a
@@ -13,6 +14,7 @@
 
 pub mod error;
 pub mod lerobot;
+pub mod rgb;
 pub mod stats;
 pub(crate) mod summary;
 pub mod windows;

@@ -38,6 +38,7 @@ use super::video::{self, FrameError, VideoSegment};
 use super::{arrow_type_name, Feature, FeatureMap, Info, EPISODES_DIR, INFO_PATH, TASKS_PATH};
 use super::{EPISODES_JSONL_PATH, TASKS_JSONL_PATH, TOLERANCE_S};
 use crate::error::{DataError, Result};
+pub use crate::rgb::RgbImage;
 
 /// What [`Dataset::open_with`] loads.
 #[derive(Debug, Clone, PartialEq, Eq)]
@@ -56,39 +57,6 @@ impl Default for ReadOptions {
             images: true,
             totals: true,
         }
-    }
-}
-
-/// A decoded image, height x width x 3 (RGB), row-major, `u8`.
-#[derive(Debug, Clone, PartialEq, Eq)]
-pub struct RgbImage {
-    pub height: usize,
-    pub width: usize,
-    /// `height * width * 3` bytes, HWC.
-    pub data: Vec<u8>,
-}
-
-impl RgbImage {
-    /// This image resized to `size` x `size` (itself when it already is), with a triangle
-    /// (bilinear) filter: the one resize of the project, shared by training (frames of
-    /// any size train a model of any image size) and serving (requests of any size).
-    /// `None` when `data` does not hold `height * width * 3` bytes.
-    pub fn resized(self, size: usize) -> Option<RgbImage> {
-        if (self.height, self.width) == (size, size) {
-            return (self.data.len() == size * size * 3).then_some(self);
-        }
-        let (w, h, s) = (
-            u32::try_from(self.width).ok()?,
-            u32::try_from(self.height).ok()?,
-            u32::try_from(size).ok()?,
-        );
-        let img = image::RgbImage::from_raw(w, h, self.data)?;
-        let data = image::imageops::resize(&img, s, s, image::imageops::FilterType::Triangle);
-        Some(RgbImage {
-            height: size,
-            width: size,
-            data: data.into_raw(),
-        })
     }
 }
 
@@ -281,24 +249,46 @@ fn decode_png(bytes: &[u8]) -> std::result::Result<RgbImage, String> {
 
 /// One row of `meta/episodes/.../file-*.parquet`.
 pub(crate) struct EpisodeMeta {
-    pub(super) index: i64,
-    pub(super) tasks: Vec<String>,
+    index: i64,
+    tasks: Vec<String>,
     pub(crate) length: i64,
-    pub(super) data_chunk: i64,
+    data_chunk: i64,
     /// v3.0: the data file's index in its chunk; v2.1: the episode index.
-    pub(super) data_file: i64,
+    data_file: i64,
     /// Where the episode lies in each video camera's files, in the order asked for.
-    pub(super) videos: Vec<VideoPlace>,
+    videos: Vec<VideoPlace>,
+}
+
+impl EpisodeMeta {
+    /// A v2.1 episode: its data file and its `videos` video files are its own, in chunk
+    /// `episode_index / chunks_size`.
+    fn v21(e: v21::Episode, chunks_size: u64, videos: usize) -> Self {
+        let chunk = e.index / i64::try_from(chunks_size.max(1)).unwrap_or(i64::MAX);
+        let place = VideoPlace {
+            chunk,
+            file: e.index,
+            from_timestamp: 0.0,
+            to_timestamp: None,
+        };
+        EpisodeMeta {
+            index: e.index,
+            tasks: e.tasks,
+            length: e.length,
+            data_chunk: chunk,
+            data_file: e.index,
+            videos: vec![place; videos],
+        }
+    }
 }
 
 /// An episode's `videos/<key>/...` columns of `meta/episodes` (v2.1: its own file, from 0).
 #[derive(Debug, Clone, Copy)]
-pub(super) struct VideoPlace {
-    pub(super) chunk: i64,
-    pub(super) file: i64,
-    pub(super) from_timestamp: f64,
+struct VideoPlace {
+    chunk: i64,
+    file: i64,
+    from_timestamp: f64,
     /// v3.0's `to_timestamp`; v2.1 has none.
-    pub(super) to_timestamp: Option<f64>,
+    to_timestamp: Option<f64>,
 }
 
 /// The rows of one episode, gathered from its data file in file order.
@@ -515,7 +505,8 @@ fn vector_dim(info_path: &Path, key: &str, f: &Feature) -> Result<usize> {
 /// `meta/tasks.jsonl`).
 pub(crate) fn read_tasks(root: &Path, info: &Info) -> Result<Vec<String>> {
     if info.is_v21() {
-        v21::read_tasks(&root.join(TASKS_JSONL_PATH))
+        let path = root.join(TASKS_JSONL_PATH);
+        tasks_by_index(&path, v21::read_tasks(&path)?)
     } else {
         read_task_table(&root.join(TASKS_PATH))
     }
@@ -569,7 +560,7 @@ fn task_column(path: &Path) -> Result<String> {
 
 /// The task strings in `task_index` order, from `(task_index, task)` rows whose indices
 /// must be `0..n`, each once.
-pub(super) fn tasks_by_index(path: &Path, pairs: Vec<(i64, String)>) -> Result<Vec<String>> {
+fn tasks_by_index(path: &Path, pairs: Vec<(i64, String)>) -> Result<Vec<String>> {
     let mut tasks = vec![None; pairs.len()];
     for (i, name) in pairs {
         let slot = usize::try_from(i)
@@ -606,7 +597,10 @@ pub(crate) fn read_episode_metas(
 ) -> Result<Vec<EpisodeMeta>> {
     let (dir, mut metas) = if info.is_v21() {
         let path = root.join(EPISODES_JSONL_PATH);
-        let metas = v21::read_episodes(&path, info.chunks_size, video_keys.len())?;
+        let metas = v21::read_episodes(&path)?
+            .into_iter()
+            .map(|e| EpisodeMeta::v21(e, info.chunks_size, video_keys.len()))
+            .collect();
         (path, metas)
     } else {
         let dir = root.join(EPISODES_DIR);

@@ -8,7 +8,6 @@ use std::path::Path;
 use serde_json::Value;
 
 use super::kind;
-use super::reader::{tasks_by_index, EpisodeMeta, VideoPlace};
 use crate::error::{missing_or_io, DataError, Result};
 
 /// The non-empty lines of `path`, parsed, each with its line number (from 1).
@@ -61,8 +60,8 @@ fn uint(path: &Path, line: usize, obj: &serde_json::Map<String, Value>, key: &st
         })
 }
 
-/// `meta/tasks.jsonl`: the task strings in `task_index` order.
-pub(super) fn read_tasks(path: &Path) -> Result<Vec<String>> {
+/// `meta/tasks.jsonl`: `(task_index, task)` per line.
+pub(super) fn read_tasks(path: &Path) -> Result<Vec<(i64, String)>> {
     let mut pairs = Vec::new();
     for (line, obj) in json_lines(path, "the task list of a v2.1 dataset")? {
         let index = uint(path, line, &obj, "task_index")?;
@@ -76,21 +75,20 @@ pub(super) fn read_tasks(path: &Path) -> Result<Vec<String>> {
         })?;
         pairs.push((index, task.to_string()));
     }
-    tasks_by_index(path, pairs)
+    Ok(pairs)
 }
 
-/// `meta/episodes.jsonl`: one [`EpisodeMeta`] per line, its data file and its `videos`
-/// video files (one of each per episode, chunk `episode_index / chunks_size`).
-pub(super) fn read_episodes(
-    path: &Path,
-    chunks_size: u64,
-    videos: usize,
-) -> Result<Vec<EpisodeMeta>> {
-    let chunks_size = i64::try_from(chunks_size.max(1)).unwrap_or(i64::MAX);
-    let mut metas = Vec::new();
+/// One line of `meta/episodes.jsonl`.
+pub(super) struct Episode {
+    pub(super) index: i64,
+    pub(super) tasks: Vec<String>,
+    pub(super) length: i64,
+}
+
+/// `meta/episodes.jsonl`, line by line.
+pub(super) fn read_episodes(path: &Path) -> Result<Vec<Episode>> {
+    let mut episodes = Vec::new();
     for (line, obj) in json_lines(path, "the episode list of a v2.1 dataset")? {
-        let index = uint(path, line, &obj, "episode_index")?;
-        let length = uint(path, line, &obj, "length")?;
         let tasks = match obj.get("tasks") {
             None => Vec::new(),
             Some(Value::Array(items)) => items
@@ -107,21 +105,11 @@ pub(super) fn read_episodes(
                 ))
             }
         };
-        let chunk = index / chunks_size;
-        let place = VideoPlace {
-            chunk,
-            file: index,
-            from_timestamp: 0.0,
-            to_timestamp: None,
-        };
-        metas.push(EpisodeMeta {
-            index,
+        episodes.push(Episode {
+            index: uint(path, line, &obj, "episode_index")?,
             tasks,
-            length,
-            data_chunk: chunk,
-            data_file: index,
-            videos: vec![place; videos],
+            length: uint(path, line, &obj, "length")?,
         });
     }
-    Ok(metas)
+    Ok(episodes)
 }

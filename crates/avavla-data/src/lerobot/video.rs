@@ -13,7 +13,7 @@
 
 use std::path::PathBuf;
 
-use super::reader::RgbImage;
+use crate::rgb::RgbImage;
 
 /// Where one episode's frames of one camera lie in a video file.
 #[derive(Debug, Clone, PartialEq)]
