@@ -31,4 +31,24 @@ impl RgbImage {
             data: data.into_raw(),
         })
     }
+
+    /// The `side` x `side` square of this image whose top-left corner is `(top, left)`
+    /// (the crop of OpenVLA-OFT's training augmentation, resized back by [`Self::resized`]).
+    /// `None` when the square does not fit or `data` has the wrong length.
+    pub fn cropped(self, top: usize, left: usize, side: usize) -> Option<RgbImage> {
+        let fits = top + side <= self.height && left + side <= self.width;
+        if !fits || self.data.len() != self.height * self.width * 3 {
+            return None;
+        }
+        let mut data = Vec::with_capacity(side * side * 3);
+        for y in top..top + side {
+            let row = (y * self.width + left) * 3;
+            data.extend_from_slice(&self.data[row..row + side * 3]);
+        }
+        Some(RgbImage {
+            height: side,
+            width: side,
+            data,
+        })
+    }
 }

@@ -180,6 +180,22 @@ impl<'a> WindowSampler<'a> {
             .collect())
     }
 
+    /// The frame each policy step of window `w` observes (the last frame for steps past
+    /// the episode's end); empty for a window outside the dataset.
+    pub fn frames(&self, w: WindowRef) -> Vec<usize> {
+        let Some(last) = self
+            .dataset
+            .episodes
+            .get(w.episode)
+            .and_then(|e| e.frames.checked_sub(1))
+        else {
+            return Vec::new();
+        };
+        (0..self.config.steps)
+            .map(|t| (w.start + t * self.config.chunk).min(last))
+            .collect()
+    }
+
     /// Materialises one window (decodes its images).
     pub fn load(&self, w: WindowRef) -> Result<Window> {
         let ep = self.dataset.episodes.get(w.episode).ok_or_else(|| {
@@ -203,9 +219,7 @@ impl<'a> WindowSampler<'a> {
         }
         let (lc, dim) = (self.config.chunk, ep.action_dim);
         let last = ep.frames - 1;
-        let frames: Vec<usize> = (0..self.config.steps)
-            .map(|t| (w.start + t * lc).min(last))
-            .collect();
+        let frames = self.frames(w);
         let mut images = match ep.has_images() {
             true => ep.images_of(&frames)?.into_iter(),
             false => Vec::new().into_iter(),

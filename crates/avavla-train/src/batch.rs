@@ -1,28 +1,35 @@
 //! Training windows -> tensors.
 //!
 //! [`PreparedData`] is built once per run: it checks the dataset against the model
-//! (cameras, image size, state and action widths), decodes every PNG once into a u8 CHW
-//! frame cache (decoding per step would cost more than the tiny models' steps), tokenises
-//! each task's prompt once, and keeps the q01/q99 statistics. A [`Batcher`] over it cuts
+//! (cameras, image size, state and action widths), puts the frames in a [`FrameStore`]
+//! (decoded once to u8 CHW at the model's size: all up front when they fit
+//! `data.frame_cache_mb`, else streamed through a bounded cache by decoding threads that
+//! run ahead of the trainer), tokenises each task's prompt once, and keeps the q01/q99
+//! statistics. A [`Batcher`] over it cuts
 //! the windows with the data crate's `WindowSampler` (`T` policy steps `L_c` frames apart,
 //! chunk targets padded and masked at the episode end) and turns a batch of windows into
 //! one [`StepBatch`] per policy step: pixels in [0, 1], normalised proprio, left-padded
-//! prompt ids, normalised chunk targets and their masks.
+//! prompt ids, normalised chunk targets and their masks. With `data.random_crop`, each
+//! window's camera images are cropped as OpenVLA-OFT's training augmentation does (a
+//! random square of `data.crop_area` of the image, resized back to the model's size), the
+//! same crop for every step of the window, drawn from `(seed, micro-batch index)` so that a
+//! resumed run sees the same crops.
 //!
 //! Which windows a micro-batch holds is a pure function of (seed, micro-batch index): the
 //! stream of windows is epoch after epoch, each epoch shuffled by `(seed, epoch)`
 //! (`WindowSampler::epoch_order`), and micro-batch `i` is positions `[i B, (i + 1) B)` of
 //! that stream. A resumed run therefore needs no sampler state beyond the step count.
 
-use std::collections::HashMap;
-
-use avavla_data::{Dataset, UnnormStatistics, WindowConfig, WindowRef, WindowSampler};
+use avavla_data::{Dataset, RgbImage, UnnormStatistics, WindowConfig, WindowRef, WindowSampler};
 use avavla_model::vla::StepInputs;
 use avavla_model::{PromptTokenizer, VlaConfig};
 use candle_core::{Device, Tensor};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 
 use crate::config::DataConfig;
 use crate::error::{Result, TrainError};
+use crate::frames::{without_cameras, Frame, FrameStats, FrameStore};
 use crate::grounding::{self, GroundingConfig, GroundingTargets, PatchLabeller};
 
 /// One policy step of a batch of windows, as model inputs and loss targets.
@@ -56,10 +63,9 @@ impl WindowBatch {
 
 /// A dataset made ready for training (see the module docs).
 pub struct PreparedData {
-    /// The dataset without its PNG bytes (windows are cut from this one).
+    /// The dataset without its cameras (windows are cut from this one).
     meta: Dataset,
-    /// Per episode: frames x cameras x 3 x S x S bytes.
-    frames: Vec<Vec<u8>>,
+    frames: FrameStore,
     /// Prompt token ids per task index.
     prompts: Vec<Vec<u32>>,
     stats: UnnormStatistics,
@@ -81,6 +87,7 @@ impl PreparedData {
         tokenizer: &PromptTokenizer,
         stats: UnnormStatistics,
         grounding: Option<&GroundingConfig>,
+        data: &DataConfig,
         device: &Device,
     ) -> Result<Self> {
         check_dataset(dataset, model)?;
@@ -94,26 +101,13 @@ impl PreparedData {
             .iter()
             .map(|t| tokenizer.encode_instruction(t))
             .collect::<avavla_model::Result<Vec<_>>>()?;
-        let frames = decode_all(dataset, model.image_size)?;
-        let episodes = dataset
-            .episodes
-            .iter()
-            .map(|e| {
-                let mut e = e.clone();
-                e.cameras = Vec::new();
-                e
-            })
-            .collect();
-        let meta = Dataset {
-            root: dataset.root.clone(),
-            info: dataset.info.clone(),
-            feature_map: dataset.feature_map.clone(),
-            tasks: dataset.tasks.clone(),
-            episodes,
-            state_dim: dataset.state_dim,
-            action_dim: dataset.action_dim,
-            image_shapes: dataset.image_shapes.clone(),
-        };
+        let frames = FrameStore::new(
+            dataset,
+            model.image_size,
+            data.frame_cache_mb.saturating_mul(1 << 20),
+            data.decode_workers,
+        )?;
+        let meta = without_cameras(dataset);
         Ok(PreparedData {
             meta,
             frames,
@@ -128,6 +122,16 @@ impl PreparedData {
             action_dim: model.action_dim,
             device: device.clone(),
         })
+    }
+
+    /// What the frame store has done so far.
+    pub fn frame_stats(&self) -> FrameStats {
+        self.frames.stats()
+    }
+
+    /// Bytes of one decoded frame (every camera).
+    pub fn frame_bytes(&self) -> usize {
+        self.cameras * 3 * self.image_size * self.image_size
     }
 
     /// A batcher cutting windows of `steps` policy steps where `data` lets them start.
@@ -166,6 +170,10 @@ impl PreparedData {
             data: self,
             sampler,
             epoch: None,
+            crop: data.random_crop.then_some(data.crop_area),
+            seed,
+            prefetch: data.prefetch_batches as u64,
+            prefetched: None,
         })
     }
 }
@@ -176,6 +184,13 @@ pub struct Batcher<'a> {
     sampler: WindowSampler<'a>,
     /// The most recent epoch's shuffled order.
     epoch: Option<(u64, Vec<WindowRef>)>,
+    /// Area of the random crop, if the run has it.
+    crop: Option<f64>,
+    seed: u64,
+    /// Micro-batches whose frames are asked for ahead of the one loaded.
+    prefetch: u64,
+    /// The last micro-batch index prefetched, and its batch size.
+    prefetched: Option<(u64, usize)>,
 }
 
 impl Batcher<'_> {
@@ -199,10 +214,42 @@ impl Batcher<'_> {
             .collect()
     }
 
-    /// The tensors of a batch of windows.
-    pub fn load(&self, refs: &[WindowRef]) -> Result<WindowBatch> {
+    /// Asks the frame store for the frames of the micro-batches after `index`.
+    fn prefetch_after(&mut self, index: u64, batch_size: usize) {
+        let from = match self.prefetched {
+            Some((last, b)) if b == batch_size && last > index => last + 1,
+            _ => index + 1,
+        };
+        for i in from..=index + self.prefetch {
+            for w in self.micro_batch(i, batch_size) {
+                self.data.frames.prefetch(w.episode, self.sampler.frames(w));
+            }
+        }
+        self.prefetched = Some((index + self.prefetch, batch_size));
+    }
+
+    /// The tensors of micro-batch `index`, whose windows are `refs`
+    /// ([`Self::micro_batch`]); the index draws the random crops.
+    pub fn load(&mut self, index: u64, refs: &[WindowRef]) -> Result<WindowBatch> {
+        self.prefetch_after(index, refs.len());
         let d = self.data;
         let windows = self.sampler.load_batch(refs)?;
+        let mut frames: Vec<Vec<Frame>> = Vec::with_capacity(refs.len());
+        let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
+        rng.set_stream(index);
+        for (j, (w, r)) in windows.iter().zip(refs).enumerate() {
+            let at: Vec<usize> = w.steps.iter().map(|s| s.frame).collect();
+            let mut got = d.frames.get(r.episode, &at)?;
+            if let Some(area) = self.crop {
+                let boxes: Vec<CropBox> = (0..d.cameras)
+                    .map(|_| CropBox::random(&mut rng, d.image_size, area))
+                    .collect();
+                for f in &mut got {
+                    *f = std::sync::Arc::new(d.crop(f, &boxes, (r.episode, j))?);
+                }
+            }
+            frames.push(got);
+        }
         let b = windows.len();
         let t_steps = self.sampler.config().steps;
         let (s, cams, lc, dim) = (d.image_size, d.cameras, d.chunk, d.action_dim);
@@ -217,9 +264,8 @@ impl Batcher<'_> {
             let mut prompts = Vec::with_capacity(b);
             let mut labels = Vec::new();
             let mut named = Vec::with_capacity(b);
-            for (w, r) in windows.iter().zip(refs) {
-                let step = &w.steps[t];
-                let frame = &d.frames[r.episode][step.frame * per_frame..][..per_frame];
+            for (w, got) in windows.iter().zip(&frames) {
+                let (step, frame) = (&w.steps[t], &got[t][..per_frame]);
                 pixels.extend(frame.iter().map(|&p| p as f32 / 255.0));
                 if let Some((labeller, per_task)) = &d.grounding {
                     let n = &per_task[step.task_index];
@@ -316,55 +362,100 @@ fn check_dataset(ds: &Dataset, model: &VlaConfig) -> Result<()> {
     }
 }
 
-/// Decodes every frame of every camera into per-episode CHW u8 buffers of `size` x `size`
-/// (resized when the dataset's images have another size), episodes spread over the
-/// available cores.
-fn decode_all(ds: &Dataset, size: usize) -> Result<Vec<Vec<u8>>> {
-    let threads = std::thread::available_parallelism()
-        .map_or(1, |n| n.get())
-        .min(ds.episodes.len().max(1));
-    let mut out: HashMap<usize, Vec<u8>> = HashMap::new();
-    std::thread::scope(|scope| -> Result<()> {
-        let handles: Vec<_> = (0..threads)
-            .map(|k| {
-                scope.spawn(move || -> Result<Vec<(usize, Vec<u8>)>> {
-                    (k..ds.episodes.len())
-                        .step_by(threads)
-                        .map(|e| Ok((e, decode_episode(ds, e, size)?)))
-                        .collect()
-                })
-            })
-            .collect();
-        for h in handles {
-            out.extend(h.join().expect("decoder thread panicked")?);
-        }
-        Ok(())
-    })?;
-    Ok((0..ds.episodes.len())
-        .map(|e| out.remove(&e).expect("every episode decoded"))
-        .collect())
-}
-
-/// Episode `e`'s frames as CHW bytes of `size` x `size` (resized when the dataset's
-/// images have another size).
-fn decode_episode(ds: &Dataset, e: usize, size: usize) -> Result<Vec<u8>> {
+/// Episode `e`'s `frames`, each as every camera's CHW bytes of `size` x `size` (resized
+/// when the dataset's images have another size).
+pub(crate) fn decode_frames(
+    ds: &Dataset,
+    e: usize,
+    frames: &[usize],
+    size: usize,
+) -> Result<Vec<Vec<u8>>> {
     let ep = &ds.episodes[e];
-    let mut buf = Vec::new();
-    let all: Vec<usize> = (0..ep.frames).collect();
-    for (f, images) in ep.images_of(&all)?.into_iter().enumerate() {
+    let hw = size * size;
+    let mut out = Vec::with_capacity(frames.len());
+    for (&f, images) in frames.iter().zip(ep.images_of(frames)?) {
+        let mut buf = Vec::with_capacity(images.len() * 3 * hw);
         for img in images {
-            let (h, w, n) = (img.height, img.width, img.data.len());
-            let img = img.resized(size).ok_or_else(|| {
+            let img = resized(img, size).map_err(|found| {
                 TrainError::mismatch(
                     format!("dataset {} episode {}", ds.root.display(), ep.index),
-                    format!("frame {f}: {h}x{w} image of {n} bytes"),
+                    format!("frame {f}: {found}"),
                 )
             })?;
-            let hw = size * size;
-            for c in 0..3 {
-                buf.extend(img.data[c..].iter().step_by(3).take(hw));
-            }
+            push_chw(&mut buf, &img);
+        }
+        out.push(buf);
+    }
+    Ok(out)
+}
+
+/// `img` resized to `size`, or what it was when its bytes do not make an image.
+fn resized(img: RgbImage, size: usize) -> std::result::Result<RgbImage, String> {
+    let (h, w, n) = (img.height, img.width, img.data.len());
+    img.resized(size)
+        .ok_or_else(|| format!("{h}x{w} image of {n} bytes"))
+}
+
+/// Appends an HWC image to `buf` as CHW.
+fn push_chw(buf: &mut Vec<u8>, img: &RgbImage) {
+    let hw = img.height * img.width;
+    for c in 0..3 {
+        buf.extend(img.data[c..].iter().step_by(3).take(hw));
+    }
+}
+
+/// A square crop: top-left corner and side, in pixels of the model-size image.
+#[derive(Debug, Clone, Copy)]
+struct CropBox {
+    top: usize,
+    left: usize,
+    side: usize,
+}
+
+impl CropBox {
+    /// OpenVLA-OFT's `random_resized_crop` with `scale = [area, area]`, `ratio = [1, 1]`:
+    /// a square of `area` of the `size` x `size` image, anywhere in it.
+    fn random(rng: &mut ChaCha8Rng, size: usize, area: f64) -> CropBox {
+        let side = ((area.sqrt() * size as f64).round() as usize).clamp(1, size);
+        let slack = size - side;
+        CropBox {
+            top: rng.random_range(0..=slack),
+            left: rng.random_range(0..=slack),
+            side,
         }
     }
-    Ok(buf)
+}
+
+impl PreparedData {
+    /// A frame (every camera's CHW bytes) with each camera cropped by its box and resized
+    /// back to the model's size.
+    fn crop(&self, frame: &[u8], boxes: &[CropBox], at: (usize, usize)) -> Result<Vec<u8>> {
+        let s = self.image_size;
+        let hw = s * s;
+        let mut out = Vec::with_capacity(frame.len());
+        for (chw, b) in frame.chunks(3 * hw).zip(boxes) {
+            let mut data = vec![0u8; 3 * hw];
+            for c in 0..3 {
+                for (k, &v) in chw[c * hw..(c + 1) * hw].iter().enumerate() {
+                    data[k * 3 + c] = v;
+                }
+            }
+            let img = RgbImage {
+                height: s,
+                width: s,
+                data,
+            };
+            let cropped = img
+                .cropped(b.top, b.left, b.side)
+                .and_then(|c| c.resized(s))
+                .ok_or_else(|| {
+                    TrainError::mismatch(
+                        format!("random crop of episode position {} (window {})", at.0, at.1),
+                        format!("{b:?} does not fit a {s}x{s} image"),
+                    )
+                })?;
+            push_chw(&mut out, &cropped);
+        }
+        Ok(out)
+    }
 }

@@ -105,6 +105,19 @@ pub struct DataConfig {
     /// Latest frame a window may start at (default: no limit).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub max_start: Option<usize>,
+    /// OpenVLA-OFT's training augmentation: crop each window's camera images to a random
+    /// square of `crop_area` of the image and resize it back (models trained so are run
+    /// with the 90 %-area center crop: `serve` / `eval` default).
+    pub random_crop: bool,
+    /// Fraction of the image area the random crop keeps (OFT: 0.9).
+    pub crop_area: f64,
+    /// Memory for decoded frames, MB: a dataset whose frames fit is decoded up front, a
+    /// larger one is streamed through a cache of this size.
+    pub frame_cache_mb: usize,
+    /// Threads decoding ahead of the trainer when streaming (0: one per core but one).
+    pub decode_workers: usize,
+    /// Micro-batches whose frames are decoded ahead when streaming.
+    pub prefetch_batches: usize,
 }
 
 impl Default for DataConfig {
@@ -116,6 +129,11 @@ impl Default for DataConfig {
             start_stride: 1,
             allow_partial: false,
             max_start: None,
+            random_crop: false,
+            crop_area: 0.9,
+            frame_cache_mb: 4096,
+            decode_workers: 0,
+            prefetch_batches: 8,
         }
     }
 }

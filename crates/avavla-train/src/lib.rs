@@ -20,6 +20,7 @@ pub mod batch;
 pub mod checkpoint;
 pub mod config;
 pub mod error;
+pub mod frames;
 pub mod grounding;
 pub mod lora;
 pub mod loss;

@@ -29,6 +29,7 @@ use crate::batch::{Batcher, PreparedData};
 use crate::checkpoint::{self, DatasetFingerprint, Snapshot, TrainerState, STATE_FORMAT};
 use crate::config::TrainConfig;
 use crate::error::{Result, TrainError};
+use crate::frames::FrameStats;
 use crate::grounding::{self, GroundingHead};
 use crate::loss::{run_window, LossOptions};
 use crate::metrics::{progress_message, Metrics, MetricsLog, Sums};
@@ -83,6 +84,8 @@ pub struct TrainSummary {
     pub metrics: PathBuf,
     /// The curves PNG, unless drawing failed (a warning is logged then).
     pub curves: Option<PathBuf>,
+    /// What the frame store decoded against what the steps consumed.
+    pub frames: FrameStats,
     pub trained_parameters: usize,
     pub total_parameters: usize,
 }
@@ -125,9 +128,15 @@ pub fn train_dataset(
         run.store.tokenizer(),
         run.stats.get(&unnorm_key)?.clone(),
         cfg.grounding.as_ref(),
+        &cfg.data,
         device,
     )?;
     let mut batcher = prepared.batcher(cfg.window, &cfg.data, cfg.seed)?;
+    if prepared.frame_stats().streaming {
+        // The cache must hold the micro-batches decoded ahead and the one in use.
+        let ahead = (cfg.data.prefetch_batches + 1) * cfg.batch_size * cfg.window;
+        crate::frames::budget_bytes(cfg.data.frame_cache_mb, ahead * prepared.frame_bytes())?;
+    }
     let record = RunRecord {
         cfg,
         out_dir,
@@ -170,6 +179,7 @@ pub fn train_dataset(
         metrics: steps.log.path,
         trained_parameters,
         total_parameters,
+        frames: prepared.frame_stats(),
     };
     if !opts.quiet {
         print_summary(&run.store.config().name, &summary);
@@ -391,6 +401,20 @@ fn print_summary(name: &str, summary: &TrainSummary) {
             .unwrap_or(&summary.checkpoint)
             .display()
     );
+    let f = &summary.frames;
+    if f.streaming {
+        let wall = summary.wall_time.as_secs_f64().max(1e-9);
+        println!(
+            "frames streamed: {} decoded ({:.0} frames/s per decoding thread), {} used by the              steps ({:.0} frames/s), {} not ready in time ({:.1} s stalled), cache peak {:.0} MB",
+            f.decoded,
+            f.decoded as f64 / f.decode_seconds.max(1e-9),
+            f.served,
+            f.served as f64 / wall,
+            f.misses,
+            f.stall_seconds,
+            f.peak_bytes as f64 / (1 << 20) as f64
+        );
+    }
 }
 
 /// Where a run starts: fresh parameters and statistics, or a checkpoint's.
@@ -520,7 +544,7 @@ fn optimiser_step(
     for k in 0..cfg.grad_accum {
         let index = (step * cfg.grad_accum + k) as u64;
         let refs = batcher.micro_batch(index, cfg.batch_size);
-        let batch = batcher.load(&refs)?;
+        let batch = batcher.load(index, &refs)?;
         let values = run_window(&vla, &batch, &loss_opts, model.grounding, |segment| {
             // No gradient crosses a segment boundary: back-propagate it now, free its graph.
             let mut total = segment[0].total.clone();

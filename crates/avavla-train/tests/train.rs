@@ -76,6 +76,7 @@ fn one_episode(
         &tok,
         stats.get("ds").unwrap().clone(),
         None,
+        &cfg.data,
         &Device::Cpu,
     )
     .unwrap();
@@ -91,7 +92,7 @@ fn detach_stops_the_gradient_between_segments_and_the_state_carries_it_within() 
     let dev = Device::Cpu;
     let mut batcher = prepared.batcher(4, &stride(8, false), 0).unwrap();
     let refs = batcher.micro_batch(0, 2);
-    let mut batch = batcher.load(&refs).unwrap();
+    let mut batch = batcher.load(0, &refs).unwrap();
     let pixel_vars: Vec<Var> = batch
         .steps
         .iter_mut()
@@ -207,7 +208,7 @@ fn steps_past_every_window_end_are_skipped_because_their_loss_is_exactly_zero() 
     let dev = Device::Cpu;
     let mut batcher = prepared.batcher(5, &stride(usize::MAX, true), 0).unwrap();
     let refs = batcher.micro_batch(0, 1);
-    let batch = batcher.load(&refs).unwrap();
+    let batch = batcher.load(0, &refs).unwrap();
     let valid: Vec<usize> = batch.steps.iter().map(|s| s.valid_count).collect();
     assert_eq!(valid, vec![1, 1, 1, 0, 0]);
     let store = ParamStore::new(model_cfg.clone(), tok, params, &cfg.lora, None, 0, &dev).unwrap();
@@ -863,12 +864,13 @@ fn grounding_targets_mark_the_named_colour_in_sim_frames() {
         &tok,
         stats.get("ds").unwrap().clone(),
         Some(&g),
+        &cfg.data,
         &dev,
     )
     .unwrap();
     let mut batcher = prepared.batcher(1, &stride(usize::MAX, true), 0).unwrap();
     let refs = batcher.micro_batch(0, 3);
-    let batch = batcher.load(&refs).unwrap();
+    let batch = batcher.load(0, &refs).unwrap();
     let step = &batch.steps[0];
     let targets = step.grounding.as_ref().unwrap();
     let labels = targets.labels.to_vec3::<f32>().unwrap();
@@ -966,4 +968,95 @@ fn a_lerobot_video_dataset_trains_and_a_broken_one_does_not_start() {
         "{err}"
     );
     assert!(!out.join(FINAL_DIR).exists());
+}
+
+/// The pixels of every step of micro-batch `index` (4 windows of T = 4) of a
+/// `PreparedData` built with `data` over `ds`.
+fn batch_pixels(ds: &avavla_data::Dataset, data: &DataConfig, index: u64) -> Vec<Vec<f32>> {
+    let cfg = tiny_config(1, 4);
+    let (model_cfg, tok, _) = initial_parameters(&cfg, &ds.tasks, &Device::Cpu).unwrap();
+    let stats = DatasetStatistics::from_dataset(ds, "ds", None).unwrap();
+    let prepared = PreparedData::new(
+        ds,
+        &model_cfg,
+        &tok,
+        stats.get("ds").unwrap().clone(),
+        None,
+        data,
+        &Device::Cpu,
+    )
+    .unwrap();
+    let mut batcher = prepared.batcher(4, data, 0).unwrap();
+    let refs = batcher.micro_batch(index, 4);
+    let batch = batcher.load(index, &refs).unwrap();
+    assert_eq!(prepared.frame_stats().streaming, data.frame_cache_mb == 0);
+    batch
+        .steps
+        .iter()
+        .map(|s| s.inputs.pixels.flatten_all().unwrap().to_vec1().unwrap())
+        .collect()
+}
+
+#[test]
+fn streamed_frames_equal_frames_decoded_up_front() {
+    // A cache of 0 MB streams every frame (decoded on demand, nothing kept); the batches
+    // must not change.
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = open(&sim_dataset(&tmp.path().join("ds"), 3, 33, 48));
+    let resident = stride(1, false);
+    let streamed = DataConfig {
+        frame_cache_mb: 0,
+        decode_workers: 1,
+        ..resident.clone()
+    };
+    for index in [0, 5] {
+        assert_eq!(
+            batch_pixels(&ds, &resident, index),
+            batch_pixels(&ds, &streamed, index)
+        );
+    }
+}
+
+#[test]
+fn frame_store_streams_within_its_budget_and_prefetches() {
+    use avavla_train::frames::FrameStore;
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = open(&sim_dataset(&tmp.path().join("ds"), 2, 33, 32));
+    let per_frame = 2 * 3 * 32 * 32;
+    let everything = FrameStore::new(&ds, 32, usize::MAX, 0).unwrap();
+    let budget = 10 * per_frame;
+    let store = FrameStore::new(&ds, 32, budget, 2).unwrap();
+    assert!(store.stats().streaming && !everything.stats().streaming);
+    store.prefetch(1, vec![0, 8, 16]);
+    for (e, frames) in [(1, vec![0, 8, 16]), (0, (0..33).collect()), (1, vec![32, 0])] {
+        let got = store.get(e, &frames).unwrap();
+        assert_eq!(got, everything.get(e, &frames).unwrap(), "episode {e}");
+    }
+    let stats = store.stats();
+    assert_eq!(stats.served, 3 + 33 + 2);
+    // The cache never held more than its budget plus the frames of one request.
+    assert!(stats.peak_bytes <= budget + 33 * per_frame, "{stats:?}");
+    assert!(stats.decoded >= 33 + 3, "{stats:?}");
+}
+
+#[test]
+fn random_crop_is_drawn_per_micro_batch_and_full_area_is_the_identity() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = open(&sim_dataset(&tmp.path().join("ds"), 2, 33, 32));
+    let plain = stride(1, false);
+    let crop = DataConfig {
+        random_crop: true,
+        ..plain.clone()
+    };
+    let whole = DataConfig {
+        crop_area: 1.0,
+        ..crop.clone()
+    };
+    assert_eq!(batch_pixels(&ds, &whole, 3), batch_pixels(&ds, &plain, 3));
+    let (a, b) = (batch_pixels(&ds, &crop, 3), batch_pixels(&ds, &crop, 3));
+    assert_eq!(a, b, "the same micro-batch gets the same crops (resume)");
+    assert_ne!(a, batch_pixels(&ds, &plain, 3));
+    // A 90 % crop of the 32 px frame is a 30 px square: resized back, the values stay
+    // pixel values in [0, 1].
+    assert!(a.iter().flatten().all(|v| (0.0..=1.0).contains(v)));
 }
