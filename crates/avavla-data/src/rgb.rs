@@ -32,6 +32,16 @@ impl RgbImage {
         })
     }
 
+    /// The centred square of `area` of this (square) image, resized back to its size: the
+    /// inference counterpart of training's random crop, as OpenVLA-OFT center-crops the
+    /// models trained with it. `None` when `data` has the wrong length.
+    pub fn center_cropped(self, area: f64) -> Option<RgbImage> {
+        let size = self.height.min(self.width);
+        let side = crop_side(size, area);
+        let (top, left) = ((self.height - side) / 2, (self.width - side) / 2);
+        self.cropped(top, left, side)?.resized(size)
+    }
+
     /// The `side` x `side` square of this image whose top-left corner is `(top, left)`
     /// (the crop of OpenVLA-OFT's training augmentation, resized back by [`Self::resized`]).
     /// `None` when the square does not fit or `data` has the wrong length.
@@ -51,4 +61,10 @@ impl RgbImage {
             data,
         })
     }
+}
+
+/// The side of a square crop holding `area` of a `size` x `size` image (at least 1 pixel,
+/// at most the image).
+pub fn crop_side(size: usize, area: f64) -> usize {
+    ((area.clamp(0.0, 1.0).sqrt() * size as f64).round() as usize).clamp(1, size.max(1))
 }

@@ -181,6 +181,11 @@ pub struct VlaConfig {
     /// have it before the actions.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub prompt_suffix_token: Option<u32>,
+    /// Area of the centred square every camera image is cropped to (and resized back to
+    /// `image_size` from) before the model: set by training with OpenVLA-OFT's random-crop
+    /// augmentation (`[data] random_crop`), as OFT center-crops the models trained so.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub center_crop_area: Option<f64>,
 }
 
 pub const PRESETS: &[(&str, &str)] = &[

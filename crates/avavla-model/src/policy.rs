@@ -29,6 +29,22 @@ pub struct CameraImage {
     pub pixels: Vec<u8>,
 }
 
+/// `img` (validated: `image_size` square, RGB) center-cropped to `area` and resized back
+/// ([`VlaConfig::center_crop_area`]).
+fn center_cropped(img: &CameraImage, area: f64) -> Result<Vec<u8>> {
+    let rgb = avavla_data::RgbImage {
+        height: img.height,
+        width: img.width,
+        data: img.pixels.clone(),
+    };
+    rgb.center_cropped(area).map(|c| c.data).ok_or_else(|| {
+        ModelError::Observation(format!(
+            "center crop of a {}x{} image failed",
+            img.height, img.width
+        ))
+    })
+}
+
 /// What the policy sees at one control step.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Observation {
@@ -234,9 +250,12 @@ impl VlaModel {
         for o in obs {
             self.validate(o)?;
             for img in &o.images {
-                let hwc = match &self.images {
-                    Some(p) => std::borrow::Cow::Owned(p.apply(&img.pixels, img.width, img.height)),
-                    None => std::borrow::Cow::Borrowed(&img.pixels),
+                let hwc = match (&self.images, cfg.center_crop_area) {
+                    (Some(p), _) => {
+                        std::borrow::Cow::Owned(p.apply(&img.pixels, img.width, img.height))
+                    }
+                    (None, Some(area)) => std::borrow::Cow::Owned(center_cropped(img, area)?),
+                    (None, None) => std::borrow::Cow::Borrowed(&img.pixels),
                 };
                 // HWC u8 -> CHW f32 in [0, 1].
                 for c in 0..3 {

@@ -416,7 +416,7 @@ impl CropBox {
     /// OpenVLA-OFT's `random_resized_crop` with `scale = [area, area]`, `ratio = [1, 1]`:
     /// a square of `area` of the `size` x `size` image, anywhere in it.
     fn random(rng: &mut ChaCha8Rng, size: usize, area: f64) -> CropBox {
-        let side = ((area.sqrt() * size as f64).round() as usize).clamp(1, size);
+        let side = avavla_data::rgb::crop_side(size, area);
         let slack = size - side;
         CropBox {
             top: rng.random_range(0..=slack),

@@ -349,6 +349,14 @@ pub fn check_parameters(
     }
 }
 
+/// A run's model config from its starting one: the `[model]` overrides, and the center
+/// crop that inference applies to a model trained with `[data] random_crop`.
+fn run_model_config(cfg: &TrainConfig, model_cfg: &mut VlaConfig) -> Result<()> {
+    cfg.model.apply_overrides(model_cfg)?;
+    model_cfg.center_crop_area = cfg.data.random_crop.then_some(cfg.data.crop_area);
+    Ok(())
+}
+
 /// The model config, tokenizer and starting parameters of a fresh run. A preset gets a
 /// word-level tokenizer over `instructions` and a seeded random init; an
 /// `init_checkpoint` keeps its own config (plus the overrides) and tokenizer.
@@ -359,7 +367,7 @@ pub fn initial_parameters(
 ) -> Result<(VlaConfig, PromptTokenizer, HashMap<String, Tensor>)> {
     if let Some(preset) = &cfg.model.preset {
         let mut model_cfg = VlaConfig::preset(preset)?;
-        cfg.model.apply_overrides(&mut model_cfg)?;
+        run_model_config(cfg, &mut model_cfg)?;
         let tokenizer = PromptTokenizer::word_level(instructions.iter().map(String::as_str))?;
         let (_, varmap) = init_model(&model_cfg, &tokenizer, cfg.seed, device)?;
         return Ok((model_cfg, tokenizer, varmap_tensors(&varmap)));
@@ -377,7 +385,7 @@ pub fn initial_parameters(
     }
     let (mut model_cfg, tokenizer, mut loaded, weights) =
         read_init_checkpoint(dir, cfg.model.init_checkpoint_step, device)?;
-    cfg.model.apply_overrides(&mut model_cfg)?;
+    run_model_config(cfg, &mut model_cfg)?;
     // Parameters the checkpoint lacks come from a seeded init, but only the parts added
     // on top of it: AVA's, and FiLM's when `film` is switched on for the run (OFT+).
     let (_, varmap) = init_model(&model_cfg, &tokenizer, cfg.seed, device)?;

@@ -405,7 +405,9 @@ fn print_summary(name: &str, summary: &TrainSummary) {
     if f.streaming {
         let wall = summary.wall_time.as_secs_f64().max(1e-9);
         println!(
-            "frames streamed: {} decoded ({:.0} frames/s per decoding thread), {} used by the              steps ({:.0} frames/s), {} not ready in time ({:.1} s stalled), cache peak {:.0} MB",
+            "frames streamed: {} decoded ({:.0} frames/s per decoding thread), {} used by \
+             the steps ({:.0} frames/s), {} not ready in time ({:.1} s stalled), cache \
+             peak {:.0} MB",
             f.decoded,
             f.decoded as f64 / f.decode_seconds.max(1e-9),
             f.served,

@@ -1028,7 +1028,11 @@ fn frame_store_streams_within_its_budget_and_prefetches() {
     let store = FrameStore::new(&ds, 32, budget, 2).unwrap();
     assert!(store.stats().streaming && !everything.stats().streaming);
     store.prefetch(1, vec![0, 8, 16]);
-    for (e, frames) in [(1, vec![0, 8, 16]), (0, (0..33).collect()), (1, vec![32, 0])] {
+    for (e, frames) in [
+        (1, vec![0, 8, 16]),
+        (0, (0..33).collect()),
+        (1, vec![32, 0]),
+    ] {
         let got = store.get(e, &frames).unwrap();
         assert_eq!(got, everything.get(e, &frames).unwrap(), "episode {e}");
     }
@@ -1059,4 +1063,49 @@ fn random_crop_is_drawn_per_micro_batch_and_full_area_is_the_identity() {
     // A 90 % crop of the 32 px frame is a 30 px square: resized back, the values stay
     // pixel values in [0, 1].
     assert!(a.iter().flatten().all(|v| (0.0..=1.0).contains(v)));
+}
+
+#[test]
+fn a_model_trained_with_random_crops_is_run_center_cropped() {
+    // OFT's convention: random crops in training, the centred crop of the same area at
+    // inference. The run records the area in the model config; the loaded model applies it.
+    common::single_threaded();
+    let tmp = tempfile::tempdir().unwrap();
+    let ds_dir = sim_dataset(&tmp.path().join("ds"), 1, 33, 32);
+    let mut cfg = tiny_config(1, 1);
+    cfg.data.random_crop = true;
+    train(&cfg, &ds_dir, &tmp.path().join("out"), &quiet()).unwrap();
+    let model = VlaModel::load(&tmp.path().join("out").join(FINAL_DIR), &Device::Cpu).unwrap();
+    assert_eq!(model.config().center_crop_area, Some(0.9));
+    let ds = open(&ds_dir);
+    let frames = ds.episodes[0].images_at(5).unwrap();
+    let obs = avavla_model::Observation {
+        images: frames
+            .iter()
+            .map(|f| avavla_model::CameraImage {
+                width: 32,
+                height: 32,
+                channels: 3,
+                pixels: f.data.clone(),
+            })
+            .collect(),
+        proprio: vec![0.0; model.config().proprio_dim],
+        instruction: ds.tasks[0].clone(),
+    };
+    let pixels: Vec<f32> = model
+        .inputs(&[obs])
+        .unwrap()
+        .pixels
+        .flatten_all()
+        .unwrap()
+        .to_vec1()
+        .unwrap();
+    let mut want = Vec::new();
+    for f in frames {
+        let c = f.center_cropped(0.9).unwrap();
+        for ch in 0..3 {
+            want.extend(c.data[ch..].iter().step_by(3).map(|&p| p as f32 / 255.0));
+        }
+    }
+    assert_eq!(pixels, want);
 }

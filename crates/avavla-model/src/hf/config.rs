@@ -330,6 +330,7 @@ pub fn derive(
         state_init: false,
         film: false,
         prompt_suffix_token: Some(LLAMA_EMPTY_PIECE),
+        center_crop_area: None,
     };
     // Round trip through TOML: the same checks as any other config.
     VlaConfig::from_toml(&cfg.to_toml(), &dir.join(CONFIG_JSON).display().to_string())
