@@ -136,6 +136,12 @@ impl FrameStore {
             workers: Vec::new(),
         };
         if streaming {
+            // Frames are decoded only when training reaches them: read every video file's
+            // packets now, so that a file cut short stops the run before its first step.
+            let mut ends = std::collections::HashMap::new();
+            for ep in &dataset.episodes {
+                ep.check_video_packets(&mut ends)?;
+            }
             store.start_workers(workers);
         } else {
             store.decode_everything(dataset)?;

@@ -1109,3 +1109,27 @@ fn a_model_trained_with_random_crops_is_run_center_cropped() {
     }
     assert_eq!(pixels, want);
 }
+
+#[cfg(feature = "video")]
+#[test]
+fn a_video_cut_short_stops_a_streamed_run_before_it_starts() {
+    // Streamed, frames are decoded only when the steps reach them: the store reads every
+    // file's packets first, so a truncated MP4 is named before training begins.
+    use avavla_train::frames::FrameStore;
+    let tmp = tempfile::tempdir().unwrap();
+    let broken = tmp.path().join("broken");
+    copy_dir(&lerobot_video_fixture(), &broken);
+    let video = broken.join("videos/observation.images.wrist_image/chunk-000/file-000.mp4");
+    let bytes = std::fs::read(&video).unwrap();
+    std::fs::write(&video, &bytes[..bytes.len() * 9 / 10]).unwrap();
+    let ds = open(&broken);
+    let err = FrameStore::new(&ds, 32, 0, 1).err().unwrap().to_string();
+    eprintln!("{err}");
+    assert!(
+        err.contains("file-000.mp4")
+            && err.contains("episode 2 frame 6")
+            && err.contains("cut short"),
+        "{err}"
+    );
+    assert!(FrameStore::new(&open(&lerobot_video_fixture()), 32, 0, 1).is_ok());
+}

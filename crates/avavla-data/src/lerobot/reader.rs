@@ -173,6 +173,43 @@ impl EpisodeData {
         Ok(by_frame)
     }
 
+    /// Checks, by reading the packets of its video cameras' files (no decoding), that the
+    /// episode's last frame is in each; cheap enough to run before streaming a dataset
+    /// whose frames are decoded only when training reaches them. `ends` keeps each file's
+    /// last frame time across calls (a v3.0 file holds many episodes).
+    pub fn check_video_packets(&self, ends: &mut HashMap<PathBuf, f64>) -> Result<()> {
+        let Some(last) = self.frames.checked_sub(1) else {
+            return Ok(());
+        };
+        for (c, cam) in self.cameras.iter().enumerate() {
+            let CameraFrames::Video(seg) = cam else {
+                continue;
+            };
+            let err = |message: String| DataError::Image {
+                path: seg.path.clone(),
+                column: self.camera_keys[c].clone(),
+                episode: self.index,
+                frame: last,
+                message,
+            };
+            let end = match ends.get(&seg.path) {
+                Some(&end) => end,
+                None => {
+                    let end = video::last_frame_time(&seg.path).map_err(|e| err(e.message))?;
+                    *ends.entry(seg.path.clone()).or_insert(end)
+                }
+            };
+            let t = seg.from_timestamp + f64::from(self.timestamps[last]);
+            if t > end + TOLERANCE_S {
+                return Err(err(format!(
+                    "frame at t = {t:.6} s in the file, but its last frame is at {end:.6} s \
+                     (the file is cut short)"
+                )));
+            }
+        }
+        Ok(())
+    }
+
     /// The images of `camera` at each of `frames`, checked against the camera's size.
     pub fn camera_images(&self, camera: usize, frames: &[usize]) -> Result<Vec<RgbImage>> {
         let column = self

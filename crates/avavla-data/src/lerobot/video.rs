@@ -64,10 +64,15 @@ pub const FEATURE_OFF: &str = "dtype \"video\" needs avavla built with the `vide
      (FFmpeg's libraries; see the README's set-up)";
 
 #[cfg(feature = "video")]
-pub use ffmpeg::{decode_frames, stream_info};
+pub use ffmpeg::{decode_frames, last_frame_time, stream_info};
 
 #[cfg(not(feature = "video"))]
 pub fn stream_info(_path: &std::path::Path) -> Result<StreamInfo, FrameError> {
+    Err(FrameError::file(FEATURE_OFF))
+}
+
+#[cfg(not(feature = "video"))]
+pub fn last_frame_time(_path: &std::path::Path) -> Result<f64, FrameError> {
     Err(FrameError::file(FEATURE_OFF))
 }
 
@@ -171,6 +176,24 @@ mod ffmpeg {
             fps: seconds(stream.avg_frame_rate()),
             duration_s: duration,
         })
+    }
+
+    /// The time of the last video frame the file holds, from its packets (read, not
+    /// decoded: a file cut short has lost its last packets, whatever its header says).
+    pub fn last_frame_time(path: &Path) -> Result<f64, FrameError> {
+        let mut input = open(path)?;
+        let stream = input
+            .streams()
+            .best(ff::media::Type::Video)
+            .ok_or_else(|| FrameError::file("no video stream in the file"))?;
+        let (index, time_base) = (stream.index(), seconds(stream.time_base()));
+        let last = input
+            .packets()
+            .filter(|(s, _)| s.index() == index)
+            .filter_map(|(_, p)| p.pts())
+            .max()
+            .ok_or_else(|| FrameError::file("no video frame in the file"))?;
+        Ok(last as f64 * time_base)
     }
 
     /// Decodes the frames of `path` closest to each of `timestamps` (seconds in the file,
