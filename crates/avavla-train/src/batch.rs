@@ -20,7 +20,9 @@
 //! (`WindowSampler::epoch_order`), and micro-batch `i` is positions `[i B, (i + 1) B)` of
 //! that stream. A resumed run therefore needs no sampler state beyond the step count.
 
-use avavla_data::{Dataset, RgbImage, UnnormStatistics, WindowConfig, WindowRef, WindowSampler};
+use avavla_data::{
+    Dataset, RgbImage, UnnormStatistics, Window, WindowConfig, WindowRef, WindowSampler,
+};
 use avavla_model::vla::StepInputs;
 use avavla_model::{PromptTokenizer, VlaConfig};
 use candle_core::{Device, Tensor};
@@ -29,7 +31,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::config::DataConfig;
 use crate::error::{Result, TrainError};
-use crate::frames::{without_cameras, Frame, FrameStats, FrameStore};
+use crate::frames::{push_chw, without_cameras, Frame, FrameStats, FrameStore};
 use crate::grounding::{self, GroundingConfig, GroundingTargets, PatchLabeller};
 
 /// One policy step of a batch of windows, as model inputs and loss targets.
@@ -134,6 +136,21 @@ impl PreparedData {
         self.cameras * 3 * self.image_size * self.image_size
     }
 
+    /// When streaming, that `data.frame_cache_mb` holds the micro-batches decoded ahead
+    /// (`data.prefetch_batches` of `batch_size` windows of `steps`) and the one in use.
+    pub fn check_frame_budget(
+        &self,
+        data: &DataConfig,
+        batch_size: usize,
+        steps: usize,
+    ) -> Result<()> {
+        if !self.frames.stats().streaming {
+            return Ok(());
+        }
+        let ahead = (data.prefetch_batches + 1) * batch_size * steps;
+        crate::frames::budget_bytes(data.frame_cache_mb, ahead * self.frame_bytes()).map(|_| ())
+    }
+
     /// A batcher cutting windows of `steps` policy steps where `data` lets them start.
     pub fn batcher(&self, steps: usize, data: &DataConfig, seed: u64) -> Result<Batcher<'_>> {
         let sampler = WindowSampler::new(
@@ -228,12 +245,15 @@ impl Batcher<'_> {
         self.prefetched = Some((index + self.prefetch, batch_size));
     }
 
-    /// The tensors of micro-batch `index`, whose windows are `refs`
-    /// ([`Self::micro_batch`]); the index draws the random crops.
-    pub fn load(&mut self, index: u64, refs: &[WindowRef]) -> Result<WindowBatch> {
-        self.prefetch_after(index, refs.len());
+    /// Every step's frame of each window of micro-batch `index`, randomly cropped when the
+    /// run has that augmentation (the index draws the crops).
+    fn window_frames(
+        &self,
+        index: u64,
+        refs: &[WindowRef],
+        windows: &[Window],
+    ) -> Result<Vec<Vec<Frame>>> {
         let d = self.data;
-        let windows = self.sampler.load_batch(refs)?;
         let mut frames: Vec<Vec<Frame>> = Vec::with_capacity(refs.len());
         let mut rng = ChaCha8Rng::seed_from_u64(self.seed);
         rng.set_stream(index);
@@ -250,6 +270,16 @@ impl Batcher<'_> {
             }
             frames.push(got);
         }
+        Ok(frames)
+    }
+
+    /// The tensors of micro-batch `index`, whose windows are `refs`
+    /// ([`Self::micro_batch`]); the index draws the random crops.
+    pub fn load(&mut self, index: u64, refs: &[WindowRef]) -> Result<WindowBatch> {
+        self.prefetch_after(index, refs.len());
+        let d = self.data;
+        let windows = self.sampler.load_batch(refs)?;
+        let frames = self.window_frames(index, refs, &windows)?;
         let b = windows.len();
         let t_steps = self.sampler.config().steps;
         let (s, cams, lc, dim) = (d.image_size, d.cameras, d.chunk, d.action_dim);
@@ -359,48 +389,6 @@ fn check_dataset(ds: &Dataset, model: &VlaConfig) -> Result<()> {
         Ok(())
     } else {
         Err(TrainError::mismatch(ctx, problems.join("; ")))
-    }
-}
-
-/// Episode `e`'s `frames`, each as every camera's CHW bytes of `size` x `size` (resized
-/// when the dataset's images have another size).
-pub(crate) fn decode_frames(
-    ds: &Dataset,
-    e: usize,
-    frames: &[usize],
-    size: usize,
-) -> Result<Vec<Vec<u8>>> {
-    let ep = &ds.episodes[e];
-    let hw = size * size;
-    let mut out = Vec::with_capacity(frames.len());
-    for (&f, images) in frames.iter().zip(ep.images_of(frames)?) {
-        let mut buf = Vec::with_capacity(images.len() * 3 * hw);
-        for img in images {
-            let img = resized(img, size).map_err(|found| {
-                TrainError::mismatch(
-                    format!("dataset {} episode {}", ds.root.display(), ep.index),
-                    format!("frame {f}: {found}"),
-                )
-            })?;
-            push_chw(&mut buf, &img);
-        }
-        out.push(buf);
-    }
-    Ok(out)
-}
-
-/// `img` resized to `size`, or what it was when its bytes do not make an image.
-fn resized(img: RgbImage, size: usize) -> std::result::Result<RgbImage, String> {
-    let (h, w, n) = (img.height, img.width, img.data.len());
-    img.resized(size)
-        .ok_or_else(|| format!("{h}x{w} image of {n} bytes"))
-}
-
-/// Appends an HWC image to `buf` as CHW.
-fn push_chw(buf: &mut Vec<u8>, img: &RgbImage) {
-    let hw = img.height * img.width;
-    for c in 0..3 {
-        buf.extend(img.data[c..].iter().step_by(3).take(hw));
     }
 }
 

@@ -16,7 +16,7 @@ use std::sync::{mpsc, Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::Instant;
 
-use avavla_data::Dataset;
+use avavla_data::{Dataset, RgbImage};
 use lru::LruCache;
 
 use crate::error::{Result, TrainError};
@@ -303,7 +303,7 @@ impl Shared {
     /// Decodes `frames` of `episode` of `dataset` (no lock held), with the seconds it took.
     fn decode(&self, dataset: &Dataset, episode: usize, frames: &[usize]) -> DecodeResult {
         let started = Instant::now();
-        let out = crate::batch::decode_frames(dataset, episode, frames, self.size);
+        let out = decode_frames(dataset, episode, frames, self.size);
         (out, started.elapsed().as_secs_f64())
     }
 
@@ -356,4 +356,46 @@ pub(crate) fn budget_bytes(megabytes: usize, needed: usize) -> Result<usize> {
         ));
     }
     Ok(bytes)
+}
+
+/// Episode `e`'s `frames`, each as every camera's CHW bytes of `size` x `size` (resized
+/// when the dataset's images have another size).
+pub(crate) fn decode_frames(
+    ds: &Dataset,
+    e: usize,
+    frames: &[usize],
+    size: usize,
+) -> Result<Vec<Vec<u8>>> {
+    let ep = &ds.episodes[e];
+    let hw = size * size;
+    let mut out = Vec::with_capacity(frames.len());
+    for (&f, images) in frames.iter().zip(ep.images_of(frames)?) {
+        let mut buf = Vec::with_capacity(images.len() * 3 * hw);
+        for img in images {
+            let img = resized(img, size).map_err(|found| {
+                TrainError::mismatch(
+                    format!("dataset {} episode {}", ds.root.display(), ep.index),
+                    format!("frame {f}: {found}"),
+                )
+            })?;
+            push_chw(&mut buf, &img);
+        }
+        out.push(buf);
+    }
+    Ok(out)
+}
+
+/// `img` resized to `size`, or what it was when its bytes do not make an image.
+fn resized(img: RgbImage, size: usize) -> std::result::Result<RgbImage, String> {
+    let (h, w, n) = (img.height, img.width, img.data.len());
+    img.resized(size)
+        .ok_or_else(|| format!("{h}x{w} image of {n} bytes"))
+}
+
+/// Appends an HWC image to `buf` as CHW.
+pub(crate) fn push_chw(buf: &mut Vec<u8>, img: &RgbImage) {
+    let hw = img.height * img.width;
+    for c in 0..3 {
+        buf.extend(img.data[c..].iter().step_by(3).take(hw));
+    }
 }

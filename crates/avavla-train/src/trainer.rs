@@ -132,11 +132,7 @@ pub fn train_dataset(
         device,
     )?;
     let mut batcher = prepared.batcher(cfg.window, &cfg.data, cfg.seed)?;
-    if prepared.frame_stats().streaming {
-        // The cache must hold the micro-batches decoded ahead and the one in use.
-        let ahead = (cfg.data.prefetch_batches + 1) * cfg.batch_size * cfg.window;
-        crate::frames::budget_bytes(cfg.data.frame_cache_mb, ahead * prepared.frame_bytes())?;
-    }
+    prepared.check_frame_budget(&cfg.data, cfg.batch_size, cfg.window)?;
     let record = RunRecord {
         cfg,
         out_dir,

@@ -232,8 +232,13 @@ mod ffmpeg {
             .ok_or_else(|| FrameError::file("no video stream in the file"))?;
         let index = stream.index();
         out.time_base = seconds(stream.time_base());
+        // One thread per decoder: the callers decode many short segments, often on several
+        // threads of their own, where the decoder's own thread pool costs more than it gives.
         let mut decoder = ff::codec::context::Context::from_parameters(stream.parameters())
-            .and_then(|c| c.decoder().video())
+            .and_then(|mut c| {
+                c.set_threading(ff::codec::threading::Config::count(1));
+                c.decoder().video()
+            })
             .map_err(|e| FrameError::file(format!("the video stream has no decoder ({e})")))?;
         // As PyAV's seek in lerobot: one frame's margin before the first timestamp.
         let target = ((first - 1e-3).max(0.0) * f64::from(ff::ffi::AV_TIME_BASE)) as i64;
