@@ -1,6 +1,8 @@
 #!/usr/bin/env bash
 # avavla against its PyTorch eager peer (benches/torch_peer.py), one kernel thread each,
-# in one run: the policy step of each preset (avavla bench) and the training step of the
+# in one run: the policy step of each preset (avavla bench), the same step for a batch of
+# 8 episodes (the server's dynamic batch; reported as episode-steps per second on one
+# core), and the training step of the
 # quickstart and small presets (the trainer's own window step, benches/train_step.toml and
 # train_step_small.toml), with each side's peak RSS. Prints the ratios (avavla / PyTorch;
 # below 1 is faster). Needs a release build and torch:
@@ -19,6 +21,9 @@ export RAYON_NUM_THREADS=1
 for p in $PRESETS; do
   "$BIN" bench --preset "$p" --iters 30 --json > "$WORK/rust_$p.json"
   "$PY" benches/torch_peer.py --preset "$p" --iters 30 --threads 1 --json --train-iters 0 > "$WORK/torch_$p.json"
+  "$BIN" bench --preset "$p" --iters 10 --batch 8 --json > "$WORK/rust_batch_$p.json"
+  "$PY" benches/torch_peer.py --preset "$p" --iters 10 --threads 1 --json --train-iters 0 \
+    --policy-batch 8 > "$WORK/torch_batch_$p.json"
 done
 # Training rows: (preset, image size, avavla config, PyTorch optimiser steps). Each avavla
 # run is its own process, so its peak RSS (ru_maxrss, read by the Python driver below) is
@@ -46,6 +51,17 @@ for p in presets:
         row = f"AVA, {r['prune_ratio']:.0%} pruned" if r["ava"] else "OFT baseline"
         print(f"| {p} | {row} | {r['gflops_per_step']:.3f} | {r['step_ms_median']:.2f} | "
               f"{t['step_ms_median']:.2f} | {r['step_ms_median'] / t['step_ms_median']:.2f}x |")
+print()
+print("| preset | batch of 8 episodes | avavla ms | PyTorch ms | ratio | avavla episode-steps/s per core | PyTorch |")
+print("|---|---|---|---|---|---|---|")
+for p in presets:
+    rust = json.load(open(f"{work}/rust_batch_{p}.json"))["rows"]
+    torch = json.load(open(f"{work}/torch_batch_{p}.json"))["rows"]
+    for r, t in zip(rust, torch):
+        row = f"AVA, {r['prune_ratio']:.0%} pruned" if r["ava"] else "OFT baseline"
+        rm, tm = r["step_ms_median"], t["step_ms_median"]
+        print(f"| {p} | {row} | {rm:.1f} | {tm:.1f} | {rm / tm:.2f}x | "
+              f"{1000 * r['batch'] / rm:.0f} | {1000 * t['batch'] / tm:.0f} |")
 print()
 print("| preset | training step (T 6, batch 4, AdamW) | GFLOP fwd | avavla ms | PyTorch ms | ratio | avavla peak RSS MB | PyTorch peak RSS MB |")
 print("|---|---|---|---|---|---|---|---|")

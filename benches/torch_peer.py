@@ -475,23 +475,25 @@ def attention_bias(kept_omega, keep, seq_len):
 # ---------------------------------------------------------------- benchmark -----------
 
 
-def random_observation(cfg, gen):
-    """One observation as the policy receives it: HWC u8 images, proprio, prompt ids."""
+def random_observation(cfg, gen, batch=1):
+    """`batch` observations as the policy receives them: HWC u8 images, proprio, prompt ids."""
     s, cams = cfg["image_size"], len(cfg["cameras"])
     return {
-        "images": torch.randint(0, 256, (cams, s, s, 3), dtype=torch.uint8, generator=gen),
-        "proprio": torch.rand(cfg["proprio_dim"], generator=gen) * 2 - 1,
-        "prompt_ids": torch.randint(4, cfg["llm"]["vocab_size"], (prompt_len(),), generator=gen),
+        "images": torch.randint(0, 256, (batch, cams, s, s, 3), dtype=torch.uint8, generator=gen),
+        "proprio": torch.rand(batch, cfg["proprio_dim"], generator=gen) * 2 - 1,
+        "prompt_ids": torch.randint(
+            4, cfg["llm"]["vocab_size"], (batch, prompt_len()), generator=gen
+        ),
     }
 
 
 def policy_step(model, obs, r_prev, prune_ratio):
-    """`VlaModel::step_batch` for one observation: u8 HWC -> f32 CHW in [0, 1], the
-    forward, and the read-back of actions and omega. Returns (r, seq_len)."""
-    pixels = obs["images"].permute(0, 3, 1, 2).float().div(255.0).unsqueeze(0)
+    """`VlaModel::step_batch` for a batch of observations: u8 HWC -> f32 CHW in [0, 1],
+    the forward, and the read-back of actions and omega. Returns (r, seq_len)."""
+    pixels = obs["images"].permute(0, 1, 4, 2, 3).float().div(255.0)
     tau = model.cfg["ava"]["tau"]
     actions, omega, r, seq_len = model(
-        pixels, obs["proprio"][None], obs["prompt_ids"][None], r_prev, tau, prune_ratio
+        pixels, obs["proprio"], obs["prompt_ids"], r_prev, tau, prune_ratio
     )
     actions.tolist()
     if omega is not None:
@@ -502,7 +504,8 @@ def policy_step(model, obs, r_prev, prune_ratio):
 def measure_step(model, obs, ratio, iters, warmup=3):
     """bench::measure_step: median latency and FLOPs of one step (state carried)."""
     cfg = model.cfg
-    r = torch.zeros(1, cfg["action_tokens"], cfg["llm"]["hidden"])
+    batch = obs["proprio"].shape[0]
+    r = torch.zeros(batch, cfg["action_tokens"], cfg["llm"]["hidden"])
     for _ in range(warmup):
         r, _ = policy_step(model, obs, r, ratio)
     times = []
@@ -513,14 +516,14 @@ def measure_step(model, obs, ratio, iters, warmup=3):
         flops = FLOPS[0] - f0
     ms = statistics.median(times) * 1e3
     gflops = flops / 1e9
-    return {"ava": cfg["use_ava"], "prune_ratio": ratio, "seq_len": seq_len,
+    return {"batch": batch, "ava": cfg["use_ava"], "prune_ratio": ratio, "seq_len": seq_len,
             "gflops_per_step": gflops, "step_ms_median": ms, "achieved_gflops": gflops / (ms / 1e3),
             "step_ms_min": min(times) * 1e3}
 
 
-def bench_rows(preset, iters):
+def bench_rows(preset, iters, batch=1):
     rows, params = [], None
-    obs = random_observation(load_config(preset), torch.Generator().manual_seed(0))
+    obs = random_observation(load_config(preset), torch.Generator().manual_seed(0), batch)
     for ava, ratios in ((True, PRUNE_RATIOS), (False, PRUNE_RATIOS[:1])):
         torch.manual_seed(0)
         model = Vla(load_config(preset, use_ava=ava, state_init=ava)).eval()
@@ -609,6 +612,8 @@ def main():
     p.add_argument("--threads", type=int, default=1, help="torch.set_num_threads")
     p.add_argument("--json", action="store_true", help="print one JSON object")
     p.add_argument("--sdpa", action="store_true", help="F.scaled_dot_product_attention")
+    p.add_argument("--policy-batch", type=int, default=1,
+                   help="episodes stepped together in the policy rows (avavla bench --batch)")
     p.add_argument("--train-preset", default="quickstart", help="preset of the training row")
     p.add_argument("--train-iters", type=int, default=5, help="timed optimiser steps (0: skip)")
     p.add_argument("--window", type=int, default=6, help="TBPTT window T")
@@ -619,7 +624,7 @@ def main():
     torch.set_num_interop_threads(1)
     USE_SDPA[0] = args.sdpa
 
-    rows, params = bench_rows(args.preset, args.iters)
+    rows, params = bench_rows(args.preset, args.iters, args.policy_batch)
     report = {"preset": args.preset, "params": params, "threads": args.threads,
               "torch": torch.__version__, "attention": "sdpa" if args.sdpa else "explicit",
               "rows": rows}

@@ -267,7 +267,7 @@ impl Job<'_> {
                 0 => [full_rates["memory"].rate, full_rates["mdp"].rate],
                 _ => pruned[i - 1],
             };
-            let timing = measure_step(full, &obs, ratio, 10)?;
+            let timing = measure_step(full, std::slice::from_ref(&obs), ratio, 10)?;
             prune_sweep.push(PruneRow {
                 ratio,
                 memory_rate,

@@ -23,6 +23,8 @@ pub const PRUNE_RATIOS: [f64; 4] = [0.0, 0.5, 0.7, 0.9];
 
 #[derive(Debug, Clone, Serialize)]
 pub struct BenchRow {
+    /// Episodes stepped together (the server's dynamic batch).
+    pub batch: usize,
     pub ava: bool,
     pub prune_ratio: f64,
     pub seq_len: usize,
@@ -43,6 +45,8 @@ pub struct BenchReport {
 pub struct BenchOptions {
     /// Timed steps per row (after one warm-up step).
     pub iters: usize,
+    /// Episodes stepped together per row (1: one policy step; more: a serving batch).
+    pub batch: usize,
     /// Where the models and the GEMM run.
     pub device: Device,
 }
@@ -88,17 +92,16 @@ pub fn gemm_gflops(m: usize, k: usize, n: usize, iters: usize, dev: &Device) -> 
     Ok(2.0 * (m * k * n) as f64 / median(times) / 1e9)
 }
 
-/// Median latency and FLOPs of one policy step of `model` on `obs` at `ratio`, after one
-/// warm-up step.
+/// Median latency and FLOPs of one policy step of `model` on the episodes of `obs` (one
+/// each, stepped together) at `ratio`, after one warm-up step.
 pub fn measure_step(
     model: &VlaModel,
-    obs: &Observation,
+    obs: &[Observation],
     ratio: f64,
     iters: usize,
 ) -> Result<BenchRow> {
     let opts = StepOptions { prune_ratio: ratio };
-    let mut state = vec![EpisodeState::default()];
-    let obs = std::slice::from_ref(obs);
+    let mut state = vec![EpisodeState::default(); obs.len()];
     // Warm-up; it also moves the recurrent state off zero as in a running episode.
     model.step_batch(obs, &mut state, &opts)?;
     let mut times = Vec::with_capacity(iters);
@@ -115,6 +118,7 @@ pub fn measure_step(
     let ms = median(times) * 1e3;
     let gflops = flops as f64 / 1e9;
     Ok(BenchRow {
+        batch: obs.len(),
         ava: model.config().use_ava,
         prune_ratio: ratio,
         seq_len,
@@ -140,7 +144,9 @@ pub fn run(
         .iter()
         .map(|(_, s)| s.iter().product::<usize>())
         .sum();
-    let obs = random_observation(cfg, 0);
+    let obs: Vec<Observation> = (0..opts.batch.max(1) as u64)
+        .map(|seed| random_observation(cfg, seed))
+        .collect();
     let mut rows = Vec::new();
     let mut seq_len = 0;
     for (ava, ratios) in [(true, &PRUNE_RATIOS[..]), (false, &PRUNE_RATIOS[..1])] {

@@ -107,6 +107,10 @@ pub struct BenchArgs {
     /// Timed steps per row (after one warm-up step); the median is reported.
     #[arg(long, default_value_t = 5)]
     iters: usize,
+    /// Episodes stepped together in each row (the server's dynamic batch; 1: one policy
+    /// step). Each gets its own random observation and recurrent state.
+    #[arg(long, default_value_t = 1)]
+    batch: usize,
 }
 
 /// The config and tokenizer `bench` times: a checkpoint's, else the preset's.
@@ -135,9 +139,10 @@ pub fn bench(args: BenchArgs) -> anyhow::Result<()> {
     };
     if !args.json {
         println!(
-            "preset {} ({} threads)",
+            "preset {} ({} threads, {} episode(s) per step)",
             cfg.name,
-            candle_core::utils::get_num_threads()
+            candle_core::utils::get_num_threads(),
+            args.batch.max(1)
         );
         println!("{header}");
     }
@@ -146,6 +151,7 @@ pub fn bench(args: BenchArgs) -> anyhow::Result<()> {
         &tokenizer,
         BenchOptions {
             iters: args.iters,
+            batch: args.batch,
             device: device(),
         },
         |row| {

@@ -64,6 +64,22 @@ fn bench_json_has_the_rows_side_by_side_reads() {
         .map(|r| r["gflops_per_step"].as_f64().unwrap())
         .collect();
     assert!(gflops.windows(2).all(|w| w[1] < w[0]), "{gflops:?}");
+
+    // The batched rows (side_by_side's serving table): two episodes per step do twice the
+    // work of one, row for row.
+    let text = run(avavla().args([
+        "bench", "--preset", "tiny", "--iters", "1", "--json", "--batch", "2",
+    ]));
+    let batched: Value = serde_json::from_str(&text).expect("one JSON object");
+    for (one, two) in rows.iter().zip(batched["rows"].as_array().expect("rows")) {
+        assert_eq!(
+            (one["batch"].as_u64(), two["batch"].as_u64()),
+            (Some(1), Some(2))
+        );
+        let ratio =
+            two["gflops_per_step"].as_f64().unwrap() / one["gflops_per_step"].as_f64().unwrap();
+        assert!((ratio - 2.0).abs() < 1e-6, "{one} / {two}");
+    }
 }
 
 /// `benches/NAME` with the preset swapped for `tiny` and `steps` shortened.
