@@ -239,7 +239,9 @@ impl Batcher<'_> {
         };
         for i in from..=index + self.prefetch {
             for w in self.micro_batch(i, batch_size) {
-                self.data.frames.prefetch(w.episode, self.sampler.frames(w));
+                self.data
+                    .frames
+                    .prefetch(i, w.episode, self.sampler.frames(w));
             }
         }
         self.prefetched = Some((index + self.prefetch, batch_size));
@@ -276,6 +278,7 @@ impl Batcher<'_> {
     /// The tensors of micro-batch `index`, whose windows are `refs`
     /// ([`Self::micro_batch`]); the index draws the random crops.
     pub fn load(&mut self, index: u64, refs: &[WindowRef]) -> Result<WindowBatch> {
+        self.data.frames.now_at(index);
         self.prefetch_after(index, refs.len());
         let d = self.data;
         let windows = self.sampler.load_batch(refs)?;

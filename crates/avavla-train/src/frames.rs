@@ -12,6 +12,7 @@
 //! depend on the mode.
 
 use std::collections::HashSet;
+use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::{mpsc, Arc, Condvar, Mutex, MutexGuard};
 use std::thread::JoinHandle;
 use std::time::Instant;
@@ -60,10 +61,13 @@ struct Shared {
     budget: usize,
     state: Mutex<State>,
     ready: Condvar,
+    /// The micro-batch the trainer is loading: workers drop the jobs of earlier ones (a
+    /// queue behind the trainer would only decode frames no step will ask for again).
+    now: AtomicU64,
 }
 
-/// The episode and frames of one window, for a worker to decode.
-type Job = (usize, Vec<usize>);
+/// The micro-batch, episode and frames of one window, for a worker to decode.
+type Job = (u64, usize, Vec<usize>);
 
 /// Decoded frames (or why not), and the seconds the decoding took.
 type DecodeResult = (Result<Vec<Vec<u8>>>, f64);
@@ -129,6 +133,7 @@ impl FrameStore {
                 },
             }),
             ready: Condvar::new(),
+            now: AtomicU64::new(0),
         });
         let mut store = FrameStore {
             shared,
@@ -153,12 +158,21 @@ impl FrameStore {
         self.shared.lock().stats.clone()
     }
 
-    /// Asks the workers for the frames of a window (no-op when everything is resident).
-    pub fn prefetch(&self, episode: usize, frames: Vec<usize>) {
+    /// Asks the workers for the frames of a window of micro-batch `batch` (no-op when
+    /// everything is resident).
+    pub fn prefetch(&self, batch: u64, episode: usize, frames: Vec<usize>) {
         if let Some(jobs) = &self.jobs {
             // A send fails only once the workers are gone; the trainer then decodes itself.
-            let _ = jobs.lock().expect("job queue").send((episode, frames));
+            let _ = jobs
+                .lock()
+                .expect("job queue")
+                .send((batch, episode, frames));
         }
+    }
+
+    /// Tells the workers that the trainer is loading micro-batch `batch`.
+    pub fn now_at(&self, batch: u64) {
+        self.shared.now.store(batch, Ordering::Relaxed);
     }
 
     /// The frames of `episode` at `frames`, decoding (or waiting for) any not cached.
@@ -221,10 +235,12 @@ impl FrameStore {
             let (shared, rx) = (self.shared.clone(), rx.clone());
             self.workers.push(std::thread::spawn(move || loop {
                 let job = rx.lock().expect("job queue").recv();
-                let Ok((episode, frames)) = job else {
+                let Ok((batch, episode, frames)) = job else {
                     return;
                 };
-                shared.prefetch(episode, &frames);
+                if batch >= shared.now.load(Ordering::Relaxed) {
+                    shared.prefetch(episode, &frames);
+                }
             }));
         }
         self.jobs = Some(Mutex::new(tx));

@@ -1027,7 +1027,7 @@ fn frame_store_streams_within_its_budget_and_prefetches() {
     let budget = 10 * per_frame;
     let store = FrameStore::new(&ds, 32, budget, 2).unwrap();
     assert!(store.stats().streaming && !everything.stats().streaming);
-    store.prefetch(1, vec![0, 8, 16]);
+    store.prefetch(0, 1, vec![0, 8, 16]);
     for (e, frames) in [
         (1, vec![0, 8, 16]),
         (0, (0..33).collect()),
