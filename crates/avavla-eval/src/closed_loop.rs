@@ -10,6 +10,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use avavla_data::UnnormStatistics;
+use avavla_model::PolicyProcessor;
 use avavla_model::{CameraImage, EpisodeState, Observation, OmegaGrid, StepOptions, VlaModel};
 use avavla_sim::{Env, SimConfig, Suite, TaskSpec, CAMERA_NAMES};
 use indicatif::ProgressBar;
@@ -96,11 +97,11 @@ pub(crate) fn camera_images(obs: &avavla_sim::Observation) -> Vec<CameraImage> {
 /// The simulator's observation as the policy's, with proprio normalised.
 pub fn to_policy_observation(
     env: &Env,
-    stats: &UnnormStatistics,
+    processor: &PolicyProcessor,
 ) -> anyhow::Result<(Observation, Vec<Vec<u8>>)> {
     let obs = env.observe();
     let mut proprio = obs.proprio.to_vec();
-    stats.proprio.normalize(&mut proprio)?;
+    processor.state(&mut proprio)?;
     let images = camera_images(&obs);
     Ok((
         Observation {
@@ -210,7 +211,7 @@ struct TaskTally {
 fn tally_expert_l1(
     env: &Env,
     actions: &[Vec<f32>],
-    stats: &UnnormStatistics,
+    processor: &PolicyProcessor,
     tally: &mut (f64, usize),
 ) -> anyhow::Result<()> {
     let mut shadow = env.clone();
@@ -221,7 +222,7 @@ fn tally_expert_l1(
         let expert = shadow.expert_action();
         shadow.step(&expert);
         let mut target = expert.to_vec();
-        stats.action.normalize(&mut target)?;
+        processor.normalize_action(&mut target)?;
         for (p, e) in a.iter().zip(&target).take(3) {
             tally.0 += (p - e).abs() as f64;
             tally.1 += 1;
@@ -237,7 +238,7 @@ fn mean((sum, n): (f64, usize)) -> f64 {
 /// Runs `opts.episodes_per_task` episodes of `task`, at most [`MAX_BATCH`] at a time.
 fn run_task<P: ChunkPolicy>(
     policy: &P,
-    stats: &UnnormStatistics,
+    processor: &PolicyProcessor,
     task: &TaskSpec,
     opts: &EvalOptions,
     bar: &ProgressBar,
@@ -254,7 +255,7 @@ fn run_task<P: ChunkPolicy>(
     for (batch_index, batch) in seeds.chunks(MAX_BATCH).enumerate() {
         let mut envs: Vec<Env> = batch.iter().map(|&s| Env::new(task, s, &sim)).collect();
         let record = batch_index == 0;
-        let strip = run_episodes(policy, stats, opts, task, &mut envs, record, &mut tally)?;
+        let strip = run_episodes(policy, processor, opts, task, &mut envs, record, &mut tally)?;
         tally.successes += envs.iter().filter(|e| e.is_success()).count();
         tally.wrong += envs.iter().filter(|e| e.is_failed()).count();
         bar.inc(envs.len() as u64);
@@ -277,7 +278,7 @@ fn run_task<P: ChunkPolicy>(
 /// the first episode's strip frames when `record` (none otherwise).
 fn run_episodes<P: ChunkPolicy>(
     policy: &P,
-    stats: &UnnormStatistics,
+    processor: &PolicyProcessor,
     opts: &EvalOptions,
     task: &TaskSpec,
     envs: &mut [Env],
@@ -290,7 +291,7 @@ fn run_episodes<P: ChunkPolicy>(
         let active: Vec<usize> = (0..envs.len()).filter(|&i| !envs[i].is_done()).collect();
         let mut observations = Vec::with_capacity(active.len());
         for &i in &active {
-            let (obs, raw) = to_policy_observation(&envs[i], stats)?;
+            let (obs, raw) = to_policy_observation(&envs[i], processor)?;
             if i == 0 && record {
                 strip.push(StripFrame {
                     t: envs[i].t(),
@@ -326,8 +327,8 @@ fn run_episodes<P: ChunkPolicy>(
                 }
             }
             let later = &mut tally.expert_l1[usize::from(envs[i].t() > 0)];
-            tally_expert_l1(&envs[i], &chunk.actions, stats, later)?;
-            execute_chunk(&mut envs[i], chunk.actions, stats)?;
+            tally_expert_l1(&envs[i], &chunk.actions, processor, later)?;
+            execute_chunk(&mut envs[i], chunk.actions, processor)?;
         }
     }
     Ok(strip)
@@ -337,14 +338,14 @@ fn run_episodes<P: ChunkPolicy>(
 fn execute_chunk(
     env: &mut Env,
     actions: Vec<Vec<f32>>,
-    stats: &UnnormStatistics,
+    processor: &PolicyProcessor,
 ) -> anyhow::Result<()> {
-    for action in actions {
+    let mut actions = actions;
+    processor.actions(&mut actions)?;
+    for a in actions {
         if env.is_done() {
             break;
         }
-        let mut a = action;
-        stats.action.unnormalize(&mut a)?;
         let a: [f32; 7] = a
             .try_into()
             .map_err(|_| anyhow::anyhow!("the simulator needs 7-D actions"))?;
@@ -354,7 +355,8 @@ fn execute_chunk(
 }
 
 /// Evaluates `model` on every task of `suite` (pruning `opts.prune_ratio` of its visual
-/// tokens): [`evaluate_policy`] with the model's [`ModelPolicy`].
+/// tokens): [`evaluate_policy`] with the model's [`ModelPolicy`] and its
+/// [`PolicyProcessor`] over `stats` (checked against the model's widths).
 pub fn evaluate(
     model: &VlaModel,
     stats: &UnnormStatistics,
@@ -365,14 +367,21 @@ pub fn evaluate(
     let step = StepOptions {
         prune_ratio: opts.prune_ratio,
     };
-    evaluate_policy(&ModelPolicy::new(model, step)?, stats, suite, opts, bar)
+    let processor = PolicyProcessor::new(model.config(), Some(stats.clone()))?;
+    evaluate_policy(
+        &ModelPolicy::new(model, step)?,
+        &processor,
+        suite,
+        opts,
+        bar,
+    )
 }
 
 /// Evaluates `policy` on every task of `suite` (`opts.prune_ratio` is the model's
 /// business, see [`evaluate`]).
 pub fn evaluate_policy<P: ChunkPolicy>(
     policy: &P,
-    stats: &UnnormStatistics,
+    processor: &PolicyProcessor,
     suite: Suite,
     opts: &EvalOptions,
     bar: &ProgressBar,
@@ -380,7 +389,7 @@ pub fn evaluate_policy<P: ChunkPolicy>(
     let mut tasks = BTreeMap::new();
     let (mut episodes, mut successes) = (0, 0);
     for task in suite.tasks() {
-        let tally = run_task(policy, stats, &task, opts, bar)?;
+        let tally = run_task(policy, processor, &task, opts, bar)?;
         let k = tally.successes;
         let n = opts.episodes_per_task;
         episodes += n;

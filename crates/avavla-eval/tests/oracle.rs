@@ -22,7 +22,7 @@ use avavla_eval::closed_loop::{
     evaluate_policy, wilson95, Chunk, ChunkPolicy, EvalOptions, SuiteResult, EVAL_SEED_BASE,
 };
 use avavla_eval::demos::{task_cycle, write_demos};
-use avavla_model::{Observation, VlaConfig};
+use avavla_model::{Observation, PolicyProcessor, VlaConfig};
 use avavla_sim::{
     record_expert_episode, record_expert_episode_with_answer, Env, Episode, SimConfig, Suite,
     TaskSpec,
@@ -87,7 +87,8 @@ fn evaluate_open_loop(
         target_only: false,
         open_loop_steps,
     };
-    let result = evaluate_policy(policy, statistics(), suite, &opts, &ProgressBar::hidden())
+    let processor = PolicyProcessor::from_statistics(statistics().clone());
+    let result = evaluate_policy(policy, &processor, suite, &opts, &ProgressBar::hidden())
         .unwrap_or_else(|e| panic!("{suite}: {e:#}"));
     for (name, t) in &result.tasks {
         eprintln!(

@@ -19,6 +19,7 @@ pub mod hf;
 pub mod llm;
 pub mod ops;
 pub mod policy;
+pub mod processor;
 pub mod projector;
 pub mod tokenizer;
 pub mod vit;
@@ -29,4 +30,5 @@ pub use error::{ModelError, Result};
 pub use policy::{
     CameraImage, EpisodeState, Observation, OmegaGrid, Policy, StepOptions, StepOutput, VlaModel,
 };
+pub use processor::PolicyProcessor;
 pub use tokenizer::PromptTokenizer;

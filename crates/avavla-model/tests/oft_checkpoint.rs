@@ -18,7 +18,9 @@ use avavla_model::hf::preprocess::{center_crop, ImagePipeline, CROP_AREA, CROP_O
 use avavla_model::hf::weights::Step;
 use avavla_model::hf::{HfCheckpoint, HfOptions};
 use avavla_model::vit::pixel_mean_std;
-use avavla_model::{CameraImage, EpisodeState, Observation, StepOptions, VlaModel};
+use avavla_model::{
+    CameraImage, EpisodeState, Observation, PolicyProcessor, StepOptions, VlaModel,
+};
 use candle_core::{Device, Tensor};
 use oft_fixture::{fixture, png};
 use serde::Deserialize;
@@ -167,9 +169,10 @@ fn oft_checkpoint_reproduces_the_reference_actions() {
             .fold(0.0, f32::max);
         assert!(d < 1e-5, "obs {i}: pixel values differ by {d}");
 
-        // Proprio, actions.
+        // Proprio, actions: through the policy's processor, as eval and serve run them.
+        let processor = PolicyProcessor::new(model.config(), Some(stats.clone())).unwrap();
         let mut proprio: Vec<f32> = o.state.iter().map(|&v| v as f32).collect();
-        stats.proprio.normalize(&mut proprio).unwrap();
+        processor.state(&mut proprio).unwrap();
         let d = max_diff(
             std::slice::from_ref(&proprio),
             std::slice::from_ref(&o.proprio_normalized),
@@ -187,9 +190,7 @@ fn oft_checkpoint_reproduces_the_reference_actions() {
         let want = &o.steps[&step];
         let d = max_diff(&out.actions, &want.actions_normalized);
         let mut actions = out.actions.clone();
-        for row in &mut actions {
-            stats.action.unnormalize(row).unwrap();
-        }
+        processor.actions(&mut actions).unwrap();
         let du = max_diff(&actions, &want.actions);
         eprintln!("obs {i}: max |a - a_ref| normalised {d:.2e}, robot units {du:.2e}");
         assert!(
@@ -477,4 +478,30 @@ fn variants_whose_weights_would_be_left_out_are_refused() {
         let e = load_error(tmp.path());
         assert!(e.contains(file) && e.contains(what), "{e}");
     }
+}
+
+/// Purpose: statistics of other widths than the model's are refused by the processor,
+/// naming both; without statistics, states and actions pass unchanged.
+#[test]
+fn the_processor_checks_the_statistics_against_the_model() {
+    let r = reference();
+    let stats = DatasetStatistics::load(fixture().join("dataset_statistics.json")).unwrap();
+    let stats = stats.get(&r.unnorm_key).unwrap().clone();
+    let model = load(false, None);
+    let mut swapped = stats.clone();
+    std::mem::swap(&mut swapped.action, &mut swapped.proprio);
+    let err = PolicyProcessor::new(model.config(), Some(swapped))
+        .unwrap_err()
+        .to_string();
+    let want = format!(
+        "{} proprio dimensions, the model {}",
+        stats.action.dim(),
+        model.config().proprio_dim
+    );
+    assert!(err.contains(&want), "{err}");
+    let none = PolicyProcessor::new(model.config(), None).unwrap();
+    let (mut state, mut chunk) = (vec![0.25f32; 8], vec![vec![0.5f32; 7]; 2]);
+    none.state(&mut state).unwrap();
+    none.actions(&mut chunk).unwrap();
+    assert_eq!((state, chunk), (vec![0.25f32; 8], vec![vec![0.5f32; 7]; 2]));
 }

@@ -3,14 +3,15 @@
 //! defaulting to openpi's LIBERO keys), the episode controls (`reset`, `episode_id`), image
 //! preprocessing (uint8 or [0, 1] float, HWC or CHW, any size: resized with a triangle
 //! filter to the model's `image_size` unless the model has its checkpoint's own
-//! pre-processing (OpenVLA-OFT's), optionally rotated by 180 degrees) and the q01/q99
-//! normalisation of proprio in and actions out with the checkpoint's dataset statistics.
+//! pre-processing (OpenVLA-OFT's), optionally rotated by 180 degrees) and, through the
+//! model's [`PolicyProcessor`], the q01/q99 normalisation of proprio in and actions out
+//! with the checkpoint's dataset statistics.
 //! Every error names the key it is about, so a client can fix its request from the message.
 
 use std::path::Path;
 
 use avavla_data::{RgbImage, UnnormStatistics};
-use avavla_model::{CameraImage, Observation, VlaConfig};
+use avavla_model::{CameraImage, Observation, PolicyProcessor, VlaConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{RequestError, ServeError};
@@ -100,8 +101,7 @@ pub struct Preprocessor {
     /// with its checkpoint's own pre-processing, OpenVLA-OFT's, resizes them itself).
     image_size: Option<usize>,
     proprio_dim: usize,
-    action_dim: usize,
-    stats: Option<UnnormStatistics>,
+    processor: PolicyProcessor,
 }
 
 impl Preprocessor {
@@ -121,29 +121,14 @@ impl Preprocessor {
             )));
         }
         mapping.images.truncate(cfg.cameras.len());
-        if let Some(s) = &stats {
-            if s.proprio.dim() != cfg.proprio_dim {
-                return Err(ServeError::Config(format!(
-                    "dataset statistics have {} proprio dimensions, the model {}",
-                    s.proprio.dim(),
-                    cfg.proprio_dim
-                )));
-            }
-            if s.action.dim() != cfg.action_dim {
-                return Err(ServeError::Config(format!(
-                    "dataset statistics have {} action dimensions, the model {}",
-                    s.action.dim(),
-                    cfg.action_dim
-                )));
-            }
-        }
+        let processor =
+            PolicyProcessor::new(cfg, stats).map_err(|e| ServeError::Config(e.to_string()))?;
         Ok(Self {
             mapping,
             cameras: cfg.cameras.clone(),
             image_size: Some(cfg.image_size),
             proprio_dim: cfg.proprio_dim,
-            action_dim: cfg.action_dim,
-            stats,
+            processor,
         })
     }
 
@@ -162,7 +147,7 @@ impl Preprocessor {
     }
 
     pub fn has_statistics(&self) -> bool {
-        self.stats.is_some()
+        self.processor.statistics().is_some()
     }
 
     /// An openpi observation map, read through the mapping.
@@ -224,14 +209,9 @@ impl Preprocessor {
 
     /// Model actions (normalised) into robot units, in place; a no-op without statistics.
     pub fn unnormalize_actions(&self, actions: &mut [Vec<f32>]) {
-        if let Some(s) = &self.stats {
-            for row in actions.iter_mut() {
-                // Rows always have action_dim entries (the model's own output).
-                if row.len() == self.action_dim {
-                    let _ = s.action.unnormalize(row);
-                }
-            }
-        }
+        // Rows always have action_dim entries (the model's own output), which the
+        // processor's statistics were checked to have.
+        let _ = self.processor.actions(actions);
     }
 
     fn image(&self, key: &str, v: &Value) -> Result<CameraImage, RequestError> {
@@ -263,11 +243,9 @@ impl Preprocessor {
             )));
         }
         let mut out: Vec<f32> = values.iter().map(|&v| v as f32).collect();
-        if let Some(s) = &self.stats {
-            s.proprio
-                .normalize(&mut out)
-                .map_err(|e| obs_err(key, e.to_string()))?;
-        }
+        self.processor
+            .state(&mut out)
+            .map_err(|e| obs_err(key, e.to_string()))?;
         Ok(out)
     }
 }
