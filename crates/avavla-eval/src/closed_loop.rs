@@ -222,7 +222,7 @@ fn tally_expert_l1(
         let expert = shadow.expert_action();
         shadow.step(&expert);
         let mut target = expert.to_vec();
-        processor.normalize_action(&mut target)?;
+        processor.normalize_actions(&mut target)?;
         for (p, e) in a.iter().zip(&target).take(3) {
             tally.0 += (p - e).abs() as f64;
             tally.1 += 1;

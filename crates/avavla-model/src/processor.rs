@@ -2,9 +2,10 @@
 //! as LeRobot keeps a policy's processors: the q01/q99 normalisation of the state going in
 //! and the un-normalisation of the action chunks coming out, with the statistics the
 //! checkpoint was trained with, checked against the model's widths. The one place of these
-//! steps for `eval` (the simulator's observations and actions) and `serve` (requests and
-//! replies). Images are the model's own business ([`crate::VlaModel::inputs`]: resize
-//! happens before, the crop of models trained with random crops inside).
+//! steps for `train` (states and chunk targets), `eval` (the simulator's observations and
+//! actions) and `serve` (requests and replies). Images are the model's own business
+//! ([`crate::VlaModel::inputs`]: resized before, cropped inside for models trained with
+//! random crops).
 
 use avavla_data::UnnormStatistics;
 
@@ -68,9 +69,9 @@ impl PolicyProcessor {
         Ok(())
     }
 
-    /// Brings a robot action into the model's normalised space (to compare it with the
-    /// model's output), in place.
-    pub fn normalize_action(&self, action: &mut [f32]) -> Result<()> {
+    /// Brings robot actions (one, or several flat, row by row) into the model's normalised
+    /// space, in place: training targets, and an expert's action compared with the model's.
+    pub fn normalize_actions(&self, action: &mut [f32]) -> Result<()> {
         match &self.stats {
             Some(s) => s.action.normalize(action).map_err(data_error),
             None => Ok(()),

@@ -24,7 +24,7 @@ use avavla_data::{
     Dataset, RgbImage, UnnormStatistics, Window, WindowConfig, WindowRef, WindowSampler,
 };
 use avavla_model::vla::StepInputs;
-use avavla_model::{PromptTokenizer, VlaConfig};
+use avavla_model::{PolicyProcessor, PromptTokenizer, VlaConfig};
 use candle_core::{Device, Tensor};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
@@ -70,7 +70,8 @@ pub struct PreparedData {
     frames: FrameStore,
     /// Prompt token ids per task index.
     prompts: Vec<Vec<u32>>,
-    stats: UnnormStatistics,
+    /// The state normalisation and the action targets' (the model's processor).
+    processor: PolicyProcessor,
     /// The grounding loss's labeller and the colours each task's instruction names.
     grounding: Option<(PatchLabeller, Vec<Vec<usize>>)>,
     pad: u32,
@@ -114,7 +115,7 @@ impl PreparedData {
             meta,
             frames,
             prompts,
-            stats,
+            processor: PolicyProcessor::new(model, Some(stats))?,
             grounding,
             pad: tokenizer.pad,
             cameras: model.cameras.len(),
@@ -306,10 +307,10 @@ impl Batcher<'_> {
                     named.push(n.clone());
                 }
                 let mut state = step.state.clone();
-                d.stats.proprio.normalize(&mut state)?;
+                d.processor.state(&mut state)?;
                 proprio.extend(state);
                 let mut actions = step.actions.clone();
-                d.stats.action.normalize(&mut actions)?;
+                d.processor.normalize_actions(&mut actions)?;
                 target.extend(actions);
                 mask.extend(step.mask.iter().map(|&m| if m { 1f32 } else { 0.0 }));
                 valid.push(if step.valid { 1f32 } else { 0.0 });

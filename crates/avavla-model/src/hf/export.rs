@@ -45,7 +45,7 @@ use crate::config::{Gelu, VitKind, VlaConfig};
 use crate::error::{ModelError, Result};
 use crate::vit::{pixel_mean_std, BRANCH_PREFIXES};
 
-pub const STATISTICS_FILE: &str = "dataset_statistics.json";
+use avavla_data::STATISTICS_FILE;
 /// Tokenizer files of an OFT directory besides `tokenizer.json`, copied when the source has
 /// them.
 const TOKENIZER_EXTRAS: [&str; 3] = [
