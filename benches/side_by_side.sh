@@ -42,26 +42,24 @@ done
 "$PY" - "$WORK" $PRESETS <<'PYEOF'
 import json, statistics, sys
 work, presets = sys.argv[1], sys.argv[2:]
+def pairs(kind):
+    """(preset, row name, avavla row, PyTorch row, avavla ms, PyTorch ms) of every row."""
+    for p in presets:
+        rust = json.load(open(f"{work}/rust{kind}_{p}.json"))["rows"]
+        torch = json.load(open(f"{work}/torch{kind}_{p}.json"))["rows"]
+        for r, t in zip(rust, torch):
+            row = f"AVA, {r['prune_ratio']:.0%} pruned" if r["ava"] else "OFT baseline"
+            yield p, row, r, t, r["step_ms_median"], t["step_ms_median"]
 print("| preset | row | GFLOP/step | avavla ms | PyTorch ms | ratio |")
 print("|---|---|---|---|---|---|")
-for p in presets:
-    rust = json.load(open(f"{work}/rust_{p}.json"))["rows"]
-    torch = json.load(open(f"{work}/torch_{p}.json"))["rows"]
-    for r, t in zip(rust, torch):
-        row = f"AVA, {r['prune_ratio']:.0%} pruned" if r["ava"] else "OFT baseline"
-        print(f"| {p} | {row} | {r['gflops_per_step']:.3f} | {r['step_ms_median']:.2f} | "
-              f"{t['step_ms_median']:.2f} | {r['step_ms_median'] / t['step_ms_median']:.2f}x |")
+for p, row, r, t, rm, tm in pairs(""):
+    print(f"| {p} | {row} | {r['gflops_per_step']:.3f} | {rm:.2f} | {tm:.2f} | {rm / tm:.2f}x |")
 print()
 print("| preset | batch of 8 episodes | avavla ms | PyTorch ms | ratio | avavla episode-steps/s per core | PyTorch |")
 print("|---|---|---|---|---|---|---|")
-for p in presets:
-    rust = json.load(open(f"{work}/rust_batch_{p}.json"))["rows"]
-    torch = json.load(open(f"{work}/torch_batch_{p}.json"))["rows"]
-    for r, t in zip(rust, torch):
-        row = f"AVA, {r['prune_ratio']:.0%} pruned" if r["ava"] else "OFT baseline"
-        rm, tm = r["step_ms_median"], t["step_ms_median"]
-        print(f"| {p} | {row} | {rm:.1f} | {tm:.1f} | {rm / tm:.2f}x | "
-              f"{1000 * r['batch'] / rm:.0f} | {1000 * t['batch'] / tm:.0f} |")
+for p, row, r, t, rm, tm in pairs("_batch"):
+    print(f"| {p} | {row} | {rm:.1f} | {tm:.1f} | {rm / tm:.2f}x | "
+          f"{1000 * r['batch'] / rm:.0f} | {1000 * t['batch'] / tm:.0f} |")
 print()
 print("| preset | training step (T 6, batch 4, AdamW) | GFLOP fwd | avavla ms | PyTorch ms | ratio | avavla peak RSS MB | PyTorch peak RSS MB |")
 print("|---|---|---|---|---|---|---|---|")
