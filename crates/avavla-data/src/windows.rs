@@ -225,10 +225,9 @@ impl<'a> WindowSampler<'a> {
             false => Vec::new().into_iter(),
         };
         let mut steps = Vec::with_capacity(self.config.steps);
-        for t in 0..self.config.steps {
+        for (t, &frame) in frames.iter().enumerate() {
             let at = w.start + t * lc;
             let valid = at <= last;
-            let frame = at.min(last);
             let mut actions = Vec::with_capacity(lc * dim);
             let mut mask = Vec::with_capacity(lc);
             for j in 0..lc {

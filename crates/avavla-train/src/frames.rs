@@ -181,7 +181,8 @@ impl FrameStore {
         let started = Instant::now();
         let mut out: Vec<Option<Frame>> = vec![None; frames.len()];
         let mut state = shared.lock();
-        let mut missed = false;
+        // Frames not cached when asked for (decoded here or waited for).
+        let mut missed: Option<usize> = None;
         loop {
             for (slot, &f) in out.iter_mut().zip(frames) {
                 if slot.is_none() {
@@ -192,7 +193,7 @@ impl FrameStore {
             if missing.is_empty() {
                 break;
             }
-            missed = true;
+            missed.get_or_insert(missing.len());
             let wanted: Vec<usize> = missing.iter().map(|&i| frames[i]).collect();
             let mine = claim(&mut state, episode, &wanted);
             if mine.is_empty() {
@@ -215,8 +216,8 @@ impl FrameStore {
             }
         }
         state.stats.served += frames.len() as u64;
-        if missed {
-            state.stats.misses += frames.len() as u64;
+        if let Some(n) = missed {
+            state.stats.misses += n as u64;
             state.stats.stall_seconds += started.elapsed().as_secs_f64();
         }
         Ok(out.into_iter().map(|f| f.expect("filled above")).collect())
