@@ -300,72 +300,88 @@ class Llm(nn.Module):
 
 
 def sincos_2d(grid, cameras, dim):
-    """`ava::sincos_2d`: sincos(row) + sincos(col) per patch, repeated per camera."""
-    half = dim // 2
-    k = torch.arange(dim, dtype=torch.float64) % half
-    freq = 10000.0 ** -(k / half)
+    """`ava::sincos_2d` (interleaved): sin at even, cos at odd channels, row + col per patch,
+    repeated per camera."""
+    c = torch.arange(dim)
+    freq = 10000.0 ** -((c // 2).double() / (dim // 2))
     pos = torch.arange(grid, dtype=torch.float64)[:, None] * freq
-    one = torch.where(torch.arange(dim) < half, pos.sin(), pos.cos())  # (grid, dim)
+    one = torch.where(c % 2 == 0, pos.sin(), pos.cos())  # (grid, dim)
     table = (one[:, None, :] + one[None, :, :]).reshape(grid * grid, dim)
     return table.repeat(cameras, 1).float()
 
 
-class RotaryAttention(nn.Module):
-    """`ava::RotaryAttention`: pre-LN (query and context) MHA with RoPE, residual."""
+def release_rope(start, length, head_dim, theta):
+    """`ava::Rope`: (cos, sin) (L, head_dim), channel c at frequency index c mod head_dim/2."""
+    inv_freq = 1.0 / theta ** (torch.arange(0, head_dim, 2) / head_dim)
+    angles = torch.outer(torch.arange(start, start + length).float(), inv_freq.repeat(2))
+    return angles.cos(), angles.sin()
+
+
+def apply_release_rope(x, rope):
+    """`ava::Rope::apply`: each even/odd pair turned as x * cos + (-odd, even) * sin."""
+    pairs = x.unflatten(-1, (-1, 2))
+    turned = torch.stack([-pairs[..., 1], pairs[..., 0]], -1).flatten(-2)
+    return x * rope[0] + turned * rope[1]
+
+
+class NormedAttention(nn.Module):
+    """`ava::NormedAttention`: pre-LN (query and context) MHA, optional RoPE, residual."""
 
     def __init__(self, dim, heads):
         super().__init__()
-        self.norm_q, self.norm_kv = nn.LayerNorm(dim, eps=1e-6), nn.LayerNorm(dim, eps=1e-6)
-        self.qkv = RotaryQkv(dim, heads, heads, dim // heads, True)
-        self.o_proj = Linear(dim, dim)
+        self.pre_norm, self.context_norm = nn.LayerNorm(dim, eps=1e-6), nn.LayerNorm(dim, eps=1e-6)
+        self.q_proj, self.k_proj, self.v_proj = Linear(dim, dim), Linear(dim, dim), Linear(dim, dim)
+        self.out_proj, self.heads = Linear(dim, dim), heads
 
-    def forward(self, query, context, q_rope, k_rope):
-        q, k, v = self.qkv(self.norm_q(query), self.norm_kv(context), q_rope, k_rope)
-        return query + self.o_proj(merge_heads(attention(q, k, v)))
+    def forward(self, query, context, ropes):
+        q_in, kv_in = self.pre_norm(query), self.context_norm(context)
+        q = split_heads(self.q_proj(q_in), self.heads)
+        k = split_heads(self.k_proj(kv_in), self.heads)
+        v = split_heads(self.v_proj(kv_in), self.heads)
+        if ropes is not None:
+            q, k = apply_release_rope(q, ropes[0]), apply_release_rope(k, ropes[1])
+        return query + self.out_proj(merge_heads(attention(q, k, v)))
 
 
 class AvaModule(nn.Module):
-    """`ava::AvaModule`: encoders, FiLM from the mean instruction, cross-attention to the
+    """`ava::AvaModule`: encoders, FiLM from the mean language token, cross-attention to the
     encoded state, self-attention to the image tokens, FFN, score head -> omega."""
 
     def __init__(self, cfg):
         super().__init__()
         a, d = cfg["ava"], cfg["llm"]["hidden"]
         dp, eh = a["dim"], a["encoder_hidden"]
-        self.image_encoder = SiluMlp(d, eh, dp, False)
-        self.text_encoder = SiluMlp(d, eh, dp, True)
-        self.state_encoder = SiluMlp(d, eh, dp, True)
-        self.film_in, self.film_out = Linear(dp, 4 * dp), Linear(4 * dp, 2 * dp)
-        self.cross_attn = RotaryAttention(dp, a["heads"])
-        self.self_attn = RotaryAttention(dp, a["heads"])
-        self.ffn_norm = nn.LayerNorm(dp, eps=1e-6)
-        self.ffn_fc1, self.ffn_fc2 = Linear(dp, 2 * dp), Linear(2 * dp, dp)
-        self.score_norm, self.score_proj = nn.LayerNorm(dp, eps=1e-6), Linear(dp, 2, bias=False)
+        self.image2embed = SiluMlp(d, eh, dp, False)
+        self.text2embed = SiluMlp(d, eh, dp, True)
+        self.action2embed = SiluMlp(d, eh, dp, True)
+        self.inject_text = SiluMlp(dp, 4 * dp, 2 * dp, False)
+        self.inject_action = NormedAttention(dp, a["heads"])
+        self.self_attn = NormedAttention(dp, a["heads"])
+        self.ffn_norm, self.ffn = nn.LayerNorm(dp, eps=1e-6), SiluMlp(dp, 2 * dp, dp, False)
+        self.head_norm, self.head_proj = nn.LayerNorm(dp, eps=1e-5), Linear(dp, 2, bias=False)
         self.register_buffer("pos_embed", sincos_2d(cfg["grid"], len(cfg["cameras"]), dp))
         sink = torch.zeros(cfg["visual_tokens"])
         sink[list(a.get("sink_tokens", []))] = 1.0
         self.register_buffer("sink_mask", sink)
-        self.a, self.l_i, self.l_a = a, cfg["visual_tokens"], cfg["action_tokens"]
+        l_i, l_a, hd = cfg["visual_tokens"], cfg["action_tokens"], dp // a["heads"]
+        self.image_rope = release_rope(0, l_i, hd, a["rope_theta"])
+        self.state_rope = release_rope(l_i + a.get("key_position_offset", 38), l_a, hd, a["rope_theta"])
+        self.a, self.cameras = a, len(cfg["cameras"])
 
-    def rope(self, b, start, length):
-        pos = torch.arange(start, start + length).expand(b, length)
-        return rope_tables(pos, self.a["dim"] // self.a["heads"], self.a["rope_theta"])
-
-    def forward(self, visual, text, text_mask, r_prev, tau):
-        a, dp, b = self.a, self.a["dim"], visual.shape[0]
-        z_img = self.image_encoder(visual) + self.pos_embed
-        mask = text_mask.unsqueeze(2)
-        txt_mean = (self.text_encoder(text) * mask).sum(1) / mask.sum(1)
-        film = self.film_out(F.silu(self.film_in(txt_mean)))
+    def forward(self, visual, language, language_mask, r_prev, tau):
+        a, dp = self.a, self.a["dim"]
+        z_img = self.image2embed(visual) + self.pos_embed
+        mask = language_mask.unsqueeze(2)
+        txt_mean = (self.text2embed(language) * mask).sum(1) / mask.sum(1)
+        film = self.inject_text(txt_mean)
         x = z_img * (film[:, None, :dp] + 1.0) + film[:, None, dp:]
-        r_enc = self.state_encoder(r_prev)
-        img_rope, state_rope = self.rope(b, 0, self.l_i), self.rope(b, self.l_i, self.l_a)
-        x = self.cross_attn(x, r_enc, img_rope, state_rope)
-        x = self.self_attn(x, z_img, img_rope, img_rope)
-        x = x + self.ffn_fc2(F.gelu(self.ffn_fc1(self.ffn_norm(x))))
-        rho = (self.score_proj(self.score_norm(x)) / tau).softmax(-1)
+        x = self.inject_action(x, self.action2embed(r_prev), (self.image_rope, self.state_rope))
+        self_rope = (self.image_rope, self.image_rope) if self.cameras > 1 else None
+        x = self.self_attn(x, z_img, self_rope)
+        x = x + self.ffn(self.ffn_norm(x))
+        rho = (self.head_proj(self.head_norm(x)) / tau).softmax(-1)
         omega = rho[..., 0] * a["s_pos"] + rho[..., 1] * a["s_neg"] + a["bias"]
-        return omega + F.relu(1.0 - omega) * self.sink_mask  # sink clamp omega >= 1
+        return omega + F.relu(1.0 - omega).detach() * self.sink_mask  # sink clamp omega >= 1
 
 
 # ---------------------------------------------------------------- action head ---------
@@ -441,7 +457,11 @@ class Vla(nn.Module):
         prompt = self.llm.embed_tokens(prompt_ids)
         prompt_mask = torch.ones(b, ls)
         visual = self.visual_tokens(pixels, prompt, prompt_mask)
-        omega = self.ava(visual, prompt, prompt_mask, r_prev, tau) if self.ava is not None else None
+        omega = None
+        if self.ava is not None:  # the language tokens: [BOS][prompt][EOS]
+            bos, eos = self.llm.embed_tokens(self.special).unsqueeze(0).expand(b, 2, -1).unbind(1)
+            language = torch.cat([bos[:, None], prompt, eos[:, None]], 1)
+            omega = self.ava(visual, language, torch.ones(b, ls + 2), r_prev, tau)
         keep = kept_count(l_i, prune_ratio)
         kept, kept_omega = torch.arange(l_i).expand(b, l_i), omega
         if keep < l_i:  # select_tokens: top-k by omega, ties to the lower index, ascending

@@ -192,7 +192,8 @@ fn init_position_embeddings(varmap: &VarMap, dev: &Device) -> Result<()> {
         if !name.ends_with(".pos_embed") || grid * grid != n {
             continue;
         }
-        let table = crate::ava::sincos_2d(grid, 1, d, dev)?.unsqueeze(0)?;
+        let table =
+            crate::ava::sincos_2d(grid, 1, d, crate::ava::SinCos::Halves, dev)?.unsqueeze(0)?;
         var.set(&table)?;
     }
     Ok(())

@@ -129,6 +129,17 @@ pub struct AvaConfig {
     /// Index of the LLM layer whose output at the action positions feeds B.
     pub state_layer: usize,
     pub rope_theta: f64,
+    /// Rotary position of the first state token in the cross-attention, counted after the
+    /// L_I image positions (the release's `key_position_ids` start at L_I + 38).
+    #[serde(default = "released_key_position_offset")]
+    pub key_position_offset: usize,
+}
+
+/// The released AVA module's gap between the image and the state rotary positions.
+pub const RELEASED_KEY_POSITION_OFFSET: usize = 38;
+
+fn released_key_position_offset() -> usize {
+    RELEASED_KEY_POSITION_OFFSET
 }
 
 impl AvaConfig {

@@ -88,6 +88,11 @@ impl EpisodeState {
     pub fn is_fresh(&self) -> bool {
         self.r.is_none()
     }
+
+    /// r^t, (L_A, d): what the next step takes as r^{t-1}; `None` at an episode start.
+    pub fn recurrent_state(&self) -> Option<&Tensor> {
+        self.r.as_ref()
+    }
 }
 
 #[derive(Debug, Clone, Copy, PartialEq)]

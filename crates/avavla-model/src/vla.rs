@@ -160,10 +160,13 @@ impl Vla {
         let prompt_mask = prompt_mask(&inputs.prompt_lens, ls, dev)?;
         let visual = self.visual_tokens(&inputs.pixels, &prompt, &prompt_mask)?;
         let omega = match &self.ava {
-            Some(ava) => Some(
-                ava.forward(&visual, &prompt, &prompt_mask, r_prev, opts.tau)?
-                    .omega,
-            ),
+            Some(ava) => {
+                let (language, language_mask) = self.language_tokens(&prompt, &prompt_mask)?;
+                Some(
+                    ava.forward(&visual, &language, &language_mask, r_prev, opts.tau)?
+                        .omega,
+                )
+            }
             None => None,
         };
 
@@ -255,12 +258,7 @@ impl Vla {
             self.cfg.llm.hidden,
             self.cfg.action_tokens(),
         );
-        let special = |id: u32| -> Result<Tensor> {
-            self.llm
-                .embed(&Tensor::from_slice(&[id], 1, dev)?)?
-                .unsqueeze(0)?
-                .broadcast_as((b, 1, d))
-        };
+        let special = |id: u32| self.special_embedding(id, b, dev);
         let proprio = self.proprio_projector.forward(proprio)?.unsqueeze(1)?;
         let placeholders = if self.cfg.state_init {
             r_prev.clone()
@@ -278,6 +276,34 @@ impl Vla {
             ],
             1,
         )
+    }
+}
+
+impl Vla {
+    /// (B, 1, d) the input embedding of token `id`, for every item.
+    fn special_embedding(&self, id: u32, b: usize, dev: &Device) -> Result<Tensor> {
+        self.llm
+            .embed(&Tensor::from_slice(&[id], 1, dev)?)?
+            .unsqueeze(0)?
+            .broadcast_as((b, 1, self.cfg.llm.hidden))
+    }
+
+    /// The AVA module's language tokens, as the release takes them (every input token that
+    /// is not an action placeholder): (B, 1 + Ls + 1, d) `[BOS][prompt][EOS]` and their
+    /// mask, 0.0 at the prompt's left padding.
+    fn language_tokens(&self, prompt: &Tensor, prompt_mask: &Tensor) -> Result<(Tensor, Tensor)> {
+        let (b, dev) = (prompt.dim(0)?, prompt.device());
+        let tokens = Tensor::cat(
+            &[
+                &self.special_embedding(self.special.bos, b, dev)?,
+                prompt,
+                &self.special_embedding(self.special.eos, b, dev)?,
+            ],
+            1,
+        )?;
+        let one = Tensor::ones((b, 1), DType::F32, dev)?;
+        let mask = Tensor::cat(&[&one, prompt_mask, &one], 1)?;
+        Ok((tokens, mask))
     }
 }
 

@@ -22,7 +22,7 @@ use avavla_model::{
     CameraImage, EpisodeState, Observation, PolicyProcessor, StepOptions, VlaModel,
 };
 use candle_core::{Device, Tensor};
-use oft_fixture::{fixture, png};
+use oft_fixture::{copy_fixture, fixture, png};
 use serde::Deserialize;
 
 /// The issue asks for 1e-4; measured here 2.9e-6. A tighter bound keeps the test able to
@@ -283,18 +283,6 @@ fn an_older_step_loads_its_own_components() {
     assert!(newest > 0.1, "steps 50 and 100 should differ ({newest})");
 }
 
-/// The fixture copied into a temporary directory, for damaging.
-fn copy_fixture() -> tempfile::TempDir {
-    let tmp = tempfile::tempdir().unwrap();
-    for e in std::fs::read_dir(fixture()).unwrap() {
-        let e = e.unwrap();
-        if e.file_type().unwrap().is_file() {
-            std::fs::copy(e.path(), tmp.path().join(e.file_name())).unwrap();
-        }
-    }
-    tmp
-}
-
 fn load_error(dir: &Path) -> String {
     let e = VlaModel::load(dir, &Device::Cpu).unwrap_err().to_string();
     eprintln!("{e}");
@@ -471,7 +459,6 @@ fn variants_whose_weights_would_be_left_out_are_refused() {
     for (file, what) in [
         ("vision_backbone--100_checkpoint.pt", "FiLM"),
         ("noisy_action_projector--100_checkpoint.pt", "diffusion"),
-        ("vision_attn_weight_generator--100_checkpoint.pt", "AVA-VLA"),
     ] {
         let tmp = copy_fixture();
         std::fs::write(tmp.path().join(file), b"").unwrap();

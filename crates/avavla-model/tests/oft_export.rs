@@ -303,7 +303,10 @@ fn models_the_reference_cannot_rebuild_are_refused_before_writing() {
         e.contains("the OpenVLA-OFT reference cannot rebuild"),
         "{e}"
     );
-    assert!(e.contains("use_ava = true"), "{e}");
+    assert!(
+        e.contains("ava: dim 32, 2 heads") && e.contains("heads of 128"),
+        "{e}"
+    );
     assert!(e.contains("Llama-2 tokenizer"), "{e}");
     assert!(!out.exists(), "nothing is written");
     // The source cannot be its own output.
@@ -334,4 +337,65 @@ fn an_older_step_is_exported_with_its_own_components() {
         .tensors(&Device::Cpu)
         .unwrap();
     assert_eq!(differing(&want, &tensors(&out).1), Vec::<String>::new());
+}
+
+/// Purpose: an AVA-VLA checkpoint exports to the release's layout: the generator file
+/// comes back with the same keys as the release's (buffers included), its parameters bit
+/// for bit, its buffers the release's, and the export loads back to the same tensors.
+#[test]
+fn an_ava_checkpoint_exports_the_release_generator_file() {
+    use avavla_model::hf::pickle::read_state_dict;
+    use oft_fixture::{ava_checkpoint, ava_fixture, ava_options, AVA_GENERATOR};
+    let src = ava_checkpoint();
+    let tmp = tempfile::tempdir().unwrap();
+    let out = tmp.path().join("exported");
+    let report = export(src.path(), &out, &ExportOptions::default()).unwrap();
+    assert!(report.ava.is_some());
+    let read = |dir: &Path| -> HashMap<String, Tensor> {
+        read_state_dict(&dir.join(AVA_GENERATOR))
+            .unwrap()
+            .into_iter()
+            .collect()
+    };
+    let (want, got) = (read(&ava_fixture()), read(&out));
+    let mut keys: Vec<&String> = want.keys().collect();
+    keys.sort();
+    let mut got_keys: Vec<&String> = got.keys().collect();
+    got_keys.sort();
+    assert_eq!(keys, got_keys);
+    for key in keys {
+        let (w, g) = (&want[key], &got[key]);
+        assert_eq!((w.dtype(), w.dims()), (g.dtype(), g.dims()), "{key}");
+        let f = |t: &Tensor| {
+            t.flatten_all()
+                .unwrap()
+                .to_dtype(DType::F64)
+                .unwrap()
+                .to_vec1::<f64>()
+                .unwrap()
+        };
+        let d = f(w)
+            .iter()
+            .zip(f(g))
+            .map(|(a, b)| (a - b).abs())
+            .fold(0.0, f64::max);
+        // The rotary tables are computed here as torch does, in f32; its cos / sin may differ
+        // in the last bits. Everything else is exact.
+        let tol = if key.ends_with("_cache") { 1e-6 } else { 0.0 };
+        assert!(d <= tol, "{key}: differs by {d}");
+    }
+    let open = |dir: &Path| {
+        let ckpt = HfCheckpoint::open(dir, &ava_options()).unwrap();
+        let t = ckpt.tensors(&Device::Cpu).unwrap();
+        (ckpt.cfg, t)
+    };
+    let ((cfg, a), (got_cfg, b)) = (open(src.path()), open(&out));
+    assert_eq!(differing(&a, &b), Vec::<String>::new());
+    assert_eq!(
+        VlaConfig {
+            name: cfg.name.clone(),
+            ..got_cfg
+        },
+        cfg
+    );
 }

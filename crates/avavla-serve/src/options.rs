@@ -8,7 +8,7 @@
 use std::path::PathBuf;
 use std::time::Duration;
 
-use avavla_model::hf::HfOptions;
+use avavla_model::hf::{AvaOptions, HfOptions};
 use avavla_model::StepOptions;
 use clap::Parser;
 
@@ -61,6 +61,14 @@ pub struct OftArgs {
     /// Leave out the 90 % center crop (OFT's `center_crop = False`).
     #[arg(long)]
     pub no_center_crop: bool,
+    /// AVA-VLA: the generator's `score_config`, s_pos,s_neg,bias (LIBERO 1.9,0.1,0;
+    /// CALVIN 1,-1,1).
+    #[arg(long, value_delimiter = ',', num_args = 3, default_values_t = [1.9, 0.1, 0.0], allow_negative_numbers = true)]
+    pub ava_score_config: Vec<f64>,
+    /// AVA-VLA: the visual tokens clamped to omega >= 1 (the release's `sink_ids`;
+    /// default: its LIBERO ones, 68,75,180,187,324,331,436,443).
+    #[arg(long, value_delimiter = ',')]
+    pub ava_sink_tokens: Option<Vec<usize>>,
 }
 
 impl Default for OftArgs {
@@ -72,6 +80,8 @@ impl Default for OftArgs {
             oft_cameras: d.cameras,
             oft_chunk: d.chunk_len,
             no_center_crop: !d.center_crop,
+            ava_score_config: vec![d.ava.score.0, d.ava.score.1, d.ava.score.2],
+            ava_sink_tokens: d.ava.sink_tokens,
         }
     }
 }
@@ -83,6 +93,13 @@ impl OftArgs {
             cameras: self.oft_cameras.clone(),
             chunk_len: self.oft_chunk,
             center_crop: !self.no_center_crop,
+            ava: AvaOptions {
+                score: match self.ava_score_config[..] {
+                    [p, n, b] => (p, n, b),
+                    _ => AvaOptions::default().score,
+                },
+                sink_tokens: self.ava_sink_tokens.clone(),
+            },
         }
     }
 }

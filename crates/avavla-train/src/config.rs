@@ -293,7 +293,7 @@ pub struct TrainConfig {
     /// Score-head softmax temperature at step 0 ...
     #[serde(default = "d_tau_start")]
     pub tau_start: f64,
-    /// ... annealed linearly to this value ...
+    /// ... annealed exponentially to this value (the release's schedule, [`TrainConfig::tau_at`]) ...
     #[serde(default = "d_tau_end")]
     pub tau_end: f64,
     /// ... over this fraction of the steps, then held.
@@ -496,15 +496,44 @@ impl TrainConfig {
         format!("{h:016x}")
     }
 
-    /// Softmax temperature at (0-based) optimiser step `step`: linear from `tau_start` to
-    /// `tau_end` over the first `tau_anneal_frac` of the steps, then constant.
+    /// Softmax temperature at (0-based) optimiser step `step`, the AVA-VLA release's
+    /// schedule (`SoftmaxScoreHead`): exponential from `tau_start`, reaching `tau_end` after
+    /// the first `tau_anneal_frac` of the steps, then held:
+    /// tau = max(tau_end, tau_start * exp(-alpha * step)), alpha = ln(tau_start / tau_end) / span.
     pub fn tau_at(&self, step: usize) -> f64 {
         let span = self.tau_anneal_frac * self.steps as f64;
-        let p = if span > 0.0 {
-            (step as f64 / span).min(1.0)
+        if span <= 0.0 {
+            return self.tau_end;
+        }
+        let alpha = (self.tau_start / self.tau_end).ln() / span;
+        let tau = self.tau_start * (-alpha * step as f64).exp();
+        if self.tau_start >= self.tau_end {
+            tau.max(self.tau_end)
         } else {
-            1.0
-        };
-        self.tau_start + (self.tau_end - self.tau_start) * p
+            tau.min(self.tau_end)
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::TrainConfig;
+
+    /// Purpose: the temperature follows the release's exponential schedule: 1.0 at step 0,
+    /// the geometric mean of the ends halfway through the annealing span (a linear schedule
+    /// would give their arithmetic mean), 0.1 from the end of the span on.
+    #[test]
+    fn tau_anneals_exponentially_as_released() {
+        let text = "steps = 1000\nbatch_size = 1\n[model]\npreset = \"tiny\"\n";
+        let cfg = TrainConfig::from_toml(text, "tau test").unwrap();
+        assert_eq!(
+            (cfg.tau_start, cfg.tau_end, cfg.tau_anneal_frac),
+            (1.0, 0.1, 0.8)
+        );
+        let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
+        assert!(close(cfg.tau_at(0), 1.0));
+        assert!(close(cfg.tau_at(400), 0.1f64.sqrt()), "{}", cfg.tau_at(400));
+        assert!(close(cfg.tau_at(800), 0.1));
+        assert!(close(cfg.tau_at(999), 0.1));
     }
 }

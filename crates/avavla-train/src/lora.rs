@@ -189,7 +189,7 @@ mod tests {
             "language_model.model.layers.0.input_layernorm.weight",
             "vision_backbone.featurizer.patch_embed.proj.weight",
             "projector.fc1.weight",
-            "ava.cross_attn.q_proj.weight",
+            "ava.block.inject_action.cross_attn.q_proj.weight",
         ];
         for name in adapted {
             assert!(is_target(name), "{name}");

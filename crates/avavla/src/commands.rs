@@ -221,6 +221,13 @@ pub fn export(args: ExportArgs) -> anyhow::Result<()> {
             report.zero_filled.len()
         );
     }
+    if let Some(a) = &report.ava {
+        println!(
+            "AVA module: run the reference's AttentionWeightGenerator with score_config=({}, {}, {}), \
+             sink_ids={:?} and temporal_feature_layer=-2 (settings no file records)",
+            a.s_pos, a.s_neg, a.bias, a.sink_tokens
+        );
+    }
     for name in &report.missing {
         println!(
             "warning: the source has no {name}; the reference needs it to unnormalise actions"

@@ -7,15 +7,21 @@
 //! follows the family's head size (DINOv2 ViT-L/14: 64, SigLIP so400m/14: 72), so a shrunk
 //! model loads too. The LLM's shape comes from `text_config`, whose missing keys take
 //! `transformers.LlamaConfig`'s defaults (HF saves only the keys that differ from them).
-//! Sizes that no file records (cameras, chunk length) come from [`HfOptions`].
+//! Sizes that no file records (cameras, chunk length) come from [`HfOptions`]. An AVA-VLA
+//! checkpoint (one with the release's generator file) turns on AVA and the state-based
+//! initialisation, with the module's widths from its tensors ([`checkpoint_ava`]).
 
 use std::path::Path;
 
 use serde::Deserialize;
 
+use super::generator::{self, HEAD_DIM};
 use super::weights::{Shapes, Weights};
-use super::{HfOptions, CONFIG_JSON, PREPROCESSOR_JSON};
-use crate::config::{ActionHeadConfig, AvaConfig, Gelu, LlmConfig, VitConfig, VitKind, VlaConfig};
+use super::{AvaOptions, HfOptions, CONFIG_JSON, LIBERO_SINK_TOKENS, PREPROCESSOR_JSON};
+use crate::config::{
+    ActionHeadConfig, AvaConfig, Gelu, LlmConfig, VitConfig, VitKind, VlaConfig,
+    RELEASED_KEY_POSITION_OFFSET,
+};
 use crate::error::{ModelError, Result};
 use crate::vit::{pixel_mean_std, BRANCH_PREFIXES};
 
@@ -268,21 +274,63 @@ fn action_head(
 
 /// The AVA settings of the released AVA-VLA for an LLM of this size (unused while
 /// `use_ava` and `state_init` are off, as for an OFT checkpoint, but part of every config).
-fn released_ava(llm: &LlmConfig) -> AvaConfig {
+fn released_ava(llm: &LlmConfig, opts: &AvaOptions) -> AvaConfig {
     let dim = (llm.hidden / 4).max(2);
     AvaConfig {
         dim,
-        encoder_hidden: 512,
-        heads: (dim / 128).max(1),
+        encoder_hidden: dim / 2,
+        heads: (dim / HEAD_DIM).max(1),
         state_mlp_hidden: llm.hidden / 2,
-        s_pos: 1.9,
-        s_neg: 0.1,
-        bias: 0.0,
+        s_pos: opts.score.0,
+        s_neg: opts.score.1,
+        bias: opts.score.2,
         tau: 0.1,
         sink_tokens: Vec::new(),
         state_layer: llm.layers.saturating_sub(2),
         rope_theta: 10000.0,
+        key_position_offset: RELEASED_KEY_POSITION_OFFSET,
     }
+}
+
+/// The AVA config of an AVA-VLA checkpoint (one with the release's generator file): widths
+/// from its tensors, the key positions from its buffers, score and sinks from `opts`.
+/// `(visual, action)` tokens and `cameras` are the model's.
+fn checkpoint_ava(
+    w: &Weights,
+    llm: &LlmConfig,
+    opts: &AvaOptions,
+    (visual, action, cameras): (usize, usize, usize),
+) -> std::result::Result<Option<AvaConfig>, String> {
+    let Some((path, buffers)) = w.generator_buffers() else {
+        return Ok(None);
+    };
+    let mut a = released_ava(llm, opts);
+    let file = w.origin("ava.image2embed.3.weight");
+    a.dim = shape(w.shapes(), "ava.image2embed.3.weight")?[0];
+    a.encoder_hidden = shape(w.shapes(), "ava.image2embed.0.weight")?[0];
+    a.state_mlp_hidden = shape(w.shapes(), "recurrent_state_mlp.0.weight")?[0];
+    if !a.dim.is_multiple_of(HEAD_DIM) {
+        return Err(format!(
+            "{file}: width {} of the AVA module is not a multiple of the release's head size {HEAD_DIM}",
+            a.dim
+        ));
+    }
+    a.heads = a.dim / HEAD_DIM;
+    a.key_position_offset =
+        generator::key_position_offset(path, &buffers, (visual, action, cameras), a.rope_theta)
+            .map_err(|e| e.to_string())?;
+    a.sink_tokens = opts
+        .sink_tokens
+        .clone()
+        .unwrap_or_else(|| LIBERO_SINK_TOKENS.to_vec());
+    if let Some(bad) = a.sink_tokens.iter().find(|&&i| i >= visual) {
+        return Err(format!(
+            "AVA sink token {bad} is out of range for the model's {visual} visual tokens \
+             (the release's LIBERO sinks {LIBERO_SINK_TOKENS:?} are for 2 x 16 x 16): \
+             give the sinks of this model (--ava-sink-tokens)"
+        ));
+    }
+    Ok(Some(a))
 }
 
 /// The llama family's `"▁"` piece, which OpenVLA-OFT's `predict_action` appends to every
@@ -313,6 +361,14 @@ pub fn derive(
     let name = dir.file_name().map_or("openvla-oft".to_string(), |n| {
         n.to_string_lossy().into_owned()
     });
+    let visual_tokens = opts.cameras.len() * (image_size / patch_size).pow(2);
+    let tokens = (
+        visual_tokens,
+        opts.chunk_len * action_dim,
+        opts.cameras.len(),
+    );
+    let ava = checkpoint_ava(weights, &llm, &opts.ava, tokens).map_err(&bad)?;
+    let is_ava = ava.is_some();
     let cfg = VlaConfig {
         name,
         cameras: opts.cameras.clone(),
@@ -323,11 +379,11 @@ pub fn derive(
         proprio_dim,
         projector_hidden,
         vision,
-        ava: released_ava(&llm),
+        ava: ava.unwrap_or_else(|| released_ava(&llm, &opts.ava)),
         llm,
         action_head,
-        use_ava: false,
-        state_init: false,
+        use_ava: is_ava,
+        state_init: is_ava,
         film: false,
         prompt_suffix_token: Some(LLAMA_EMPTY_PIECE),
         center_crop_area: None,

@@ -23,10 +23,14 @@
 //! is the features, the ViTs' final norms, SigLIP's pooling head, `lm_head`) are written as
 //! zeros when the source lacks them, as a checkpoint trained here does.
 //!
-//! Anything else is refused with what differs, before a file is written: the AVA module and
-//! the recurrent-state MLP (OpenVLA-OFT has no equivalent, and the file names the AVA-VLA
-//! release gives them are not known here, so none is invented), FiLM, a Qwen2 LLM, another
-//! prompt convention than Llama's. The tensors are written in f32 by default (the exported
+//! An AVA model also gets the AVA-VLA release's `vision_attn_weight_generator--{step}_checkpoint.pt`
+//! (its `AttentionWeightGenerator`'s state dict with the buffers it keeps, [`generator`]);
+//! the release's module fixes every width but d' from the LLM's ([`ava_problems`]). Its
+//! score config, sink tokens and temporal feature layer are evaluation arguments there,
+//! in no file: [`ExportReport::ava`] names them.
+//!
+//! Anything else is refused with what differs, before a file is written: FiLM, a Qwen2
+//! LLM, another prompt convention than Llama's. The tensors are written in f32 by default (the exported
 //! model is then exactly ours); bf16, as finetune.py saves (model and action head bf16, the
 //! proprio projector f32), rounds weights trained here in f32 but keeps an OFT source's
 //! bf16 weights exactly.
@@ -38,6 +42,7 @@ use candle_core::{DType, Device, Tensor};
 use serde_json::{json, Value};
 
 use super::config::LLAMA_EMPTY_PIECE;
+use super::generator::{self, HEAD_DIM};
 use super::weights::{component_file, Step, COMPONENTS, INDEX_FILE};
 use super::{is_hf_checkpoint, HfCheckpoint, HfOptions, CONFIG_JSON, PREPROCESSOR_JSON};
 use crate::checkpoint::{read_config_and_tokenizer, tensor_problems, TOKENIZER_FILE, WEIGHTS_FILE};
@@ -112,6 +117,9 @@ pub struct ExportReport {
     /// ViTs' final norms and SigLIP's pooling head, `lm_head`), which the source did not
     /// have and were written as zeros.
     pub zero_filled: Vec<String>,
+    /// For an AVA model: the settings the release's evaluation must be given (its
+    /// `score_config`, `sink_ids`), which no file records.
+    pub ava: Option<crate::config::AvaConfig>,
 }
 
 /// The source checkpoint (its config and tokenizer checked): config, every tensor (f32)
@@ -134,6 +142,11 @@ fn read_source(dir: &Path, step: Option<u64>) -> Result<Source> {
     if is_hf_checkpoint(dir) {
         let opts = HfOptions {
             step,
+            // The sinks are an evaluation setting, in no file: none are needed to export.
+            ava: super::AvaOptions {
+                sink_tokens: Some(Vec::new()),
+                ..super::AvaOptions::default()
+            },
             ..HfOptions::default()
         };
         let ckpt = HfCheckpoint::open(dir, &opts)?;
@@ -207,17 +220,51 @@ fn vision_problems(cfg: &VlaConfig, p: &mut Vec<String>) {
     }
 }
 
+/// The AVA checks of [`reference_problems`]: the release's `AttentionWeightGenerator`
+/// fixes all widths but d' (`embed_dim`) from the LLM's, always runs both AVA and the
+/// state-based initialisation, and builds its rotary tables for 1,152 positions.
+fn ava_problems(cfg: &VlaConfig, p: &mut Vec<String>) {
+    let (a, d) = (&cfg.ava, cfg.llm.hidden);
+    if cfg.use_ava != cfg.state_init {
+        p.push(format!(
+            "use_ava = {}, state_init = {}: the AVA-VLA release's module runs both or neither",
+            cfg.use_ava, cfg.state_init
+        ));
+    }
+    let want = (a.dim / HEAD_DIM, a.dim / 2, d / 2, 10000.0);
+    if !a.dim.is_multiple_of(HEAD_DIM)
+        || (a.heads, a.encoder_hidden, a.state_mlp_hidden, a.rope_theta) != want
+    {
+        p.push(format!(
+            "ava: dim {}, {} heads, encoder_hidden {}, state_mlp_hidden {}, rope_theta {}: the \
+             release's module has heads of {HEAD_DIM}, encoders of dim / 2, B of the LLM's width / 2 \
+             ({}) and theta 10000",
+            a.dim, a.heads, a.encoder_hidden, a.state_mlp_hidden, a.rope_theta, d / 2
+        ));
+    }
+    let last = cfg.visual_tokens() + a.key_position_offset + cfg.action_tokens();
+    if last > generator::ROPE_ROWS {
+        p.push(format!(
+            "ava: the state tokens' rotary positions reach {last}, past the release's {} rows",
+            generator::ROPE_ROWS
+        ));
+    }
+    if a.state_layer + 2 != cfg.llm.layers {
+        p.push(format!(
+            "ava.state_layer {}: the release's evaluation reads layer -2 ({} of {})",
+            a.state_layer,
+            cfg.llm.layers.saturating_sub(2),
+            cfg.llm.layers
+        ));
+    }
+}
+
 /// Everything about `cfg` that the reference cannot rebuild, one line each, and the
 /// platform its sizes match.
 fn reference_problems(cfg: &VlaConfig) -> (Vec<String>, Option<&'static str>) {
     let mut p = Vec::new();
     if cfg.use_ava || cfg.state_init {
-        p.push(format!(
-            "use_ava = {}, state_init = {}: the AVA module and the recurrent-state MLP have no \
-             OpenVLA-OFT equivalent (and the AVA-VLA release's file names for them are not known \
-             here), so they are not exported",
-            cfg.use_ava, cfg.state_init
-        ));
+        ava_problems(cfg, &mut p);
     }
     if cfg.film {
         p.push("film = true: OFT+'s FiLM vision backbone is not exported".to_string());
@@ -518,12 +565,17 @@ fn fill_unused(cfg: &VlaConfig, tensors: &mut HashMap<String, Tensor>) -> Result
 
 /// The merged model's tensors, and each component's (keys as DDP saves them: `module.` +
 /// the name inside the component), in the dtypes they are written in.
+/// The AVA release's generator file, when the model has AVA, comes last.
 type Split<'a> = (BTreeMap<&'a str, Tensor>, Vec<Vec<(String, Tensor)>>);
 
 fn split(tensors: &HashMap<String, Tensor>, dtype: DType) -> Result<Split<'_>> {
     let mut merged = BTreeMap::new();
-    let mut components: Vec<Vec<(String, Tensor)>> = vec![Vec::new(); COMPONENTS.len()];
+    let mut components: Vec<Vec<(String, Tensor)>> = vec![Vec::new(); COMPONENTS.len() + 1];
     for (name, t) in tensors {
+        if let Some(key) = generator::release_key(name) {
+            components[COMPONENTS.len()].push((format!("module.{key}"), t.to_dtype(dtype)?));
+            continue;
+        }
         let Some(i) = COMPONENTS
             .iter()
             .position(|(_, prefix)| name.starts_with(&format!("{prefix}.")))
@@ -595,7 +647,15 @@ pub fn export(src: &Path, out: &Path, opts: &ExportOptions) -> Result<ExportRepo
             &preprocessor_json(&source.cfg),
         )?;
         shards = write_shards(dir, &merged, opts.max_shard_bytes)?;
-        for ((stem, _), tensors) in COMPONENTS.iter().zip(components) {
+        let stems = COMPONENTS.iter().map(|(stem, _)| *stem);
+        for (stem, mut tensors) in stems.chain([generator::STEM]).zip(components) {
+            if stem == generator::STEM {
+                if !source.cfg.use_ava {
+                    continue;
+                }
+                let buffers = generator::buffers(&source.cfg)?;
+                tensors.extend(buffers.into_iter().map(|(k, t)| (format!("module.{k}"), t)));
+            }
             let path = dir.join(component_file(stem, step));
             super::pickle::write_state_dict(&path, &tensors)?;
         }
@@ -617,5 +677,6 @@ pub fn export(src: &Path, out: &Path, opts: &ExportOptions) -> Result<ExportRepo
         platform,
         missing,
         zero_filled,
+        ava: source.cfg.use_ava.then(|| source.cfg.ava.clone()),
     })
 }

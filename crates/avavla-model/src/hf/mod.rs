@@ -19,6 +19,7 @@
 
 pub mod config;
 pub mod export;
+pub mod generator;
 pub mod pickle;
 pub mod preprocess;
 pub mod weights;
@@ -57,6 +58,8 @@ pub struct HfOptions {
     pub cameras: Vec<String>,
     pub chunk_len: usize,
     pub center_crop: bool,
+    /// For an AVA-VLA checkpoint: what its evaluation sets.
+    pub ava: AvaOptions,
 }
 
 impl Default for HfOptions {
@@ -66,6 +69,30 @@ impl Default for HfOptions {
             cameras: vec!["image".to_string(), "wrist_image".to_string()],
             chunk_len: 8,
             center_crop: true,
+            ava: AvaOptions::default(),
+        }
+    }
+}
+
+/// The sink patches of the AVA-VLA release's LIBERO evaluation (2 images of 16 x 16).
+pub const LIBERO_SINK_TOKENS: [usize; 8] = [68, 75, 180, 187, 324, 331, 436, 443];
+
+/// What the AVA-VLA release passes its `AttentionWeightGenerator` on the command line
+/// instead of saving it. The defaults are its LIBERO settings.
+#[derive(Debug, Clone, PartialEq)]
+pub struct AvaOptions {
+    /// `score_config` = (s_pos, s_neg, bias): omega = bias + rho_0 s_pos + rho_1 s_neg
+    /// (LIBERO (1.9, 0.1, 0.0); CALVIN (1.0, -1.0, 1.0)).
+    pub score: (f64, f64, f64),
+    /// `sink_ids`: visual tokens clamped to omega >= 1; `None` = [`LIBERO_SINK_TOKENS`].
+    pub sink_tokens: Option<Vec<usize>>,
+}
+
+impl Default for AvaOptions {
+    fn default() -> Self {
+        Self {
+            score: (1.9, 0.1, 0.0),
+            sink_tokens: None,
         }
     }
 }

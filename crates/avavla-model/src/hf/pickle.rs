@@ -208,6 +208,7 @@ fn storage_class(dtype: DType) -> Option<&'static str> {
         DType::BF16 => Some("BFloat16Storage"),
         DType::F16 => Some("HalfStorage"),
         DType::F64 => Some("DoubleStorage"),
+        DType::I64 => Some("LongStorage"),
         _ => None,
     }
 }
@@ -396,6 +397,10 @@ mod tests {
             (
                 "module.e.f16".to_string(),
                 ramp(5).unwrap().to_dtype(DType::F16).unwrap(),
+            ),
+            (
+                "module.f.position_ids".to_string(),
+                Tensor::new(&[3i64, -4, 1 << 40], &dev).unwrap(),
             ),
         ];
         let tmp = tempfile::tempdir().unwrap();

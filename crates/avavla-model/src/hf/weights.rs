@@ -1,7 +1,8 @@
 //! The tensors of an OpenVLA-OFT checkpoint: the merged model in safetensors (one
 //! `model.safetensors`, or shards listed by `model.safetensors.index.json`), plus the
 //! separately saved PyTorch files of the action head and the proprio projector
-//! (`{component}--{step}_checkpoint.pt`, keys possibly prefixed `module.` by DDP).
+//! (`{component}--{step}_checkpoint.pt`, keys possibly prefixed `module.` by DDP), and for
+//! an AVA-VLA checkpoint the AVA module's ([`generator`]).
 //!
 //! Everything is gathered into one [`Weights`] store under avavla's parameter names
 //! (`action_head.` / `proprio_projector.` + the file's key), which records where each tensor
@@ -16,6 +17,7 @@ use candle_nn::var_builder::SimpleBackend;
 use candle_nn::Init;
 use serde::Deserialize;
 
+use super::generator;
 use super::pickle::read_state_dict;
 use crate::checkpoint::WEIGHTS_FILE;
 use crate::error::{ModelError, Result};
@@ -97,6 +99,9 @@ pub struct Weights {
     components: Vec<PathBuf>,
     tensors: HashMap<String, Source>,
     shapes: Shapes,
+    /// Non-parameter entries of the component files (the AVA release's buffers), by key,
+    /// with the index of their file.
+    buffers: HashMap<String, (usize, Tensor)>,
 }
 
 impl Weights {
@@ -108,6 +113,7 @@ impl Weights {
             components: Vec::new(),
             tensors: HashMap::new(),
             shapes: Shapes::new(),
+            buffers: HashMap::new(),
         };
         for path in paths {
             w.add_shard(dir, path, index.as_ref())?;
@@ -122,7 +128,12 @@ impl Weights {
         }
         for (file_stem, prefix) in COMPONENTS {
             let path = dir.join(component_file(file_stem, step));
-            w.add_component(dir, path, prefix)?;
+            w.add_component(dir, path, &|key| Some(format!("{prefix}.{key}")))?;
+        }
+        if let Some(path) = generator_file(dir, step)? {
+            w.add_component(dir, path, &|key| {
+                (!generator::is_buffer(key)).then(|| generator::param_name(key))
+            })?;
         }
         Ok(w)
     }
@@ -163,13 +174,24 @@ impl Weights {
         Ok(())
     }
 
-    fn add_component(&mut self, dir: &Path, path: PathBuf, prefix: &str) -> Result<()> {
+    /// Reads a component file; `name` gives each key (without the DDP prefix) its
+    /// parameter name, or `None` for a buffer, which is kept as it is in [`Self::buffers`].
+    fn add_component(
+        &mut self,
+        dir: &Path,
+        path: PathBuf,
+        name: &dyn Fn(&str) -> Option<String>,
+    ) -> Result<()> {
         if !path.is_file() {
             return Err(error(dir, format!("missing {}", file_name(&path))));
         }
         let i = self.components.len();
         for (key, t) in read_state_dict(&path)? {
-            let name = format!("{prefix}.{}", key.strip_prefix("module.").unwrap_or(&key));
+            let bare = key.strip_prefix("module.").unwrap_or(&key);
+            let Some(name) = name(bare) else {
+                self.buffers.insert(bare.to_string(), (i, t));
+                continue;
+            };
             if !t.dtype().is_float() {
                 return Err(error(
                     &path,
@@ -188,6 +210,17 @@ impl Weights {
 
     pub fn shapes(&self) -> &Shapes {
         &self.shapes
+    }
+
+    /// The AVA release's generator file and its buffers, when the checkpoint has one.
+    pub fn generator_buffers(&self) -> Option<(&Path, HashMap<String, Tensor>)> {
+        let (_, (i, _)) = self.buffers.iter().next()?;
+        let map = self
+            .buffers
+            .iter()
+            .map(|(k, (_, t))| (k.clone(), t.clone()))
+            .collect();
+        Some((&self.components[*i], map))
     }
 
     /// The file that holds tensor `name`, for error messages.
@@ -274,10 +307,41 @@ pub fn component_file(stem: &str, step: Step) -> String {
     format!("{stem}--{step}_checkpoint.pt")
 }
 
+/// The AVA module's file of `step`, if the checkpoint is an AVA-VLA one (it has a
+/// generator file of some step); an error if it has them for other steps only.
+fn generator_file(dir: &Path, step: Step) -> Result<Option<PathBuf>> {
+    let path = dir.join(component_file(generator::STEM, step));
+    if path.is_file() {
+        return Ok(Some(path));
+    }
+    let others = steps_of(dir, generator::STEM)?;
+    if others.0.is_empty() && !others.1 {
+        return Ok(None);
+    }
+    Err(error(
+        dir,
+        format!(
+            "missing {}: the AVA module was saved at other steps only ({})",
+            file_name(&path),
+            others
+                .0
+                .iter()
+                .map(u64::to_string)
+                .collect::<Vec<_>>()
+                .join(", ")
+        ),
+    ))
+}
+
 /// The training steps that have an action head file in `dir`, ascending, and whether a
 /// `latest` one is there.
 fn saved_steps(dir: &Path) -> Result<(Vec<u64>, bool)> {
-    let stem = COMPONENTS[0].0;
+    steps_of(dir, COMPONENTS[0].0)
+}
+
+/// The steps of the `{stem}--{step}_checkpoint.pt` files in `dir`, ascending, and whether
+/// a `latest` one is there.
+fn steps_of(dir: &Path, stem: &str) -> Result<(Vec<u64>, bool)> {
     let entries = std::fs::read_dir(dir).map_err(|e| ModelError::io(dir, e))?;
     let suffixes: Vec<String> = entries
         .filter_map(|e| {
@@ -322,13 +386,9 @@ pub fn choose_step(dir: &Path, step: Option<u64>) -> Result<Step> {
 
 /// Files of OFT variants this loader does not run: their weights would be left out and
 /// the actions silently wrong, so they are refused.
-const UNSUPPORTED: [(&str, &str); 3] = [
+const UNSUPPORTED: [(&str, &str); 2] = [
     ("vision_backbone--", "FiLM (OFT+) vision backbone"),
     ("noisy_action_projector--", "diffusion action head"),
-    (
-        "vision_attn_weight_generator--",
-        "AVA-VLA module (not read yet)",
-    ),
 ];
 
 /// Refuses a directory that holds components of an unsupported variant.

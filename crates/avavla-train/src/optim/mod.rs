@@ -23,7 +23,7 @@ use crate::error::{Result, TrainError};
 pub const ADAMW_ONLY: [&str; 3] = [
     "language_model.model.embed_tokens.weight",
     "action_head.model.fc2.weight",
-    "ava.score_head.proj.weight",
+    "ava.head.proj.weight",
 ];
 
 /// Whether Muon updates parameter `name` of rank `rank`: every `*.weight` of rank >= 2

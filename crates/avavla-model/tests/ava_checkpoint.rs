@@ -1,0 +1,223 @@
+//! AVA-VLA checkpoints as released, against the reference.
+//!
+//! `tests/fixtures/ava-tiny` was written and run by the released AVA-VLA module
+//! (`tools/fixtures/make_ava_fixture.py`): a random `AttentionWeightGenerator` for the
+//! OpenVLA-OFT fixture's model, saved as `vision_attn_weight_generator--100_checkpoint.pt`
+//! (DDP keys, the release's buffers included), and the reference's outputs over one
+//! 3-step episode: actions, omega and the recurrent state handed to the next step. Here
+//! the generator file is put next to a copy of `oft-tiny` and avavla loads the directory
+//! as it is and must reproduce each step within 1e-4.
+
+mod oft_fixture;
+
+use avavla_data::DatasetStatistics;
+use avavla_model::{EpisodeState, Observation, PolicyProcessor, StepOptions, VlaModel};
+use candle_core::Device;
+use oft_fixture::{ava_checkpoint, ava_fixture, ava_options, fixture, png};
+use serde::Deserialize;
+
+/// The issue asks for 1e-4.
+const TOLERANCE: f32 = 1e-4;
+
+#[derive(Deserialize)]
+struct Reference {
+    unnorm_key: String,
+    instruction: String,
+    sink_tokens: Vec<usize>,
+    key_position_offset: usize,
+    embed_dim: usize,
+    episode: Vec<RefStep>,
+}
+
+#[derive(Deserialize)]
+struct RefStep {
+    observation: usize,
+    state: Vec<f64>,
+    actions: Vec<Vec<f32>>,
+    actions_normalized: Vec<Vec<f32>>,
+    omega: Vec<f32>,
+    /// B(h^t): the placeholder embeddings (and state-token input) of the next step.
+    next_state: Vec<Vec<f32>>,
+}
+
+fn reference() -> Reference {
+    let text = std::fs::read_to_string(ava_fixture().join("reference.json")).unwrap();
+    serde_json::from_str(&text).unwrap()
+}
+
+fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(p, q)| (p - q).abs())
+        .fold(0.0, f32::max)
+}
+
+fn flat(rows: &[Vec<f32>]) -> Vec<f32> {
+    rows.concat()
+}
+
+#[test]
+fn ava_checkpoint_reproduces_the_reference_episode() {
+    let r = reference();
+    let dir = ava_checkpoint();
+    let model = VlaModel::load_with(dir.path(), &Device::Cpu, &ava_options()).unwrap();
+    let cfg = model.config();
+    assert!(cfg.use_ava && cfg.state_init);
+    assert_eq!(
+        (cfg.ava.dim, cfg.ava.heads, cfg.ava.key_position_offset),
+        (r.embed_dim, r.embed_dim / 128, r.key_position_offset)
+    );
+    assert_eq!(cfg.ava.sink_tokens, r.sink_tokens);
+    let stats = DatasetStatistics::load(fixture().join("dataset_statistics.json")).unwrap();
+    let processor =
+        PolicyProcessor::new(cfg, Some(stats.get(&r.unnorm_key).unwrap().clone())).unwrap();
+    let mut state = EpisodeState::default();
+    let mut worst = 0.0f32;
+    for (t, s) in r.episode.iter().enumerate() {
+        let mut proprio: Vec<f32> = s.state.iter().map(|&v| v as f32).collect();
+        processor.state(&mut proprio).unwrap();
+        let i = s.observation;
+        let obs = Observation {
+            images: vec![
+                png(&format!("obs{i}_image.png")),
+                png(&format!("obs{i}_wrist_image.png")),
+            ],
+            proprio,
+            instruction: r.instruction.clone(),
+        };
+        let out = model
+            .step_batch(
+                &[obs],
+                std::slice::from_mut(&mut state),
+                &StepOptions::default(),
+            )
+            .unwrap()
+            .remove(0);
+        let omega: Vec<f32> = out
+            .omega
+            .unwrap()
+            .iter()
+            .flat_map(|g| g.values.clone())
+            .collect();
+        let d_omega = max_diff(&omega, &s.omega);
+        let d_norm = max_diff(&flat(&out.actions), &flat(&s.actions_normalized));
+        let mut actions = out.actions.clone();
+        processor.actions(&mut actions).unwrap();
+        let d_act = max_diff(&flat(&actions), &flat(&s.actions));
+        let next = state.recurrent_state().unwrap().to_vec2::<f32>().unwrap();
+        let d_state = max_diff(&flat(&next), &flat(&s.next_state));
+        eprintln!(
+            "step {t}: max diff omega {d_omega:.2e}, actions {d_norm:.2e} (normalised) / \
+             {d_act:.2e} (robot units), next state {d_state:.2e}"
+        );
+        for (what, d) in [
+            ("omega", d_omega),
+            ("normalised actions", d_norm),
+            ("actions", d_act),
+            ("next recurrent state", d_state),
+        ] {
+            assert!(
+                d < TOLERANCE,
+                "step {t}: {what} differ from the reference by {d}"
+            );
+            worst = worst.max(d);
+        }
+    }
+    eprintln!("worst difference over the episode: {worst:.2e}");
+}
+
+fn load_error(dir: &std::path::Path, opts: &avavla_model::hf::HfOptions) -> String {
+    let e = VlaModel::load_with(dir, &Device::Cpu, opts)
+        .unwrap_err()
+        .to_string();
+    eprintln!("{e}");
+    e
+}
+
+/// The fixture's generator state dict, changed by `edit`, written back in its place.
+fn damaged(edit: impl FnOnce(&mut Vec<(String, candle_core::Tensor)>)) -> tempfile::TempDir {
+    use avavla_model::hf::pickle::{read_state_dict, write_state_dict};
+    let tmp = ava_checkpoint();
+    let path = tmp.path().join(oft_fixture::AVA_GENERATOR);
+    let mut state = read_state_dict(&path).unwrap();
+    edit(&mut state);
+    write_state_dict(&path, &state).unwrap();
+    tmp
+}
+
+/// Purpose: the release's LIBERO sinks are the default and are refused, naming the option,
+/// for a model with fewer visual tokens; a generator file of another step than the other
+/// components' is refused; the release's buffers are checked.
+#[test]
+fn mismatched_ava_files_are_refused_naming_file_and_tensor() {
+    let tmp = ava_checkpoint();
+    let e = load_error(tmp.path(), &avavla_model::hf::HfOptions::default());
+    assert!(
+        e.contains("AVA sink token 68 is out of range for the model's 32 visual tokens")
+            && e.contains("--ava-sink-tokens"),
+        "{e}"
+    );
+    let opts = ava_options();
+    let older = avavla_model::hf::HfOptions {
+        step: Some(50),
+        ..opts.clone()
+    };
+    let e = load_error(tmp.path(), &older);
+    assert!(
+        e.contains("missing vision_attn_weight_generator--50_checkpoint.pt")
+            && e.contains("other steps only (100)"),
+        "{e}"
+    );
+    let query_ids = "module.block.inject_action.query_position_ids";
+    let tmp = damaged(|s| {
+        let t = s.iter_mut().find(|(k, _)| k == query_ids).unwrap();
+        t.1 = (&t.1 + 1.0).unwrap();
+    });
+    let e = load_error(tmp.path(), &opts);
+    assert!(
+        e.contains(oft_fixture::AVA_GENERATOR)
+            && e.contains(
+                "buffer block.inject_action.query_position_ids: expected positions 0..31"
+            ),
+        "{e}"
+    );
+    let tmp = damaged(|s| {
+        let t = s
+            .iter_mut()
+            .find(|(k, _)| k == "module.block.self_attn.self_attn.cos_cache")
+            .unwrap();
+        t.1 = (&t.1 * 0.5).unwrap();
+    });
+    let e = load_error(tmp.path(), &opts);
+    assert!(
+        e.contains("buffer block.self_attn.self_attn.cos_cache: not the release's rotary table"),
+        "{e}"
+    );
+    let tmp = damaged(|s| {
+        let t = s
+            .iter()
+            .find(|(k, _)| k == "module.head.proj.weight")
+            .unwrap()
+            .1
+            .clone();
+        s.push(("module.head.extra.weight".into(), t));
+    });
+    let e = load_error(tmp.path(), &opts);
+    assert!(
+        e.contains("ava.head.extra.weight") && e.contains(oft_fixture::AVA_GENERATOR),
+        "{e}"
+    );
+    let tmp = damaged(|s| {
+        let t = s
+            .iter_mut()
+            .find(|(k, _)| k == "module.block.ffn.proj.3.weight")
+            .unwrap();
+        t.1 = t.1.narrow(0, 0, 100).unwrap();
+    });
+    let e = load_error(tmp.path(), &opts);
+    assert!(
+        e.contains("ava.block.ffn.proj.3.weight") && e.contains(oft_fixture::AVA_GENERATOR),
+        "{e}"
+    );
+}
