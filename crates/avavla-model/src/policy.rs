@@ -256,9 +256,10 @@ impl VlaModel {
             self.validate(o)?;
             for img in &o.images {
                 let hwc = match (&self.images, cfg.center_crop_area) {
-                    (Some(p), _) => {
-                        std::borrow::Cow::Owned(p.apply(&img.pixels, img.width, img.height))
-                    }
+                    (Some(p), _) => std::borrow::Cow::Owned(
+                        p.apply(&img.pixels, img.width, img.height)
+                            .map_err(ModelError::Observation)?,
+                    ),
                     (None, Some(area)) => std::borrow::Cow::Owned(center_cropped(img, area)?),
                     (None, None) => std::borrow::Cow::Borrowed(&img.pixels),
                 };

@@ -154,7 +154,7 @@ fn oft_checkpoint_reproduces_the_reference_actions() {
         );
         let frames: Vec<Vec<u8>> = raw
             .iter()
-            .map(|f| pipeline.apply(&f.pixels, f.width, f.height))
+            .map(|f| pipeline.apply(&f.pixels, f.width, f.height).unwrap())
             .collect();
         let pixels = normalised_pixels(model, &frames);
         let want = reference_pixels[&format!("obs{i}.pixel_values")]
@@ -491,4 +491,38 @@ fn the_processor_checks_the_statistics_against_the_model() {
     none.state(&mut state).unwrap();
     none.actions(&mut chunk).unwrap();
     assert_eq!((state, chunk), (vec![0.25f32; 8], vec![vec![0.5f32; 7]; 2]));
+}
+
+/// Purpose: frames that are not 224 x 224 go through OpenVLA-OFT's `resize_image_for_policy`
+/// (JPEG round trip + TensorFlow's Lanczos-3): the fixture's frames, resized by the reference
+/// function itself (`tools/fixtures/make_resize_fixture.py`), are reproduced bit for bit.
+#[test]
+fn frames_of_other_sizes_are_resized_as_the_reference_does() {
+    use avavla_model::hf::preprocess::resize_for_policy;
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/oft-resize");
+    let read = |name: &str| {
+        let img = image::open(dir.join(name)).unwrap().to_rgb8();
+        (img.width() as usize, img.height() as usize, img.into_raw())
+    };
+    for name in ["libero_256", "wide_200x150", "small_160", "noise_256"] {
+        let (w, h, frame) = read(&format!("{name}.png"));
+        let (_, _, want) = read(&format!("{name}_resized.png"));
+        let got = resize_for_policy(&frame, w, h, CROP_OUTPUT).unwrap();
+        let diffs = got.iter().zip(&want).filter(|(a, b)| a != b).count();
+        let worst = got
+            .iter()
+            .zip(&want)
+            .map(|(&a, &b)| (a as i32 - b as i32).abs())
+            .max()
+            .unwrap();
+        eprintln!(
+            "{name} ({w} x {h}): {diffs} of {} values differ, by at most {worst}",
+            want.len()
+        );
+        assert_eq!(got.len(), want.len());
+        assert_eq!(
+            diffs, 0,
+            "{name}: {diffs} values differ, by at most {worst}"
+        );
+    }
 }

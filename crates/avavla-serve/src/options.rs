@@ -63,8 +63,8 @@ pub struct OftArgs {
     pub no_center_crop: bool,
     /// AVA-VLA: the generator's `score_config`, s_pos,s_neg,bias (LIBERO 1.9,0.1,0;
     /// CALVIN 1,-1,1).
-    #[arg(long, value_delimiter = ',', num_args = 3, default_values_t = [1.9, 0.1, 0.0], allow_negative_numbers = true)]
-    pub ava_score_config: Vec<f64>,
+    #[arg(long, default_value = "1.9,0.1,0", value_parser = parse_score_config, allow_hyphen_values = true)]
+    pub ava_score_config: (f64, f64, f64),
     /// AVA-VLA: the visual tokens clamped to omega >= 1 (the release's `sink_ids`;
     /// default: its LIBERO ones, 68,75,180,187,324,331,436,443).
     #[arg(long, value_delimiter = ',')]
@@ -80,9 +80,24 @@ impl Default for OftArgs {
             oft_cameras: d.cameras,
             oft_chunk: d.chunk_len,
             no_center_crop: !d.center_crop,
-            ava_score_config: vec![d.ava.score.0, d.ava.score.1, d.ava.score.2],
+            ava_score_config: d.ava.score,
             ava_sink_tokens: d.ava.sink_tokens,
         }
+    }
+}
+
+/// `s_pos,s_neg,bias`, three numbers.
+fn parse_score_config(text: &str) -> Result<(f64, f64, f64), String> {
+    let values = text
+        .split(',')
+        .map(|v| v.trim().parse::<f64>().map_err(|e| format!("{v:?}: {e}")))
+        .collect::<Result<Vec<_>, _>>()?;
+    match values[..] {
+        [p, n, b] => Ok((p, n, b)),
+        _ => Err(format!(
+            "expected three numbers s_pos,s_neg,bias, found {}",
+            values.len()
+        )),
     }
 }
 
@@ -94,10 +109,7 @@ impl OftArgs {
             chunk_len: self.oft_chunk,
             center_crop: !self.no_center_crop,
             ava: AvaOptions {
-                score: match self.ava_score_config[..] {
-                    [p, n, b] => (p, n, b),
-                    _ => AvaOptions::default().score,
-                },
+                score: self.ava_score_config,
                 sink_tokens: self.ava_sink_tokens.clone(),
             },
         }

@@ -317,7 +317,7 @@ fn checkpoint_ava(
     }
     a.heads = a.dim / HEAD_DIM;
     a.key_position_offset =
-        generator::key_position_offset(path, &buffers, (visual, action, cameras), a.rope_theta)
+        generator::key_position_offset(path, buffers, (visual, action, cameras), a.rope_theta)
             .map_err(|e| e.to_string())?;
     a.sink_tokens = opts
         .sink_tokens

@@ -9,9 +9,11 @@
 //!    22-bit fixed point, each pass rounded to 8 bits);
 //! 3. the per-branch normalisation, done by the model itself ([`crate::vit`]).
 //!
-//! Not reproduced: frames that are not 224 x 224 go through a JPEG round trip and a Lanczos
-//! resize in the reference (`resize_image_for_policy`, which LIBERO's client also applies
-//! before sending); here they are cropped or resized from their own size.
+//! Before these, a frame that is not 224 x 224 goes through `resize_image_for_policy`
+//! ([`resize_for_policy`]), as `prepare_images_for_vla` does (LIBERO's client applies it
+//! too, to its 256 x 256 renders): a JPEG round trip (TensorFlow's libjpeg-turbo: quality
+//! 95, 4:2:0, decoded with the fast integer IDCT) and TensorFlow's Lanczos-3 resize with
+//! antialiasing, rounded half to even.
 
 /// `OPENVLA_IMAGE_SIZE`: the frame size the reference's crop works at and returns.
 pub const CROP_OUTPUT: usize = 224;
@@ -31,14 +33,151 @@ pub struct ImagePipeline {
 impl ImagePipeline {
     /// An RGB frame (`width` x `height`, HWC bytes) of any size -> the `size` x `size`
     /// frame the model normalises.
-    pub fn apply(&self, pixels: &[u8], width: usize, height: usize) -> Vec<u8> {
-        if self.center_crop {
+    pub fn apply(&self, pixels: &[u8], width: usize, height: usize) -> Result<Vec<u8>, String> {
+        if (width, height) != (CROP_OUTPUT, CROP_OUTPUT) {
+            let frame = resize_for_policy(pixels, width, height, CROP_OUTPUT)?;
+            return self.apply(&frame, CROP_OUTPUT, CROP_OUTPUT);
+        }
+        Ok(if self.center_crop {
             let cropped = center_crop(pixels, width, height, CROP_AREA, CROP_OUTPUT);
             resize_bicubic(&cropped, CROP_OUTPUT, CROP_OUTPUT, self.size, self.size)
         } else {
             resize_bicubic(pixels, width, height, self.size, self.size)
+        })
+    }
+}
+
+/// OpenVLA-OFT's `resize_image_for_policy`: `tf.image.encode_jpeg` (quality 95, 4:2:0) and
+/// `tf.io.decode_image` of an RGB frame (`w` x `h`, HWC), then
+/// `tf.image.resize(..., (size, size), "lanczos3", antialias=True)`, `tf.round`, clip to
+/// uint8. Errors name what the JPEG codec refused.
+pub fn resize_for_policy(
+    pixels: &[u8],
+    w: usize,
+    h: usize,
+    size: usize,
+) -> Result<Vec<u8>, String> {
+    let decoded = jpeg_round_trip(pixels, w, h)?;
+    let rows = lanczos_spans(h, size);
+    let cols = lanczos_spans(w, size);
+    Ok(scale_and_translate(&decoded, (w, h), &rows, &cols)
+        .into_iter()
+        .map(|v| v.round_ties_even().clamp(0.0, 255.0) as u8)
+        .collect())
+}
+
+/// The JPEG round trip of [`resize_for_policy`] with libjpeg-turbo's codec (the mozjpeg
+/// fork with its libjpeg-turbo defaults), set as TensorFlow sets it: the encoder's libjpeg
+/// defaults at quality 95 (which give the same bytes as TensorFlow's past the header), the
+/// decoder with `JDCT_IFAST` (TensorFlow's default `dct_method`) and fancy upsampling.
+/// libjpeg reports errors by unwinding, which is caught here.
+fn jpeg_round_trip(pixels: &[u8], w: usize, h: usize) -> Result<Vec<u8>, String> {
+    if pixels.len() != w * h * 3 || w == 0 || h == 0 {
+        return Err(format!(
+            "a {w} x {h} RGB frame needs {} bytes, found {}",
+            w * h * 3,
+            pixels.len()
+        ));
+    }
+    let run = || -> std::io::Result<Vec<u8>> {
+        let mut comp = mozjpeg::Compress::new(mozjpeg::ColorSpace::JCS_RGB);
+        comp.set_fastest_defaults();
+        comp.set_size(w, h);
+        comp.set_quality(95.0);
+        let mut started = comp.start_compress(Vec::new())?;
+        started.write_scanlines(pixels)?;
+        let jpeg = started.finish()?;
+        let mut dec = mozjpeg::Decompress::new_mem(&jpeg)?;
+        dec.dct_method(mozjpeg::DctMethod::IntegerFast);
+        dec.do_fancy_upsampling(true);
+        let mut started = dec.rgb()?;
+        let out = started.read_scanlines::<u8>()?;
+        started.finish()?;
+        Ok(out)
+    };
+    match std::panic::catch_unwind(run) {
+        Ok(Ok(out)) => Ok(out),
+        Ok(Err(e)) => Err(format!("JPEG round trip: {e}")),
+        Err(_) => Err("JPEG round trip: libjpeg refused the frame".to_string()),
+    }
+}
+
+/// TensorFlow's Lanczos-3 kernel (`sampling_kernels.h`, in f32).
+fn lanczos3(x: f32) -> f32 {
+    // TensorFlow's `constexpr float kPI = 3.14159265359`, the same f32 as this one.
+    const PI: f32 = std::f32::consts::PI;
+    const RADIUS: f32 = 3.0;
+    let x = x.abs();
+    if x > RADIUS {
+        return 0.0;
+    }
+    if x <= 1e-3 {
+        return 1.0;
+    }
+    RADIUS * (PI * x).sin() * (PI * x / RADIUS).sin() / (PI * PI * x * x)
+}
+
+/// `scale_and_translate_op.cc::ComputeSpansCore` for Lanczos-3 with antialiasing and no
+/// translation: for each of `out` outputs, the first input index and the normalised f32
+/// weights from there.
+fn lanczos_spans(input: usize, out: usize) -> Vec<(usize, Vec<f32>)> {
+    let scale = out as f32 / input as f32;
+    // `const float inv_scale = 1.0 / scale;`: a double division rounded to float.
+    let inv_scale = (1.0 / scale as f64) as f32;
+    let kernel_scale = inv_scale.max(1.0);
+    let radius = 3.0 * kernel_scale;
+    let last = input as i64 - 1;
+    (0..out)
+        .map(|x| {
+            let sample = (x as f32 + 0.5) * inv_scale;
+            let start = ((sample - radius - 0.5).ceil() as i64).clamp(0, last);
+            let end = ((sample + radius - 0.5).floor() as i64).clamp(0, last) + 1;
+            let weights: Vec<f32> = (start..end)
+                .map(|src| lanczos3((src as f32 + 0.5 - sample) * (1.0 / kernel_scale)))
+                .collect();
+            let total: f32 = weights.iter().fold(0.0, |a, &w| a + w);
+            let norm = if total.abs() >= 1000.0 * f32::MIN_POSITIVE {
+                1.0 / total
+            } else {
+                0.0
+            };
+            (start as usize, weights.iter().map(|w| w * norm).collect())
+        })
+        .collect()
+}
+
+/// `GatherRows` then `GatherColumns` of `scale_and_translate_op.cc`: an RGB frame (`w` x
+/// `h`) resized with the row and column spans, accumulated in f32 in TensorFlow's order.
+fn scale_and_translate(
+    pixels: &[u8],
+    (w, _h): (usize, usize),
+    rows: &[(usize, Vec<f32>)],
+    cols: &[(usize, Vec<f32>)],
+) -> Vec<f32> {
+    let row_len = w * 3;
+    let mut inter = vec![0f32; rows.len() * row_len];
+    for (y, (start, weights)) in rows.iter().enumerate() {
+        let out = &mut inter[y * row_len..(y + 1) * row_len];
+        for (k, &wt) in weights.iter().enumerate() {
+            let src = &pixels[(start + k) * row_len..(start + k + 1) * row_len];
+            for (o, &p) in out.iter_mut().zip(src) {
+                *o += wt * p as f32;
+            }
         }
     }
+    let mut out = vec![0f32; rows.len() * cols.len() * 3];
+    for y in 0..rows.len() {
+        let src = &inter[y * row_len..(y + 1) * row_len];
+        for (x, (start, weights)) in cols.iter().enumerate() {
+            let px = &mut out[(y * cols.len() + x) * 3..][..3];
+            for (k, &wt) in weights.iter().enumerate() {
+                for (c, o) in px.iter_mut().enumerate() {
+                    *o += wt * src[(start + k) * 3 + c];
+                }
+            }
+        }
+    }
+    out
 }
 
 /// `tf.image.crop_and_resize` of the centred box holding `area` of the image, to `out` x

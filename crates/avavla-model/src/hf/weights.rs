@@ -99,9 +99,9 @@ pub struct Weights {
     components: Vec<PathBuf>,
     tensors: HashMap<String, Source>,
     shapes: Shapes,
-    /// Non-parameter entries of the component files (the AVA release's buffers), by key,
-    /// with the index of their file.
-    buffers: HashMap<String, (usize, Tensor)>,
+    /// The AVA release's generator file, when there is one, and its buffers (the entries
+    /// that are no parameters) by key.
+    generator: Option<(PathBuf, HashMap<String, Tensor>)>,
 }
 
 impl Weights {
@@ -113,7 +113,7 @@ impl Weights {
             components: Vec::new(),
             tensors: HashMap::new(),
             shapes: Shapes::new(),
-            buffers: HashMap::new(),
+            generator: None,
         };
         for path in paths {
             w.add_shard(dir, path, index.as_ref())?;
@@ -128,12 +128,14 @@ impl Weights {
         }
         for (file_stem, prefix) in COMPONENTS {
             let path = dir.join(component_file(file_stem, step));
+            // (no key of these is a buffer)
             w.add_component(dir, path, &|key| Some(format!("{prefix}.{key}")))?;
         }
         if let Some(path) = generator_file(dir, step)? {
-            w.add_component(dir, path, &|key| {
+            let buffers = w.add_component(dir, path.clone(), &|key| {
                 (!generator::is_buffer(key)).then(|| generator::param_name(key))
             })?;
+            w.generator = Some((path, buffers));
         }
         Ok(w)
     }
@@ -175,21 +177,22 @@ impl Weights {
     }
 
     /// Reads a component file; `name` gives each key (without the DDP prefix) its
-    /// parameter name, or `None` for a buffer, which is kept as it is in [`Self::buffers`].
+    /// parameter name, or `None` for a buffer. Returns the buffers by key.
     fn add_component(
         &mut self,
         dir: &Path,
         path: PathBuf,
         name: &dyn Fn(&str) -> Option<String>,
-    ) -> Result<()> {
+    ) -> Result<HashMap<String, Tensor>> {
         if !path.is_file() {
             return Err(error(dir, format!("missing {}", file_name(&path))));
         }
         let i = self.components.len();
+        let mut buffers = HashMap::new();
         for (key, t) in read_state_dict(&path)? {
             let bare = key.strip_prefix("module.").unwrap_or(&key);
             let Some(name) = name(bare) else {
-                self.buffers.insert(bare.to_string(), (i, t));
+                buffers.insert(bare.to_string(), t);
                 continue;
             };
             if !t.dtype().is_float() {
@@ -205,7 +208,7 @@ impl Weights {
             self.tensors.insert(name, Source::Component(i, t));
         }
         self.components.push(path);
-        Ok(())
+        Ok(buffers)
     }
 
     pub fn shapes(&self) -> &Shapes {
@@ -213,14 +216,8 @@ impl Weights {
     }
 
     /// The AVA release's generator file and its buffers, when the checkpoint has one.
-    pub fn generator_buffers(&self) -> Option<(&Path, HashMap<String, Tensor>)> {
-        let (_, (i, _)) = self.buffers.iter().next()?;
-        let map = self
-            .buffers
-            .iter()
-            .map(|(k, (_, t))| (k.clone(), t.clone()))
-            .collect();
-        Some((&self.components[*i], map))
+    pub fn generator_buffers(&self) -> Option<(&Path, &HashMap<String, Tensor>)> {
+        self.generator.as_ref().map(|(p, b)| (p.as_path(), b))
     }
 
     /// The file that holds tensor `name`, for error messages.
