@@ -10,10 +10,9 @@
 
 mod oft_fixture;
 
-use avavla_data::DatasetStatistics;
-use avavla_model::{EpisodeState, Observation, PolicyProcessor, StepOptions, VlaModel};
+use avavla_model::VlaModel;
 use candle_core::Device;
-use oft_fixture::{ava_checkpoint, ava_fixture, ava_options, fixture, png};
+use oft_fixture::{assert_plays_episode, ava_checkpoint, ava_fixture, ava_options, AvaStep};
 use serde::Deserialize;
 
 /// The issue asks for 1e-4.
@@ -21,40 +20,15 @@ const TOLERANCE: f32 = 1e-4;
 
 #[derive(Deserialize)]
 struct Reference {
-    unnorm_key: String,
-    instruction: String,
     sink_tokens: Vec<usize>,
     key_position_offset: usize,
     embed_dim: usize,
-    episode: Vec<RefStep>,
-}
-
-#[derive(Deserialize)]
-struct RefStep {
-    observation: usize,
-    state: Vec<f64>,
-    actions: Vec<Vec<f32>>,
-    actions_normalized: Vec<Vec<f32>>,
-    omega: Vec<f32>,
-    /// B(h^t): the placeholder embeddings (and state-token input) of the next step.
-    next_state: Vec<Vec<f32>>,
+    episode: Vec<AvaStep>,
 }
 
 fn reference() -> Reference {
     let text = std::fs::read_to_string(ava_fixture().join("reference.json")).unwrap();
     serde_json::from_str(&text).unwrap()
-}
-
-fn max_diff(a: &[f32], b: &[f32]) -> f32 {
-    assert_eq!(a.len(), b.len());
-    a.iter()
-        .zip(b)
-        .map(|(p, q)| (p - q).abs())
-        .fold(0.0, f32::max)
-}
-
-fn flat(rows: &[Vec<f32>]) -> Vec<f32> {
-    rows.concat()
 }
 
 #[test]
@@ -69,61 +43,7 @@ fn ava_checkpoint_reproduces_the_reference_episode() {
         (r.embed_dim, r.embed_dim / 128, r.key_position_offset)
     );
     assert_eq!(cfg.ava.sink_tokens, r.sink_tokens);
-    let stats = DatasetStatistics::load(fixture().join("dataset_statistics.json")).unwrap();
-    let processor =
-        PolicyProcessor::new(cfg, Some(stats.get(&r.unnorm_key).unwrap().clone())).unwrap();
-    let mut state = EpisodeState::default();
-    let mut worst = 0.0f32;
-    for (t, s) in r.episode.iter().enumerate() {
-        let mut proprio: Vec<f32> = s.state.iter().map(|&v| v as f32).collect();
-        processor.state(&mut proprio).unwrap();
-        let i = s.observation;
-        let obs = Observation {
-            images: vec![
-                png(&format!("obs{i}_image.png")),
-                png(&format!("obs{i}_wrist_image.png")),
-            ],
-            proprio,
-            instruction: r.instruction.clone(),
-        };
-        let out = model
-            .step_batch(
-                &[obs],
-                std::slice::from_mut(&mut state),
-                &StepOptions::default(),
-            )
-            .unwrap()
-            .remove(0);
-        let omega: Vec<f32> = out
-            .omega
-            .unwrap()
-            .iter()
-            .flat_map(|g| g.values.clone())
-            .collect();
-        let d_omega = max_diff(&omega, &s.omega);
-        let d_norm = max_diff(&flat(&out.actions), &flat(&s.actions_normalized));
-        let mut actions = out.actions.clone();
-        processor.actions(&mut actions).unwrap();
-        let d_act = max_diff(&flat(&actions), &flat(&s.actions));
-        let next = state.recurrent_state().unwrap().to_vec2::<f32>().unwrap();
-        let d_state = max_diff(&flat(&next), &flat(&s.next_state));
-        eprintln!(
-            "step {t}: max diff omega {d_omega:.2e}, actions {d_norm:.2e} (normalised) / \
-             {d_act:.2e} (robot units), next state {d_state:.2e}"
-        );
-        for (what, d) in [
-            ("omega", d_omega),
-            ("normalised actions", d_norm),
-            ("actions", d_act),
-            ("next recurrent state", d_state),
-        ] {
-            assert!(
-                d < TOLERANCE,
-                "step {t}: {what} differ from the reference by {d}"
-            );
-            worst = worst.max(d);
-        }
-    }
+    let worst = assert_plays_episode(&model, &r.episode, TOLERANCE);
     eprintln!("worst difference over the episode: {worst:.2e}");
 }
 

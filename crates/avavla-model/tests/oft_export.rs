@@ -341,7 +341,8 @@ fn an_older_step_is_exported_with_its_own_components() {
 
 /// Purpose: an AVA-VLA checkpoint exports to the release's layout: the generator file
 /// comes back with the same keys as the release's (buffers included), its parameters bit
-/// for bit, its buffers the release's, and the export loads back to the same tensors.
+/// for bit, its buffers the release's, the export loads back to the same tensors, and the
+/// reference's episode on this export (recorded) is ours.
 #[test]
 fn an_ava_checkpoint_exports_the_release_generator_file() {
     use avavla_model::hf::pickle::read_state_dict;
@@ -398,4 +399,15 @@ fn an_ava_checkpoint_exports_the_release_generator_file() {
         },
         cfg
     );
+    // The reference ran this export (make_ava_fixture.py --check-export): its episode there
+    // is ours here.
+    #[derive(Deserialize)]
+    struct Check {
+        episode: Vec<oft_fixture::AvaStep>,
+    }
+    let text = std::fs::read_to_string(ava_fixture().join("export-check.json")).unwrap();
+    let check: Check = serde_json::from_str(&text).unwrap();
+    let model = VlaModel::load_with(&out, &Device::Cpu, &ava_options()).unwrap();
+    let worst = oft_fixture::assert_plays_episode(&model, &check.episode, 1e-4);
+    eprintln!("the reference's episode on the export vs ours: {worst:.2e}");
 }

@@ -74,3 +74,106 @@ pub fn ava_options() -> avavla_model::hf::HfOptions {
         ..Default::default()
     }
 }
+
+/// One step of a recorded AVA-VLA episode (`reference.json` / `export-check.json` of the
+/// AVA fixture).
+#[derive(serde::Deserialize)]
+pub struct AvaStep {
+    pub observation: usize,
+    pub state: Vec<f64>,
+    pub actions: Vec<Vec<f32>>,
+    pub actions_normalized: Vec<Vec<f32>>,
+    pub omega: Vec<f32>,
+    /// B(h^t): the placeholder embeddings (and state-token input) of the next step.
+    pub next_state: Vec<Vec<f32>>,
+}
+
+fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+    assert_eq!(a.len(), b.len());
+    a.iter()
+        .zip(b)
+        .map(|(p, q)| (p - q).abs())
+        .fold(0.0, f32::max)
+}
+
+/// Plays the recorded episode with `model` (statistics of oft-tiny, its observations, one
+/// recurrent state) and asserts that omega, the actions (normalised and in robot units) and
+/// the next recurrent state stay within `tolerance` of the record at every step; returns
+/// the largest difference.
+pub fn assert_plays_episode(
+    model: &avavla_model::VlaModel,
+    steps: &[AvaStep],
+    tolerance: f32,
+) -> f32 {
+    use avavla_model::{EpisodeState, Observation, PolicyProcessor, StepOptions};
+    #[derive(serde::Deserialize)]
+    struct Episode {
+        unnorm_key: String,
+        instruction: String,
+    }
+    let text = std::fs::read_to_string(ava_fixture().join("reference.json")).unwrap();
+    let Episode {
+        unnorm_key,
+        instruction,
+    } = serde_json::from_str(&text).unwrap();
+    let stats =
+        avavla_data::DatasetStatistics::load(fixture().join("dataset_statistics.json")).unwrap();
+    let processor = PolicyProcessor::new(
+        model.config(),
+        Some(stats.get(&unnorm_key).unwrap().clone()),
+    )
+    .unwrap();
+    let mut state = EpisodeState::default();
+    let mut worst = 0.0f32;
+    for (t, s) in steps.iter().enumerate() {
+        let mut proprio: Vec<f32> = s.state.iter().map(|&v| v as f32).collect();
+        processor.state(&mut proprio).unwrap();
+        let i = s.observation;
+        let obs = Observation {
+            images: vec![
+                png(&format!("obs{i}_image.png")),
+                png(&format!("obs{i}_wrist_image.png")),
+            ],
+            proprio,
+            instruction: instruction.clone(),
+        };
+        let out = model
+            .step_batch(
+                &[obs],
+                std::slice::from_mut(&mut state),
+                &StepOptions::default(),
+            )
+            .unwrap()
+            .remove(0);
+        let omega: Vec<f32> = out
+            .omega
+            .unwrap()
+            .iter()
+            .flat_map(|g| g.values.clone())
+            .collect();
+        let mut actions = out.actions.clone();
+        processor.actions(&mut actions).unwrap();
+        let next = state.recurrent_state().unwrap().to_vec2::<f32>().unwrap();
+        let diffs = [
+            ("omega", max_diff(&omega, &s.omega)),
+            (
+                "normalised actions",
+                max_diff(&out.actions.concat(), &s.actions_normalized.concat()),
+            ),
+            ("actions", max_diff(&actions.concat(), &s.actions.concat())),
+            (
+                "next recurrent state",
+                max_diff(&next.concat(), &s.next_state.concat()),
+            ),
+        ];
+        eprintln!("step {t}: max differences {diffs:?}");
+        for (what, d) in diffs {
+            assert!(
+                d < tolerance,
+                "step {t}: {what} differ from the record by {d}"
+            );
+            worst = worst.max(d);
+        }
+    }
+    worst
+}
