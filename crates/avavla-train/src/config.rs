@@ -171,6 +171,19 @@ impl Default for LoraConfig {
     }
 }
 
+/// How the score head's temperature goes from `tau_start` to `tau_end`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TauSchedule {
+    /// Linearly over the annealing span: what the quickstart trains with (its full
+    /// variant's memory success fell from 87.5 to 78.8 % with the exponential one).
+    #[default]
+    Linear,
+    /// The AVA-VLA release's (`SoftmaxScoreHead`): tau_start * exp(-alpha * step), alpha =
+    /// ln(tau_start / tau_end) / span, held at tau_end.
+    Exponential,
+}
+
 /// Which optimiser updates the hidden weight matrices.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
@@ -293,12 +306,15 @@ pub struct TrainConfig {
     /// Score-head softmax temperature at step 0 ...
     #[serde(default = "d_tau_start")]
     pub tau_start: f64,
-    /// ... annealed exponentially to this value (the release's schedule, [`TrainConfig::tau_at`]) ...
+    /// ... annealed to this value ([`TrainConfig::tau_schedule`]) ...
     #[serde(default = "d_tau_end")]
     pub tau_end: f64,
     /// ... over this fraction of the steps, then held.
     #[serde(default = "d_tau_frac")]
     pub tau_anneal_frac: f64,
+    /// `linear` (default) or `exponential` (the AVA-VLA release's).
+    #[serde(default)]
+    pub tau_schedule: TauSchedule,
     #[serde(default)]
     pub lora: LoraConfig,
     /// The colour-word grounding loss (a departure from the paper, see
@@ -496,21 +512,18 @@ impl TrainConfig {
         format!("{h:016x}")
     }
 
-    /// Softmax temperature at (0-based) optimiser step `step`, the AVA-VLA release's
-    /// schedule (`SoftmaxScoreHead`): exponential from `tau_start`, reaching `tau_end` after
-    /// the first `tau_anneal_frac` of the steps, then held:
-    /// tau = max(tau_end, tau_start * exp(-alpha * step)), alpha = ln(tau_start / tau_end) / span.
+    /// Softmax temperature at (0-based) optimiser step `step`: from `tau_start`, reaching
+    /// `tau_end` after the first `tau_anneal_frac` of the steps by [`Self::tau_schedule`],
+    /// then held.
     pub fn tau_at(&self, step: usize) -> f64 {
         let span = self.tau_anneal_frac * self.steps as f64;
         if span <= 0.0 {
             return self.tau_end;
         }
-        let alpha = (self.tau_start / self.tau_end).ln() / span;
-        let tau = self.tau_start * (-alpha * step as f64).exp();
-        if self.tau_start >= self.tau_end {
-            tau.max(self.tau_end)
-        } else {
-            tau.min(self.tau_end)
+        let p = (step as f64 / span).min(1.0);
+        match self.tau_schedule {
+            TauSchedule::Linear => self.tau_start + (self.tau_end - self.tau_start) * p,
+            TauSchedule::Exponential => self.tau_start * (self.tau_end / self.tau_start).powf(p),
         }
     }
 }
@@ -519,21 +532,31 @@ impl TrainConfig {
 mod tests {
     use super::TrainConfig;
 
-    /// Purpose: the temperature follows the release's exponential schedule: 1.0 at step 0,
-    /// the geometric mean of the ends halfway through the annealing span (a linear schedule
-    /// would give their arithmetic mean), 0.1 from the end of the span on.
+    /// Purpose: both temperature schedules run from 1.0 at step 0 to 0.1 at the end of the
+    /// annealing span and hold it; halfway the linear one is at the ends' arithmetic mean,
+    /// the release's exponential one at their geometric mean, and at step 100 the latter is
+    /// the release's formula max(0.1, exp(-alpha * 100)), alpha = -ln(0.1) / (0.8 * 1000).
     #[test]
-    fn tau_anneals_exponentially_as_released() {
+    fn tau_follows_the_chosen_schedule() {
         let text = "steps = 1000\nbatch_size = 1\n[model]\npreset = \"tiny\"\n";
-        let cfg = TrainConfig::from_toml(text, "tau test").unwrap();
+        let linear = TrainConfig::from_toml(text, "tau test").unwrap();
+        let exponential = TrainConfig::from_toml(
+            &format!("tau_schedule = \"exponential\"\n{text}"),
+            "tau test",
+        )
+        .unwrap();
         assert_eq!(
-            (cfg.tau_start, cfg.tau_end, cfg.tau_anneal_frac),
+            (linear.tau_start, linear.tau_end, linear.tau_anneal_frac),
             (1.0, 0.1, 0.8)
         );
         let close = |a: f64, b: f64| (a - b).abs() < 1e-12;
-        assert!(close(cfg.tau_at(0), 1.0));
-        assert!(close(cfg.tau_at(400), 0.1f64.sqrt()), "{}", cfg.tau_at(400));
-        assert!(close(cfg.tau_at(800), 0.1));
-        assert!(close(cfg.tau_at(999), 0.1));
+        for cfg in [&linear, &exponential] {
+            assert!(close(cfg.tau_at(0), 1.0) && close(cfg.tau_at(800), 0.1));
+            assert!(close(cfg.tau_at(999), 0.1));
+        }
+        assert!(close(linear.tau_at(400), 0.55), "{}", linear.tau_at(400));
+        assert!(close(exponential.tau_at(400), 0.1f64.sqrt()));
+        let alpha = -(0.1f64.ln()) / (0.8 * 1000.0);
+        assert!(close(exponential.tau_at(100), (-alpha * 100.0).exp()));
     }
 }
