@@ -222,10 +222,16 @@ pub fn export(args: ExportArgs) -> anyhow::Result<()> {
         );
     }
     if let Some(a) = &report.ava {
+        let sinks = if a.sink_tokens.is_empty() {
+            "None".to_string()
+        } else {
+            format!("{:?}", a.sink_tokens)
+        };
         println!(
             "AVA module: run the reference's AttentionWeightGenerator with score_config=({}, {}, {}), \
-             sink_ids={:?} and temporal_feature_layer=-2 (settings no file records)",
-            a.s_pos, a.s_neg, a.bias, a.sink_tokens
+             sink_ids={sinks} and temporal_feature_layer=-2 (settings no file records; an \
+             OpenVLA-OFT-layout source's sinks are its evaluation's, not known here)",
+            a.s_pos, a.s_neg, a.bias
         );
     }
     for name in &report.missing {
