@@ -277,9 +277,7 @@ impl Vla {
             1,
         )
     }
-}
 
-impl Vla {
     /// (B, 1, d) the input embedding of token `id`, for every item.
     fn special_embedding(&self, id: u32, b: usize, dev: &Device) -> Result<Tensor> {
         self.llm

@@ -59,3 +59,57 @@ async fn serves_the_reference_actions_of_an_oft_checkpoint() {
         srv.stop().await;
     }
 }
+
+/// An AVA-VLA checkpoint served over one websocket session: oft-tiny plus the AVA
+/// release's generator file (`tools/fixtures/make_ava_fixture.py`), the fixture's sink and
+/// score settings as the `--ava-*` flags give them, and the reference's 3-step episode in
+/// robot units. The session carries the recurrent state from step to step.
+#[tokio::test(flavor = "multi_thread", worker_threads = 2)]
+async fn serves_the_reference_episode_of_an_ava_checkpoint() {
+    use avavla_model::hf::AvaOptions;
+    let ava = fixture().join("../ava-tiny");
+    let text = std::fs::read_to_string(ava.join("reference.json")).unwrap();
+    let reference: serde_json::Value = serde_json::from_str(&text).unwrap();
+    let dir = tempfile::tempdir().unwrap();
+    for e in std::fs::read_dir(fixture()).unwrap() {
+        let e = e.unwrap();
+        if e.file_type().unwrap().is_file() {
+            std::fs::copy(e.path(), dir.path().join(e.file_name())).unwrap();
+        }
+    }
+    let generator = "vision_attn_weight_generator--100_checkpoint.pt";
+    std::fs::copy(ava.join(generator), dir.path().join(generator)).unwrap();
+    let score: Vec<f64> = serde_json::from_value(reference["score_config"].clone()).unwrap();
+    let opts = HfOptions {
+        ava: AvaOptions {
+            score: (score[0], score[1], score[2]),
+            sink_tokens: serde_json::from_value(reference["sink_tokens"].clone()).unwrap(),
+        },
+        ..HfOptions::default()
+    };
+    let (model, stats) = load_checkpoint_with(dir.path(), None, &Device::Cpu, &opts).unwrap();
+    assert!(model.config().use_ava && model.config().state_init);
+    let srv = TestServer::start(model, stats, ServerConfig::default()).await;
+    let (mut ws, _) = connect(&srv.url()).await;
+    let prompt = reference["instruction"].as_str().unwrap().to_string();
+    for (t, s) in reference["episode"].as_array().unwrap().iter().enumerate() {
+        let i = s["observation"].as_u64().unwrap();
+        let obs = RawObs {
+            images: vec![
+                frame(&format!("obs{i}_image.png")),
+                frame(&format!("obs{i}_wrist_image.png")),
+            ],
+            size: 224,
+            state: serde_json::from_value(s["state"].clone()).unwrap(),
+            prompt: prompt.clone(),
+        };
+        let got = step_ok(&mut ws, obs_frame(&obs, vec![])).await;
+        let want: Vec<Vec<f32>> = serde_json::from_value(s["actions"].clone()).unwrap();
+        eprintln!(
+            "step {t}: served actions within {:.2e} of the reference",
+            max_diff(&got, &want.concat())
+        );
+        assert_close(&got, &want.concat(), 1e-4, &format!("step {t}"));
+    }
+    srv.stop().await;
+}
