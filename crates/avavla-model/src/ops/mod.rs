@@ -3,12 +3,15 @@
 //!
 //! Why not candle-nn's versions directly: in candle 0.11 the fused `softmax_last_dim`,
 //! `layer_norm`, `rms_norm` and `rope` kernels have no backward pass and silently drop
-//! gradients. Each op here picks, per call, from `Tensor::track_op` (so there is one model
-//! code path for both): outside an autodiff graph (inference) candle's fused kernel; inside
-//! one on the CPU in f32 (training here) a kernel of [`kernels`] with a backward of its
-//! own; inside one elsewhere (CUDA) the composite, differentiable form. In a CPU graph, a
-//! linear layer and attention's scores-to-probabilities are single kernels too (see
-//! `kernels::matmul`). Every matrix product goes through [`matmul`] or counts itself,
+//! gradients. Each op here picks, per call, from `Tensor::track_op` and the device (so
+//! there is one model code path for both): on the CPU in f32, linear layers, attention's
+//! scores-to-probabilities, softmax and the activations are kernels of [`kernels`], in
+//! inference and training alike (they are faster than candle's: vectorised `exp`, `erf`
+//! and `tanh`, the bias written into the product); the norms, rope and broadcasts are
+//! candle's fused kernels outside an autodiff graph and kernels of [`kernels`] with a
+//! backward of their own inside one; elsewhere (CUDA) candle's fused kernels, or in a
+//! graph the composite, differentiable forms (`kernels::matmul` says why the linear
+//! layer and the scores are single kernels). Every matrix product goes through [`matmul`] or counts itself,
 //! adding its 2*m*n*k FLOPs to a process-wide counter: `bench` reports FLOPs measured
 //! from the shapes actually run (pruned sequences included), not from a separate formula.
 
@@ -136,7 +139,7 @@ impl Module for Linear {
         let rows: usize = dims[..dims.len() - 1].iter().product();
         let mut inputs = vec![x, &self.weight];
         inputs.extend(&self.bias);
-        if in_kernel_graph(&inputs) {
+        if kernels::supported(&inputs) {
             count_flops(rows * self.weight.dim(0)?, in_dim);
             return kernels::linear(x, &self.weight, self.bias.as_ref());
         }
@@ -233,10 +236,10 @@ fn differentiable(x: &Tensor, weight: &Tensor) -> bool {
 
 /// Softmax over the last dimension.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
-    if !x.track_op() {
-        candle_nn::ops::softmax_last_dim(x)
-    } else if kernels::supported(&[x]) {
+    if kernels::supported(&[x]) {
         kernels::softmax_last_dim(x)
+    } else if !x.track_op() {
+        candle_nn::ops::softmax_last_dim(x)
     } else {
         candle_nn::ops::softmax(x, D::Minus1)
     }
@@ -244,7 +247,7 @@ pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
 
 /// `act(x)` elementwise.
 pub fn activation(x: &Tensor, act: Activation) -> Result<Tensor> {
-    if in_kernel_graph(&[x]) {
+    if kernels::supported(&[x]) {
         return kernels::activation(x, act);
     }
     match act {
@@ -341,13 +344,13 @@ pub fn attention(q: &Tensor, k: &Tensor, v: &Tensor, bias: Option<&Tensor>) -> R
     matmul(&probs, &v.contiguous()?)
 }
 
-/// Whether attention's scores run as one kernel ([`kernels::attention_probs`]): in a
-/// graph, on the CPU in f32, (B, H, L, d) inputs and a rank-4 bias that broadcasts to the
+/// Whether attention's scores run as one kernel ([`kernels::attention_probs`]): on the
+/// CPU in f32, (B, H, L, d) inputs and a rank-4 bias that broadcasts to the
 /// scores.
 fn fused_scores(q: &Tensor, k: &Tensor, bias: Option<&Tensor>) -> Result<bool> {
     let mut inputs = vec![q, k];
     inputs.extend(bias);
-    if !in_kernel_graph(&inputs) || q.rank() != 4 || k.rank() != 4 {
+    if !kernels::supported(&inputs) || q.rank() != 4 || k.rank() != 4 {
         return Ok(false);
     }
     let scores = [q.dim(0)?, q.dim(1)?, q.dim(2)?, k.dim(2)?];

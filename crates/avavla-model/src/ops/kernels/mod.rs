@@ -1,5 +1,6 @@
-//! CPU f32 kernels with a backward of their own, used by the ops of the parent module
-//! when they run inside an autodiff graph (training) on the CPU.
+//! CPU f32 kernels with a backward of their own, used by the ops of the parent module on
+//! the CPU: all of them inside an autodiff graph (training), and the linear layer, the
+//! attention scores, softmax and the activations outside one too (inference).
 //!
 //! Why by hand: candle 0.11's fused softmax and norm kernels have no backward, and its
 //! composite forms cost one graph node per elementary op, each with a zero-filled
@@ -14,6 +15,7 @@ use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, CustomOp3, Layout, Res
 use candle_core::{DType, Tensor};
 use std::f32::consts::FRAC_1_SQRT_2;
 
+mod math;
 mod matmul;
 pub use matmul::{attention_probs, linear};
 
@@ -69,15 +71,25 @@ impl CustomOp1 for Softmax {
 /// Softmax in place over each row of `n` of `y`.
 fn softmax_rows(y: &mut [f32], n: usize) {
     for row in y.chunks_mut(n) {
-        let max = row.iter().copied().fold(f32::NEG_INFINITY, f32::max);
-        let mut sum = 0.0;
-        for v in row.iter_mut() {
-            *v = (*v - max).exp();
-            sum += *v;
-        }
-        let inv = 1.0 / sum;
+        let max = lanes_reduce(row, f32::NEG_INFINITY, f32::max);
+        row.iter_mut().for_each(|v| *v = math::exp(*v - max));
+        let inv = 1.0 / lanes_reduce(row, 0.0, |a, b| a + b);
         row.iter_mut().for_each(|v| *v *= inv);
     }
+}
+
+/// `f` folded over `x` in 8 interleaved lanes, then across them: a reduction that
+/// vectorises (a single running value is a chain the compiler must keep in order).
+fn lanes_reduce(x: &[f32], init: f32, f: impl Fn(f32, f32) -> f32) -> f32 {
+    let mut acc = [init; 8];
+    let mut chunks = x.chunks_exact(8);
+    for c in &mut chunks {
+        for (a, &v) in acc.iter_mut().zip(c) {
+            *a = f(*a, v);
+        }
+    }
+    let tail = chunks.remainder().iter().fold(init, |a, &v| f(a, v));
+    acc.iter().fold(tail, |a, &v| f(a, v))
 }
 
 /// dx = y * (g - <g, y>) per row of `n`.
@@ -501,29 +513,41 @@ pub fn activation(x: &Tensor, act: Activation) -> Result<Tensor> {
 const SQRT_2_OVER_PI: f32 = 0.797_884_6;
 
 impl Activation {
-    fn value(self, x: f32) -> f32 {
+    /// `act` over `x`, one loop per activation so that each vectorises.
+    fn values(self, x: &[f32]) -> Vec<f32> {
         match self {
-            Activation::Silu => x / (1.0 + (-x).exp()),
-            Activation::GeluErf => 0.5 * x * (1.0 + libm::erff(x * FRAC_1_SQRT_2)),
-            Activation::GeluTanh => 0.5 * x * (1.0 + gelu_tanh_inner(x).tanh()),
+            Activation::Silu => x.iter().map(|&x| x / (1.0 + math::exp(-x))).collect(),
+            Activation::GeluErf => x
+                .iter()
+                .map(|&x| 0.5 * x * (1.0 + math::erf(x * FRAC_1_SQRT_2)))
+                .collect(),
+            Activation::GeluTanh => x
+                .iter()
+                .map(|&x| 0.5 * x * (1.0 + math::tanh(gelu_tanh_inner(x))))
+                .collect(),
         }
     }
 
-    fn derivative(self, x: f32) -> f32 {
+    /// `g * act'(x)` elementwise.
+    fn grads(self, x: &[f32], g: &[f32]) -> Vec<f32> {
+        // One monomorphised loop per activation (a function pointer would not vectorise).
+        fn times_g(x: &[f32], g: &[f32], d: impl Fn(f32) -> f32) -> Vec<f32> {
+            x.iter().zip(g).map(|(&x, g)| g * d(x)).collect()
+        }
         match self {
-            Activation::Silu => {
-                let s = 1.0 / (1.0 + (-x).exp());
+            Activation::Silu => times_g(x, g, |x| {
+                let s = 1.0 / (1.0 + math::exp(-x));
                 s * (1.0 + x * (1.0 - s))
-            }
-            Activation::GeluErf => {
-                let cdf = 0.5 * (1.0 + libm::erff(x * FRAC_1_SQRT_2));
-                cdf + x * (-0.5 * x * x).exp() * FRAC_1_SQRT_2PI
-            }
-            Activation::GeluTanh => {
-                let t = gelu_tanh_inner(x).tanh();
+            }),
+            Activation::GeluErf => times_g(x, g, |x| {
+                let cdf = 0.5 * (1.0 + math::erf(x * FRAC_1_SQRT_2));
+                cdf + x * math::exp(-0.5 * x * x) * FRAC_1_SQRT_2PI
+            }),
+            Activation::GeluTanh => times_g(x, g, |x| {
+                let t = math::tanh(gelu_tanh_inner(x));
                 let d_inner = SQRT_2_OVER_PI * (1.0 + 3.0 * GELU_TANH_C * x * x);
                 0.5 * (1.0 + t) + 0.5 * x * (1.0 - t * t) * d_inner
-            }
+            }),
         }
     }
 }
@@ -544,7 +568,7 @@ impl CustomOp1 for Act {
 
     fn cpu_fwd(&self, s: &CpuStorage, l: &Layout) -> Result<(CpuStorage, Shape)> {
         let x = data(s, l, self.name())?;
-        Ok(out(x.iter().map(|&v| self.0.value(v)).collect(), l.shape()))
+        Ok(out(self.0.values(x), l.shape()))
     }
 
     fn bwd(&self, x: &Tensor, _y: &Tensor, g: &Tensor) -> Result<Option<Tensor>> {
@@ -592,10 +616,7 @@ impl CustomOp2 for Backward {
         Ok(match self {
             Backward::Softmax => out(softmax_grad(a, b, n), l1.shape()),
             Backward::NormWeight(norm) => out(norm.weight_grad(a, b, n), &Shape::from(n)),
-            Backward::Activation(act) => {
-                let dx = a.iter().zip(b).map(|(&x, g)| g * act.derivative(x));
-                out(dx.collect(), l1.shape())
-            }
+            Backward::Activation(act) => out(act.grads(a, b), l1.shape()),
             Backward::BroadcastOperand(op) => out(op.operand_grad(a, b), &op.b_shape),
         })
     }
