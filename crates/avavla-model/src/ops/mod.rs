@@ -11,9 +11,10 @@
 //! candle's fused kernels outside an autodiff graph and kernels of [`kernels`] with a
 //! backward of their own inside one; elsewhere (CUDA) candle's fused kernels, or in a
 //! graph the composite, differentiable forms (`kernels::matmul` says why the linear
-//! layer and the scores are single kernels). Every matrix product goes through [`matmul`] or counts itself,
-//! adding its 2*m*n*k FLOPs to a process-wide counter: `bench` reports FLOPs measured
-//! from the shapes actually run (pruned sequences included), not from a separate formula.
+//! layer and the scores are single kernels). Every matrix product goes through [`matmul`]
+//! or counts itself, adding its 2*m*n*k FLOPs to a process-wide counter: `bench` reports
+//! FLOPs measured from the shapes actually run (pruned sequences included), not from a
+//! separate formula.
 
 use std::sync::atomic::{AtomicU64, Ordering};
 

@@ -3,10 +3,11 @@
 //!
 //! Why by hand: `f32::exp` / `tanh` and `libm::erff` are scalar library calls that a loop
 //! cannot vectorise. In perf of the `small` preset's policy step they and candle's
-//! activations (which call them) were 14 % of the step, where PyTorch runs vectorised
-//! versions (Sleef). No crate on the registries offers these on stable Rust for plain
-//! slices. Each is a textbook approximation, branch-free, within a few units in the last
-//! place of the f64 value (tests below, over dense grids).
+//! activations (which call them) were 14 % of the step (4 % with these), where PyTorch runs
+//! vectorised versions (Sleef). Written in plain f32 arithmetic, the compiler vectorises
+//! the loops that call them, with no SIMD types in the model code. Each is a textbook
+//! approximation without branches: `exp` within 4 units in the last place of the f64
+//! value, `erf` and `tanh` within 2e-7 of it (tests below, over dense grids).
 
 /// `e^x`: Cephes' `expf`, range reduction by `ln 2` in two parts and a degree-7 polynomial;
 /// 0 below -87.3 and +inf above 88.7 (as `f32::exp`, except that it flushes subnormals).
