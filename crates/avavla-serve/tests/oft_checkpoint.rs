@@ -16,9 +16,19 @@ fn fixture() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../avavla-model/tests/fixtures/oft-tiny")
 }
 
-fn frame(name: &str) -> Vec<u8> {
-    let img = image::open(fixture().join("observations").join(name)).unwrap();
-    img.to_rgb8().into_raw()
+/// The fixture's observation `i` (its two 224 x 224 camera frames) with `state` and `prompt`.
+fn fixture_obs(i: impl std::fmt::Display, state: &serde_json::Value, prompt: String) -> RawObs {
+    let frame = |camera: &str| {
+        let name = format!("obs{i}_{camera}.png");
+        let img = image::open(fixture().join("observations").join(name)).unwrap();
+        img.to_rgb8().into_raw()
+    };
+    RawObs {
+        images: vec![frame("image"), frame("wrist_image")],
+        size: 224,
+        state: serde_json::from_value(state.clone()).unwrap(),
+        prompt,
+    }
 }
 
 #[tokio::test(flavor = "multi_thread", worker_threads = 2)]
@@ -40,15 +50,8 @@ async fn serves_the_reference_actions_of_an_oft_checkpoint() {
             if o["center_crop"].as_bool() != Some(center_crop) {
                 continue;
             }
-            let obs = RawObs {
-                images: vec![
-                    frame(&format!("obs{i}_image.png")),
-                    frame(&format!("obs{i}_wrist_image.png")),
-                ],
-                size: 224,
-                state: serde_json::from_value(o["state"].clone()).unwrap(),
-                prompt: o["instruction"].as_str().unwrap().to_string(),
-            };
+            let prompt = o["instruction"].as_str().unwrap().to_string();
+            let obs = fixture_obs(i, &o["state"], prompt);
             let got = step_ok(&mut ws, obs_frame(&obs, vec![])).await;
             let want: Vec<Vec<f32>> =
                 serde_json::from_value(o["steps"][&step]["actions"].clone()).unwrap();
@@ -94,15 +97,7 @@ async fn serves_the_reference_episode_of_an_ava_checkpoint() {
     let prompt = reference["instruction"].as_str().unwrap().to_string();
     for (t, s) in reference["episode"].as_array().unwrap().iter().enumerate() {
         let i = s["observation"].as_u64().unwrap();
-        let obs = RawObs {
-            images: vec![
-                frame(&format!("obs{i}_image.png")),
-                frame(&format!("obs{i}_wrist_image.png")),
-            ],
-            size: 224,
-            state: serde_json::from_value(s["state"].clone()).unwrap(),
-            prompt: prompt.clone(),
-        };
+        let obs = fixture_obs(i, &s["state"], prompt.clone());
         let got = step_ok(&mut ws, obs_frame(&obs, vec![])).await;
         let want: Vec<Vec<f32>> = serde_json::from_value(s["actions"].clone()).unwrap();
         eprintln!(
