@@ -17,6 +17,7 @@ use crate::checkpoint;
 use crate::config::VlaConfig;
 use crate::error::{ModelError, Result};
 use crate::hf::{self, preprocess::ImagePipeline, HfCheckpoint, HfOptions};
+use crate::ops;
 use crate::tokenizer::PromptTokenizer;
 use crate::vla::{check_prune_ratio, ForwardOptions, StepInputs, Vla};
 
@@ -289,6 +290,16 @@ impl VlaModel {
 
     /// Steps `obs.len()` episodes together, each with its own state (updated in place).
     pub fn step_batch(
+        &self,
+        obs: &[Observation],
+        states: &mut [EpisodeState],
+        opts: &StepOptions,
+    ) -> Result<Vec<StepOutput>> {
+        ops::on_kernel_pool(|| self.step_batch_on_pool(obs, states, opts))
+    }
+
+    /// [`Self::step_batch`] on the calling thread (a worker of the kernels' pool).
+    fn step_batch_on_pool(
         &self,
         obs: &[Observation],
         states: &mut [EpisodeState],

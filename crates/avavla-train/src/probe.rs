@@ -130,8 +130,9 @@ pub struct ProbeBatch {
     pub target_token: Option<Vec<usize>>,
 }
 
-/// What the probe shows the model: fresh observations and the position to read out.
-pub trait Scene {
+/// What the probe shows the model: fresh observations and the position to read out. `Sync`:
+/// a training step reads it on the kernels' thread pool (`ops::on_kernel_pool`).
+pub trait Scene: Sync {
     /// `--scene` name.
     fn name(&self) -> &'static str;
     /// Every instruction word the scene uses (for the word-level tokenizer).
@@ -491,7 +492,8 @@ pub fn run(
     let started = Instant::now();
     for _ in 0..opts.steps {
         let batch = scene.draw(&mut rng, cfg, opts.batch);
-        losses.push(probe.train_step(&batch, scene, opts.lr)?);
+        let loss = avavla_model::ops::on_kernel_pool(|| probe.train_step(&batch, scene, opts.lr))?;
+        losses.push(loss);
         for (axis, column) in all_targets.iter_mut().enumerate() {
             column.extend(batch.targets.iter().map(|t| t[axis]));
         }

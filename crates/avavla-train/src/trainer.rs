@@ -225,7 +225,9 @@ fn run_steps(
     for step in start..end {
         let step_started = Instant::now();
         let (lr, tau) = (schedule.at(step), cfg.tau_at(step));
-        let sums = optimiser_step(cfg, &model, &mut run.optimizer, batcher, step, lr, tau)?;
+        let sums = avavla_model::ops::on_kernel_pool(|| {
+            optimiser_step(cfg, &model, &mut run.optimizer, batcher, step, lr, tau)
+        })?;
         let done = step + 1;
         let rate = 1.0 / step_started.elapsed().as_secs_f64();
         let step_metrics = sums.metrics(done, lr, tau, run.store.config().use_ava, rate);

@@ -60,7 +60,27 @@ enum DataCommand {
     Check(commands::DataCheckArgs),
 }
 
+/// Keeps the memory of freed tensors in the process for the next ones, instead of glibc's
+/// default of returning large blocks to the system (blocks above its mmap threshold, and
+/// the heap's free top past its trim threshold), which the next step's tensors of the same
+/// sizes then fault back in page by page. Perf of the `small` preset's batched policy step:
+/// 607 k page faults became 42 k and the run's CPU time fell about a tenth. The process
+/// then holds its peak working set until it exits, as PyTorch's caching allocators do.
+/// Tensors larger than 32 MiB (glibc's cap on the threshold) are still mapped and unmapped.
+#[cfg(all(target_os = "linux", target_env = "gnu"))]
+fn keep_freed_memory() {
+    // SAFETY: mallopt only sets allocator parameters; called before any other thread runs.
+    unsafe {
+        libc::mallopt(libc::M_MMAP_THRESHOLD, 32 << 20);
+        libc::mallopt(libc::M_TRIM_THRESHOLD, i32::MAX);
+    }
+}
+
+#[cfg(not(all(target_os = "linux", target_env = "gnu")))]
+fn keep_freed_memory() {}
+
 fn main() -> anyhow::Result<()> {
+    keep_freed_memory();
     let cli = Cli::parse();
     // The quickstart draws one progress bar over four trainings; their per-run info lines
     // (start, checkpoint written) would break it up, so they are hidden unless RUST_LOG

@@ -31,6 +31,20 @@ pub fn flops_so_far() -> u64 {
     FLOPS.load(Ordering::Relaxed)
 }
 
+/// Runs `f` on a worker of rayon's global pool, the pool candle's CPU kernels (its fused
+/// norms and rope, its elementwise maps) and the GEMM split their loops over. Called from
+/// outside the pool, each such loop hands its work to a worker and puts the caller to
+/// sleep until it is done: two context switches per op, about 3 % of the `small` preset's
+/// batched step in perf (futex wake-ups), more with one thread. Inside a worker the same
+/// loops run in place (or are shared by work stealing). Wrap whole steps, not single ops.
+pub fn on_kernel_pool<T: Send>(f: impl FnOnce() -> T + Send) -> T {
+    if rayon::current_thread_index().is_some() {
+        f()
+    } else {
+        rayon::scope(|_| f())
+    }
+}
+
 /// Batched matrix product `a @ b` over matching (or broadcast) leading dimensions.
 pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
     let out = a.broadcast_matmul(b)?;

@@ -26,8 +26,14 @@ pub fn exp(x: f32) -> f32 {
     let p = p.mul_add(r, 0.5);
     let y = (p * r).mul_add(r, r) + 1.0;
     // 2^n by the exponent bits, in two halves so that n = 128 (x near 88.7) stays finite.
+    // The integer m (|m| <= 64) is read from the low mantissa bits of m + 1.5 * 2^23, not
+    // by `m as i32`: Rust's saturating float-to-int cast does not vectorise (perf: that
+    // scalar cast made SiLU 4x slower).
     let half = (n * 0.5).floor();
-    let pow2 = |m: f32| f32::from_bits(((m as i32 + 127) << 23) as u32);
+    let pow2 = |m: f32| {
+        let biased = (m + 12_582_912.0).to_bits().wrapping_sub(0x4B40_0000 - 127);
+        f32::from_bits(biased << 23)
+    };
     let y = y * pow2(half) * pow2(n - half);
     // Selects, not branches, so that a loop of them stays vectorised.
     if x.is_nan() {
