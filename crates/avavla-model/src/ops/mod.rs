@@ -496,6 +496,17 @@ mod tests {
     }
 
     #[test]
+    fn on_kernel_pool_runs_on_a_pool_worker_and_nests() {
+        assert_eq!(rayon::current_thread_index(), None);
+        let (outer, inner) = on_kernel_pool(|| {
+            let outer = rayon::current_thread_index();
+            (outer, on_kernel_pool(rayon::current_thread_index))
+        });
+        assert!(outer.is_some(), "f ran outside rayon's pool");
+        assert_eq!(inner, outer, "a nested call moved to another worker");
+    }
+
+    #[test]
     fn softmax_matches_the_composite() {
         check(
             &[var(&[2, 3, 5, 7], 1)],
