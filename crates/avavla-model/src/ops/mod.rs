@@ -31,18 +31,30 @@ pub fn flops_so_far() -> u64 {
     FLOPS.load(Ordering::Relaxed)
 }
 
-/// Runs `f` on a worker of rayon's global pool, the pool candle's CPU kernels (its fused
-/// norms and rope, its elementwise maps) and the GEMM split their loops over. Called from
-/// outside the pool, each such loop hands its work to a worker and puts the caller to
-/// sleep until it is done: two context switches per op, about 3 % of the `small` preset's
-/// batched step in perf (futex wake-ups), more with one thread. Inside a worker the same
-/// loops run in place (or are shared by work stealing). Wrap whole steps, not single ops.
+/// Runs `f` on a worker of a rayon pool of the calling thread's own, the pool that the
+/// loops of candle's CPU kernels (its fused norms and rope, its elementwise maps) and the
+/// GEMM then split over. Called from outside any pool, each such loop hands its work to
+/// a worker of rayon's global pool and puts the caller to sleep until it is done: two
+/// context switches per op, about 3 % of the `small` preset's batched step in perf
+/// (futex wake-ups), more with one thread. Inside a worker the same loops run in place (or
+/// are shared by work stealing). The pool is per calling thread, with candle's thread
+/// count, so that callers stepping side by side (the quickstart trains a variant per
+/// core) do not queue on one global pool. Wrap whole steps, not single ops.
 pub fn on_kernel_pool<T: Send>(f: impl FnOnce() -> T + Send) -> T {
-    if rayon::current_thread_index().is_some() {
-        f()
-    } else {
-        rayon::scope(|_| f())
+    thread_local! {
+        static POOL: Option<rayon::ThreadPool> = rayon::ThreadPoolBuilder::new()
+            .num_threads(candle_core::utils::get_num_threads())
+            .build()
+            .ok();
     }
+    if rayon::current_thread_index().is_some() {
+        return f();
+    }
+    POOL.with(|pool| match pool {
+        Some(pool) => pool.install(f),
+        // No pool could be started (no threads left): run here, as before.
+        None => f(),
+    })
 }
 
 /// Batched matrix product `a @ b` over matching (or broadcast) leading dimensions.
@@ -504,6 +516,25 @@ mod tests {
         });
         assert!(outer.is_some(), "f ran outside rayon's pool");
         assert_eq!(inner, outer, "a nested call moved to another worker");
+        // Two callers side by side each get a pool of their own, so both are inside theirs
+        // at the same time: each hears from the other (on one shared one-thread pool, the
+        // second would only start once the first had given up waiting).
+        let (b_tells_a, a_hears) = std::sync::mpsc::channel();
+        let (a_tells_b, b_hears) = std::sync::mpsc::channel();
+        let meet = |tell: std::sync::mpsc::Sender<()>, hear: std::sync::mpsc::Receiver<()>| {
+            move || {
+                on_kernel_pool(move || {
+                    tell.send(()).unwrap();
+                    hear.recv_timeout(std::time::Duration::from_secs(10))
+                        .is_ok()
+                })
+            }
+        };
+        std::thread::scope(|s| {
+            let a = s.spawn(meet(a_tells_b, a_hears));
+            let b = s.spawn(meet(b_tells_a, b_hears));
+            assert!(a.join().unwrap() && b.join().unwrap(), "the callers queued");
+        });
     }
 
     #[test]
