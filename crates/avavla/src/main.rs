@@ -65,7 +65,7 @@ enum DataCommand {
 /// the heap's free top past its trim threshold), which the next step's tensors of the same
 /// sizes then fault back in page by page. Perf of the `small` preset's batched policy step:
 /// 607 k page faults became 42 k and the run's CPU time fell about a tenth. The process
-/// then holds its peak working set until it exits, as PyTorch's caching allocators do.
+/// then holds its peak working set until it exits.
 /// Tensors larger than 32 MiB (glibc's cap on the threshold) are still mapped and unmapped.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 fn keep_freed_memory() {
