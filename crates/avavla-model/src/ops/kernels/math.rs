@@ -27,8 +27,9 @@ pub fn exp(x: f32) -> f32 {
     let y = (p * r).mul_add(r, r) + 1.0;
     // 2^n by the exponent bits, in two halves so that n = 128 (x near 88.7) stays finite.
     // The integer m (|m| <= 64) is read from the low mantissa bits of m + 1.5 * 2^23, not
-    // by `m as i32`: Rust's saturating float-to-int cast does not vectorise (timed over 2.5 M elements: that
-    // scalar cast made SiLU 3-4x slower: 4.0-5.9 against 1.3-1.4 ns per element).
+    // by `m as i32`: Rust's saturating float-to-int cast does not vectorise (timed over
+    // 2.5 M elements, that scalar cast made SiLU 3-4x slower: 4.0-5.9 against 1.3-1.4 ns
+    // per element).
     let half = (n * 0.5).floor();
     let pow2 = |m: f32| {
         let biased = (m + 12_582_912.0).to_bits().wrapping_sub(0x4B40_0000 - 127);
