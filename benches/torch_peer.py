@@ -266,18 +266,22 @@ class DecoderLayer(nn.Module):
         self.post_attention_layernorm = nn.RMSNorm(d, eps=c["rms_eps"])
         self.n_rep = c["heads"] // c["kv_heads"]
 
-    def forward(self, x, rope, bias):
+    def forward(self, x, rope, bias, rows=slice(None)):
+        """`rows`: the rows computed (queries, residual, MLP); keys and values use all."""
         h = self.input_layernorm(x)
-        q, k, v = self.qkv(h, h, rope, rope)
+        q_rope = tuple(t[:, rows] for t in rope)
+        q, k, v = self.qkv(h[:, rows], h, q_rope, rope)
         k, v = k.repeat_interleave(self.n_rep, 1), v.repeat_interleave(self.n_rep, 1)  # repeat_kv
-        x = x + self.o_proj(merge_heads(attention(q, k, v, bias)))
+        bias = bias[:, :, rows] if bias is not None else None
+        x = x[:, rows] + self.o_proj(merge_heads(attention(q, k, v, bias)))
         h = self.post_attention_layernorm(x)
         return x + self.down_proj(F.silu(self.gate_proj(h)) * self.up_proj(h))
 
 
 class Llm(nn.Module):
     """`llm::Llm`: embeddings, the decoder stack (bidirectional), final RMSNorm; also
-    returns the raw output of layer `tap` (the recurrent state's source)."""
+    returns the raw output of layer `tap` (the recurrent state's source). Both outputs are
+    the rows `read` (a slice); the last layer computes only those."""
 
     def __init__(self, c):
         super().__init__()
@@ -287,12 +291,13 @@ class Llm(nn.Module):
         self.norm = nn.RMSNorm(c["hidden"], eps=c["rms_eps"])
         self.head_dim, self.theta = c["hidden"] // c["heads"], c["rope_theta"]
 
-    def forward(self, x, positions, bias, tap):
+    def forward(self, x, positions, bias, tap, read):
         rope = rope_tables(positions, self.head_dim, self.theta)
+        last = len(self.layers) - 1
         for i, layer in enumerate(self.layers):
-            x = layer(x, rope, bias)
+            x = layer(x, rope, bias, read if i == last else slice(None))
             if i == tap:
-                tapped = x
+                tapped = x if i == last else x[:, read]
         return self.norm(x), tapped
 
 
@@ -475,10 +480,11 @@ class Vla(nn.Module):
         positions = torch.cat([torch.zeros(b, 1, dtype=torch.long), 1 + kept,
                                torch.full((b, 1), 1 + l_i), tail], 1)
         bias = attention_bias(kept_omega, keep, seq_len) if omega is not None else None
-        last, tapped = self.llm(x, positions, bias, cfg["ava"]["state_layer"])
         s = 1 + keep + ls  # one to the left of the first placeholder
-        actions = self.action_head(last[:, s : s + l_a])
-        r = self.state_mlp(tapped[:, s : s + l_a]) if self.state_mlp is not None else None
+        read = slice(s, s + l_a)  # the rows the action head and B read
+        last, tapped = self.llm(x, positions, bias, cfg["ava"]["state_layer"], read)
+        actions = self.action_head(last)
+        r = self.state_mlp(tapped) if self.state_mlp is not None else None
         return actions, omega, r, seq_len
 
 

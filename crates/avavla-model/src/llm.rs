@@ -8,6 +8,8 @@
 //! `mlp.{gate,up,down}_proj`, `input_layernorm`, `post_attention_layernorm`, `norm`,
 //! `embed_tokens`.
 
+use std::ops::Range;
+
 use candle_core::{Module, Result, Tensor};
 use candle_nn::{Embedding, VarBuilder};
 
@@ -45,20 +47,30 @@ impl DecoderLayer {
         })
     }
 
+    /// `rows`: the sequence rows whose outputs are computed (queries, residual, MLP). Keys
+    /// and values come from every row, so each computed row is what it is in a full pass.
     fn forward(
         &self,
         x: &Tensor,
         rope: &(Tensor, Tensor),
         bias: Option<&Tensor>,
+        rows: &Range<usize>,
     ) -> Result<Tensor> {
         let h = self.input_layernorm.forward(x)?;
-        let (q, k, v) = self.qkv.forward(&h, &h, rope, rope)?;
+        let pick = |t: &Tensor, dim: usize| -> Result<Tensor> {
+            if rows.len() == t.dim(dim)? {
+                return Ok(t.clone());
+            }
+            t.narrow(dim, rows.start, rows.len())?.contiguous()
+        };
+        let q_rope = (pick(&rope.0, 1)?, pick(&rope.1, 1)?);
+        let (q, k, v) = self.qkv.forward(&pick(&h, 1)?, &h, &q_rope, rope)?;
         let (heads, kv_heads) = self.qkv.heads();
         let n_rep = heads / kv_heads;
         let k = ops::repeat_kv(&k, n_rep)?;
         let v = ops::repeat_kv(&v, n_rep)?;
-        let attn = ops::attention(&q, &k, &v, bias)?;
-        let x = (x + self.o_proj.forward(&ops::merge_heads(&attn)?)?)?;
+        let attn = ops::attention(&q, &k, &v, bias.map(|b| pick(b, 2)).transpose()?.as_ref())?;
+        let x = (pick(x, 1)? + self.o_proj.forward(&ops::merge_heads(&attn)?)?)?;
         let h = self.post_attention_layernorm.forward(&x)?;
         let gate = ops::activation(&self.gate_proj.forward(&h)?, Activation::Silu)?;
         let mlp = (gate * self.up_proj.forward(&h)?)?;
@@ -66,8 +78,8 @@ impl DecoderLayer {
     }
 }
 
-/// Output of the decoder: final hidden states (after the final norm) and the raw output of
-/// one intermediate layer (the recurrent state's source).
+/// Output of the decoder at the rows read: final hidden states (after the final norm) and
+/// the raw output of one intermediate layer (the recurrent state's source).
 pub struct LlmOutput {
     pub last: Tensor,
     pub tapped: Tensor,
@@ -108,20 +120,27 @@ impl Llm {
     /// `x`: (B, L, d) input embeddings; `positions`: (B, L) u32 RoPE positions;
     /// `bias`: optional (B, 1, L, L) additive score bias (padding mask + log U).
     /// `tap_layer`: index of the layer whose raw output is returned as `tapped`.
+    /// `read`: the rows of both outputs. Only the last layer's output rows can be skipped
+    /// (every earlier row is a key of a later layer), so it computes just these: reading
+    /// the 56 action rows of 207 takes the `small` preset's step (`avavla bench`) from
+    /// 7.47 to 6.80 GFLOP.
     pub fn forward(
         &self,
         x: &Tensor,
         positions: &Tensor,
         bias: Option<&Tensor>,
         tap_layer: usize,
+        read: Range<usize>,
     ) -> Result<LlmOutput> {
         let rope = ops::rope_tables(positions, self.cfg.head_dim(), self.cfg.rope_theta)?;
+        let (all, last) = (0..x.dim(1)?, self.layers.len().saturating_sub(1));
         let mut x = x.clone();
         let mut tapped = None;
         for (i, layer) in self.layers.iter().enumerate() {
-            x = layer.forward(&x, &rope, bias)?;
+            let rows = if i == last { &read } else { &all };
+            x = layer.forward(&x, &rope, bias, rows)?;
             if i == tap_layer {
-                tapped = Some(x.clone());
+                tapped = Some(x.narrow(1, read.start - rows.start, read.len())?);
             }
         }
         let tapped = tapped.ok_or_else(|| {

@@ -330,6 +330,7 @@ impl VlaModel {
             &ForwardOptions {
                 tau: self.cfg.ava.tau,
                 prune_ratio: opts.prune_ratio,
+                visual_hidden: false,
             },
         )?;
         let actions = fwd.actions.to_vec3::<f32>()?;

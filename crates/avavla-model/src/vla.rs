@@ -59,6 +59,10 @@ pub struct ForwardOptions {
     pub tau: f64,
     /// Fraction of visual tokens removed from the LLM sequence, in [0, 1).
     pub prune_ratio: f64,
+    /// Return [`StepForward::visual_hidden`] (a training loss on the visual tokens reads
+    /// it): the LLM's last layer then computes every row. Without it, that layer computes
+    /// only the rows the action head and B read (the same values).
+    pub visual_hidden: bool,
 }
 
 /// What one step returns for the batch.
@@ -75,8 +79,9 @@ pub struct StepForward {
     /// LLM sequence length that was run.
     pub seq_len: usize,
     /// (B, keep, d) the LLM's final outputs at the kept visual tokens (what a training
-    /// loss on the visual tokens reads, e.g. the trainer's colour-word grounding).
-    pub visual_hidden: Tensor,
+    /// loss on the visual tokens reads, e.g. the trainer's colour-word grounding), when
+    /// [`ForwardOptions::visual_hidden`] asks for them.
+    pub visual_hidden: Option<Tensor>,
 }
 
 /// Token ids the sequence needs besides the prompt.
@@ -192,18 +197,29 @@ impl Vla {
             seq_len,
             dev,
         )?;
+        // The action head and B read the positions one to the left of each placeholder.
+        // The visual tokens' outputs (rows 1..=keep) are most of the sequence: with them
+        // the last layer computes every row.
+        let action_rows = first_placeholder - 1;
+        let read = if opts.visual_hidden {
+            0..seq_len
+        } else {
+            action_rows..action_rows + l_a
+        };
+        let first_read = read.start;
         let out = self
             .llm
-            .forward(&x, &positions, bias.as_ref(), cfg.ava.state_layer)?;
-
-        // The action head and B read the positions one to the left of each placeholder.
-        let read = |h: &Tensor| h.narrow(1, first_placeholder - 1, l_a);
+            .forward(&x, &positions, bias.as_ref(), cfg.ava.state_layer, read)?;
+        let read = |h: &Tensor| h.narrow(1, action_rows - first_read, l_a);
         let actions = self.action_head.forward(&read(&out.last)?)?;
         let r = match &self.recurrent_state_mlp {
             Some(mlp) => Some(mlp.forward(&read(&out.tapped)?)?),
             None => None,
         };
-        let visual_hidden = out.last.narrow(1, 1, keep)?;
+        let visual_hidden = opts
+            .visual_hidden
+            .then(|| out.last.narrow(1, 1, keep))
+            .transpose()?;
         Ok(StepForward {
             visual_hidden,
             actions,

@@ -249,6 +249,7 @@ fn prune_ratio_zero_changes_nothing_and_pruning_keeps_the_top_k() {
                 &ForwardOptions {
                     tau: cfg.ava.tau,
                     prune_ratio: ratio,
+                    visual_hidden: false,
                 },
             )
             .unwrap()
@@ -601,6 +602,7 @@ fn every_trainable_parameter_gets_a_gradient() {
                 &ForwardOptions {
                     tau: 1.0,
                     prune_ratio: 0.0,
+                    visual_hidden: false,
                 },
             )
             .unwrap();
@@ -634,6 +636,7 @@ fn training_forms_equal_the_inference_kernels_on_the_whole_model() {
     let opts = ForwardOptions {
         tau: 0.5,
         prune_ratio: 0.0,
+        visual_hidden: false,
     };
     let (mut r_train, mut r_infer) = (zeros.clone(), zeros);
     for step in 0..2 {
@@ -654,6 +657,57 @@ fn training_forms_equal_the_inference_kernels_on_the_whole_model() {
             assert!(d < 1e-4, "step {step}: {what} differ by {d}");
         }
         (r_train, r_infer) = (ra, rb);
+    }
+}
+
+#[test]
+fn the_last_layer_computing_only_the_rows_read_changes_no_output() {
+    // Without `visual_hidden`, the LLM's last layer computes only the action head's and
+    // B's rows. Against the pass that computes every row (`visual_hidden` on): the same
+    // actions and next state (equal bits here), on the training path (variables)
+    // and the inference path, with a padded prompt and pruning (both shape the attention
+    // bias), with B tapping an earlier layer and the last one.
+    for state_layer in [0, 1] {
+        let mut cfg = tiny_config(true, true);
+        cfg.ava.state_layer = state_layer;
+        assert_eq!(cfg.llm.layers, 2);
+        let (vla, varmap) = init_model(&cfg, &tokenizer(), 6, &Device::Cpu).unwrap();
+        let model = VlaModel::new(cfg.clone(), vla, tokenizer(), Device::Cpu);
+        let frozen = frozen_model(&cfg, &varmap, &tokenizer(), &Device::Cpu).unwrap();
+        let obs = [
+            observation(&cfg, 40, "put the red block in the bowl"),
+            observation(&cfg, 41, "open the drawer"),
+        ];
+        let inputs = model.inputs(&obs).unwrap();
+        assert_ne!(inputs.prompt_lens[0], inputs.prompt_lens[1]);
+        let shape = (2, cfg.action_tokens(), cfg.llm.hidden);
+        let r_prev = Tensor::randn(0f32, 1.0, shape, &Device::Cpu).unwrap();
+        for vla in [model.vla(), &frozen] {
+            let run = |visual_hidden| {
+                let opts = ForwardOptions {
+                    tau: 0.5,
+                    prune_ratio: 0.5,
+                    visual_hidden,
+                };
+                vla.forward(&inputs, &r_prev, &opts).unwrap()
+            };
+            let (rows_read, every_row) = (run(false), run(true));
+            assert!(rows_read.visual_hidden.is_none());
+            let hidden = every_row.visual_hidden.as_ref().unwrap();
+            let keep = every_row.kept_tokens[0].len();
+            assert_eq!(hidden.dims3().unwrap(), (2, keep, cfg.llm.hidden));
+            for (what, x, y) in [
+                ("actions", &rows_read.actions, &every_row.actions),
+                (
+                    "r",
+                    rows_read.r.as_ref().unwrap(),
+                    every_row.r.as_ref().unwrap(),
+                ),
+            ] {
+                let d = max_tensor_diff(x, y);
+                assert!(d < 1e-6, "state layer {state_layer}: {what} differ by {d}");
+            }
+        }
     }
 }
 
@@ -699,7 +753,13 @@ fn pruned_sequence_equals_omega_zero_for_the_removed_tokens() {
         .unsqueeze(0)
         .unwrap();
     let full = llm
-        .forward(&x, &full_pos, bias(&zeroed, n_visual, seq).as_ref(), 0)
+        .forward(
+            &x,
+            &full_pos,
+            bias(&zeroed, n_visual, seq).as_ref(),
+            0,
+            0..seq,
+        )
         .unwrap()
         .last;
     let pruned = llm
@@ -708,6 +768,7 @@ fn pruned_sequence_equals_omega_zero_for_the_removed_tokens() {
             &rows_t.unsqueeze(0).unwrap(),
             bias(&kept_omega, keep, rows.len()).as_ref(),
             0,
+            0..rows.len(),
         )
         .unwrap()
         .last;
@@ -715,7 +776,13 @@ fn pruned_sequence_equals_omega_zero_for_the_removed_tokens() {
     assert!(d < 1e-4, "kept tokens' outputs differ by {d}");
     // And the removed tokens did matter where omega was not zeroed.
     let unzeroed = llm
-        .forward(&x, &full_pos, bias(&omega, n_visual, seq).as_ref(), 0)
+        .forward(
+            &x,
+            &full_pos,
+            bias(&omega, n_visual, seq).as_ref(),
+            0,
+            0..seq,
+        )
         .unwrap()
         .last;
     assert!(max_tensor_diff(&unzeroed.index_select(&rows_t, 1).unwrap(), &pruned) > 1e-3);

@@ -113,8 +113,8 @@ pub fn step_loss(
         }
         None => (None, None, l1.clone()),
     };
-    let grounding = match (grounding, &step.grounding) {
-        (Some(head), Some(targets)) => Some(head.loss(&out.visual_hidden, targets)?),
+    let grounding = match (grounding, &step.grounding, &out.visual_hidden) {
+        (Some(head), Some(targets), Some(hidden)) => Some(head.loss(hidden, targets)?),
         _ => None,
     };
     let total = match &grounding {
@@ -156,6 +156,7 @@ pub fn run_window(
     let fwd_opts = ForwardOptions {
         tau: opts.tau,
         prune_ratio: 0.0,
+        visual_hidden: grounding.is_some(),
     };
     let mut values = Vec::with_capacity(batch.steps.len());
     let mut segment: Vec<StepLoss> = Vec::new();

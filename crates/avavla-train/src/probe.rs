@@ -407,6 +407,7 @@ impl ProbeModel {
         let forward_opts = ForwardOptions {
             tau: cfg.ava.tau,
             prune_ratio: 0.0,
+            visual_hidden: grounding.is_some(),
         };
         Ok(ProbeModel {
             readout,
@@ -434,7 +435,8 @@ impl ProbeModel {
             let aux = self
                 .grounding
                 .as_ref()
-                .map(|g| g.loss(cfg, &batch.observations, &out.visual_hidden))
+                .zip(out.visual_hidden.as_ref())
+                .map(|(g, hidden)| g.loss(cfg, &batch.observations, hidden))
                 .transpose()?;
             // (B, L_c, D) -> the (x, y) guess of every chunk step: (B, L_c, 2).
             return Ok((out.actions.narrow(2, 0, 2)?, aux));

@@ -230,6 +230,7 @@ fn steps_past_every_window_end_are_skipped_because_their_loss_is_exactly_zero() 
     let fwd = ForwardOptions {
         tau: 1.0,
         prune_ratio: 0.0,
+        visual_hidden: false,
     };
     for step in &batch.steps[3..] {
         let out = vla.forward(&step.inputs, &state, &fwd).unwrap();
@@ -499,6 +500,7 @@ fn lora_trains_only_adapters_and_full_groups_and_merge_reproduces_it() {
     let opts = ForwardOptions {
         tau: 0.1,
         prune_ratio: 0.0,
+        visual_hidden: false,
     };
     let mut r_lora = Tensor::zeros((2, 56, 64), DType::F32, &dev).unwrap();
     let mut r_merged = r_lora.clone();
@@ -907,6 +909,7 @@ fn grounding_targets_mark_the_named_colour_in_sim_frames() {
     let fwd = ForwardOptions {
         tau: 1.0,
         prune_ratio: 0.0,
+        visual_hidden: false,
     };
     let state = Tensor::zeros(
         (3, store.config().action_tokens(), store.config().llm.hidden),
