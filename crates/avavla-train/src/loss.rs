@@ -22,7 +22,7 @@ use avavla_model::vla::{ForwardOptions, StepForward, Vla};
 use candle_core::{DType, Tensor};
 
 use crate::batch::{StepBatch, WindowBatch};
-use crate::error::Result;
+use crate::error::{Result, TrainError};
 use crate::grounding::GroundingHead;
 
 /// The per-window settings of the loss and the unroll.
@@ -113,8 +113,19 @@ pub fn step_loss(
         }
         None => (None, None, l1.clone()),
     };
-    let grounding = match (grounding, &step.grounding, &out.visual_hidden) {
-        (Some(head), Some(targets), Some(hidden)) => Some(head.loss(hidden, targets)?),
+    let grounding = match (grounding, &step.grounding) {
+        (Some(head), Some(targets)) => {
+            let hidden = out
+                .visual_hidden
+                .as_ref()
+                .ok_or_else(|| TrainError::Mismatch {
+                    context: "the grounding loss".into(),
+                    message: "the forward pass did not return the visual tokens' outputs \
+                          (ForwardOptions::visual_hidden is off)"
+                        .into(),
+                })?;
+            Some(head.loss(hidden, targets)?)
+        }
         _ => None,
     };
     let total = match &grounding {

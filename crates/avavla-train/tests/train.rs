@@ -909,7 +909,7 @@ fn grounding_targets_mark_the_named_colour_in_sim_frames() {
     let fwd = ForwardOptions {
         tau: 1.0,
         prune_ratio: 0.0,
-        visual_hidden: false,
+        visual_hidden: true,
     };
     let state = Tensor::zeros(
         (3, store.config().action_tokens(), store.config().llm.hidden),
@@ -919,6 +919,14 @@ fn grounding_targets_mark_the_named_colour_in_sim_frames() {
     .unwrap();
     let out = vla.forward(&step.inputs, &state, &fwd).unwrap();
     let loss = step_loss(&out, step, &opts, Some(&head)).unwrap();
+    // Without the visual tokens' outputs the loss cannot run, and says so.
+    let no_hidden = ForwardOptions {
+        visual_hidden: false,
+        ..fwd
+    };
+    let without = vla.forward(&step.inputs, &state, &no_hidden).unwrap();
+    let err = step_loss(&without, step, &opts, Some(&head)).unwrap_err();
+    assert!(err.to_string().contains("visual_hidden"), "{err}");
     let l = loss.grounding.as_ref().unwrap().to_scalar::<f32>().unwrap();
     // A zero head predicts 0.5 everywhere: the BCE is ln 2 whatever the targets.
     assert!((l - std::f32::consts::LN_2).abs() < 1e-5, "{l}");
