@@ -14,7 +14,7 @@ use candle_core::{Module, Result, Tensor};
 use candle_nn::{Embedding, VarBuilder};
 
 use crate::config::LlmConfig;
-use crate::ops::{self, Activation, Linear, RmsNorm};
+use crate::ops::{self, Linear, RmsNorm};
 
 #[derive(Debug, Clone)]
 struct DecoderLayer {
@@ -72,8 +72,7 @@ impl DecoderLayer {
         let attn = ops::attention(&q, &k, &v, bias.map(|b| pick(b, 2)).transpose()?.as_ref())?;
         let x = (pick(x, 1)? + self.o_proj.forward(&ops::merge_heads(&attn)?)?)?;
         let h = self.post_attention_layernorm.forward(&x)?;
-        let gate = ops::activation(&self.gate_proj.forward(&h)?, Activation::Silu)?;
-        let mlp = (gate * self.up_proj.forward(&h)?)?;
+        let mlp = ops::swiglu(&self.gate_proj.forward(&h)?, &self.up_proj.forward(&h)?)?;
         x + self.down_proj.forward(&mlp)?
     }
 }

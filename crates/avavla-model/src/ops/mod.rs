@@ -284,6 +284,14 @@ pub fn activation(x: &Tensor, act: Activation) -> Result<Tensor> {
     }
 }
 
+/// `silu(gate) * up`, the SwiGLU of Llama's MLP.
+pub fn swiglu(gate: &Tensor, up: &Tensor) -> Result<Tensor> {
+    if kernels::supported(&[gate, up]) && gate.shape() == up.shape() {
+        return kernels::swiglu(gate, up);
+    }
+    activation(gate, Activation::Silu)? * up
+}
+
 /// Whether a broadcast of `a` and `b` runs as a kernel of [`kernels`]: in a graph, on the
 /// CPU in f32, `b` broadcast to `a`'s shape.
 fn broadcast_kernel(a: &Tensor, b: &Tensor) -> bool {
@@ -628,6 +636,16 @@ mod tests {
                 tol,
             );
         }
+    }
+
+    #[test]
+    fn swiglu_matches_candle() {
+        check(
+            &[var(&[3, 2, 17], 9), var(&[3, 2, 17], 10)],
+            |t| kernels::swiglu(t[0], t[1]),
+            |t| t[0].silu()? * t[1],
+            1e-5,
+        );
     }
 
     #[test]

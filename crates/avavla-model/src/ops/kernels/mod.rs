@@ -579,6 +579,61 @@ impl CustomOp1 for Act {
     }
 }
 
+/// `silu(gate) * up` elementwise, the SwiGLU of Llama's MLP, as one node: the activation
+/// and the product as two nodes write one more (rows, mlp_hidden) tensor in the forward
+/// and zero-fill and add one more gradient of that size in candle's backward. The same
+/// arithmetic as the two, so the values and gradients are the same bits.
+pub fn swiglu(gate: &Tensor, up: &Tensor) -> Result<Tensor> {
+    gate.contiguous()?.apply_op2(&up.contiguous()?, SwiGlu)
+}
+
+struct SwiGlu;
+
+impl CustomOp2 for SwiGlu {
+    fn name(&self) -> &'static str {
+        "avavla-swiglu"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        if l1.shape() != l2.shape() {
+            bail!(
+                "{}: gate {:?} and up {:?} differ in shape",
+                self.name(),
+                l1.dims(),
+                l2.dims()
+            );
+        }
+        let (gate, up) = (data(s1, l1, self.name())?, data(s2, l2, self.name())?);
+        let y = gate
+            .iter()
+            .zip(up)
+            .map(|(&x, &u)| x / (1.0 + math::exp(-x)) * u)
+            .collect();
+        Ok(out(y, l1.shape()))
+    }
+
+    /// d gate = (g * up) * silu'(gate); d up = g * silu(gate), this op on (gate, g).
+    fn bwd(
+        &self,
+        gate: &Tensor,
+        up: &Tensor,
+        _y: &Tensor,
+        g: &Tensor,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = g.detach().contiguous()?;
+        let g_up = (&g * up.detach())?;
+        let d_gate = gate.apply_op2_no_bwd(&g_up, &Backward::Activation(Activation::Silu))?;
+        let d_up = gate.apply_op2_no_bwd(&g, &SwiGlu)?;
+        Ok((Some(d_gate), Some(d_up)))
+    }
+}
+
 // ---------------------------------------------------------------- backward passes
 
 /// The backward passes of two inputs (none has a backward of its own).
