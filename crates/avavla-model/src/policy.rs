@@ -139,7 +139,9 @@ impl VlaModel {
         device: &Device,
     ) -> Result<Self> {
         let (_, varmap) = checkpoint::init_model(cfg, &tokenizer, seed, device)?;
-        let vla = checkpoint::frozen_model(cfg, &varmap, &tokenizer, device)?;
+        let vla = ops::with_packed_weights(|| {
+            checkpoint::frozen_model(cfg, &varmap, &tokenizer, device)
+        })?;
         Ok(Self::new(cfg.clone(), vla, tokenizer, device.clone()))
     }
 
@@ -152,13 +154,14 @@ impl VlaModel {
     /// [`VlaModel::load`]; `hf` applies to an OpenVLA-OFT directory.
     pub fn load_with(dir: &Path, device: &Device, hf: &HfOptions) -> Result<Self> {
         if !hf::is_hf_checkpoint(dir) {
-            let (cfg, vla, tokenizer) = checkpoint::load_checkpoint(dir, device)?;
+            let (cfg, vla, tokenizer) =
+                ops::with_packed_weights(|| checkpoint::load_checkpoint(dir, device))?;
             return Ok(Self::new(cfg, vla, tokenizer, device.clone()));
         }
         let ckpt = HfCheckpoint::open(dir, hf)?;
         let (cfg, tokenizer, images) = (ckpt.cfg.clone(), ckpt.tokenizer.clone(), ckpt.images);
         tracing::info!(dir = %dir.display(), step = %ckpt.step, "OpenVLA-OFT checkpoint");
-        let vla = ckpt.model(device)?;
+        let vla = ops::with_packed_weights(|| ckpt.model(device))?;
         Ok(Self {
             images: Some(images),
             ..Self::new(cfg, vla, tokenizer, device.clone())

@@ -370,7 +370,8 @@ fn checkpoint_round_trip_is_bit_exact() {
     let cfg = tiny_config(true, true);
     let tok = tokenizer();
     let (_, varmap) = init_model(&cfg, &tok, 9, &Device::Cpu).unwrap();
-    let vla = frozen_model(&cfg, &varmap, &tok, &Device::Cpu).unwrap();
+    // Built the way `VlaModel::load` builds (weights packed where this CPU packs them).
+    let vla = ops::with_packed_weights(|| frozen_model(&cfg, &varmap, &tok, &Device::Cpu)).unwrap();
     let dir = tempfile::tempdir().unwrap();
     let ckpt = dir.path().join("ckpt");
     let tensors = varmap_tensors(&varmap);

@@ -16,9 +16,11 @@
 //! FLOPs measured from the shapes actually run (pruned sequences included), not from a
 //! separate formula.
 
+use std::cell::Cell;
 use std::sync::atomic::{AtomicU64, Ordering};
+use std::sync::Arc;
 
-use candle_core::{DType, Module, Result, Tensor, D};
+use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
 pub mod kernels;
@@ -92,8 +94,36 @@ pub fn fan_in_init(fan_in: usize) -> Init {
 /// `y = x W^T + b`, the PyTorch `nn.Linear` layout (`weight`: out x in).
 #[derive(Debug, Clone)]
 pub struct Linear {
-    pub weight: Tensor,
-    pub bias: Option<Tensor>,
+    weight: Weight,
+    bias: Option<Tensor>,
+}
+
+/// A linear layer's weight: the tensor, or in a model built by [`with_packed_weights`]
+/// only its packed form (the same values, no second copy kept).
+#[derive(Debug, Clone)]
+enum Weight {
+    Plain(Tensor),
+    Packed(Arc<kernels::PackedWeight>, Device),
+}
+
+thread_local! {
+    static PACK_WEIGHTS: Cell<bool> = const { Cell::new(false) };
+}
+
+/// Runs `build` with the linear layers it makes on this thread keeping their weights
+/// packed for the inference product ([`kernels::PackedWeight`]), where this CPU runs it
+/// ([`kernels::packs_weights`]) and the weight is a plain f32 CPU tensor (never a `Var`,
+/// whose values change in place). Only for models whose weights never change afterwards:
+/// the packed copy does not follow the tensor it was made from.
+pub fn with_packed_weights<T>(build: impl FnOnce() -> T) -> T {
+    struct Restore(bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            PACK_WEIGHTS.set(self.0);
+        }
+    }
+    let _restore = Restore(PACK_WEIGHTS.replace(true));
+    build()
 }
 
 impl Linear {
@@ -104,7 +134,30 @@ impl Linear {
         } else {
             None
         };
+        let packable = PACK_WEIGHTS.get()
+            && kernels::packs_weights()
+            && !weight.is_variable()
+            && kernels::supported(&[&weight]);
+        let packed = match packable {
+            true => {
+                let values = weight.flatten_all()?.to_vec1::<f32>()?;
+                kernels::PackedWeight::new(&values, out_dim, in_dim)?
+            }
+            false => None,
+        };
+        let weight = match packed {
+            Some(p) => Weight::Packed(Arc::new(p), weight.device().clone()),
+            None => Weight::Plain(weight),
+        };
         Ok(Self { weight, bias })
+    }
+
+    /// The weight (out, in) as a tensor (unpacked again from a packed one).
+    pub fn weight(&self) -> Result<Tensor> {
+        match &self.weight {
+            Weight::Plain(w) => Ok(w.clone()),
+            Weight::Packed(p, device) => Tensor::from_vec(p.unpack(), p.dims(), device),
+        }
     }
 }
 
@@ -164,19 +217,28 @@ impl Module for Linear {
         let dims = x.dims();
         let in_dim = dims[dims.len() - 1];
         let rows: usize = dims[..dims.len() - 1].iter().product();
-        let mut inputs = vec![x, &self.weight];
+        if let Weight::Packed(packed, _) = &self.weight {
+            let mut inputs = vec![x];
+            inputs.extend(&self.bias);
+            if !x.track_op() && kernels::supported(&inputs) {
+                count_flops(rows * packed.dims().0, in_dim);
+                return kernels::packed_linear(x, packed, self.bias.as_ref());
+            }
+        }
+        let weight = self.weight()?;
+        let mut inputs = vec![x, &weight];
         inputs.extend(&self.bias);
         if kernels::supported(&inputs) {
-            count_flops(rows * self.weight.dim(0)?, in_dim);
-            return kernels::linear(x, &self.weight, self.bias.as_ref());
+            count_flops(rows * weight.dim(0)?, in_dim);
+            return kernels::linear(x, &weight, self.bias.as_ref());
         }
-        let y = matmul(&x.reshape((rows, in_dim))?, &self.weight.t()?)?;
+        let y = matmul(&x.reshape((rows, in_dim))?, &weight.t()?)?;
         let y = match &self.bias {
             Some(b) => broadcast_add(&y, b)?,
             None => y,
         };
         let mut out_dims = dims[..dims.len() - 1].to_vec();
-        out_dims.push(self.weight.dim(0)?);
+        out_dims.push(weight.dim(0)?);
         y.reshape(out_dims)
     }
 }

@@ -17,7 +17,9 @@ use std::f32::consts::FRAC_1_SQRT_2;
 
 mod math;
 mod matmul;
+mod packed;
 pub use matmul::{attention_probs, linear};
+pub use packed::{packed_linear, packs_weights, PackedWeight};
 
 /// Whether the kernels here can run on all of `ts`: f32 tensors on the CPU.
 pub fn supported(ts: &[&Tensor]) -> bool {
