@@ -169,6 +169,7 @@ impl PackedWeight {
         let threads = candle_core::utils::get_num_threads().min(tiles).max(1);
         let work = rows.saturating_mul(out).saturating_mul(inp);
         let dst = Dst(y.as_mut_ptr());
+        let x = &Rhs::new(self, x, rows);
         if threads == 1 || work < gemm::get_threading_threshold() {
             // SAFETY: `x` and `y` were checked against (rows, in) and (rows, out) above.
             unsafe { self.run(x, rows, dst, 0..tiles, accumulate) };
@@ -195,13 +196,13 @@ impl PackedWeight {
     /// no other thread writes in the columns of `tiles`.
     unsafe fn run(
         &self,
-        x: &[f32],
+        x: &Rhs,
         rows: usize,
         dst: Dst,
         tiles: std::ops::Range<usize>,
         accumulate: bool,
     ) {
-        let (out, inp) = (self.out, self.inp);
+        let out = self.out;
         let per_block = self.mc / MR;
         for (d0, kl) in self.depth_blocks() {
             // gemm's alpha status: 0 writes the product, 1 adds it to the destination.
@@ -210,7 +211,7 @@ impl PackedWeight {
                 let block_end = (block + per_block).min(tiles.end);
                 for r0 in (0..rows).step_by(NR) {
                     let nl = NR.min(rows - r0);
-                    let rhs = x.as_ptr().add(r0 * inp + d0);
+                    let (rhs, rhs_rs, rhs_cs) = x.tile(r0, d0, kl);
                     for tile in block..block_end {
                         let o = tile * MR;
                         let ml = MR.min(out - o);
@@ -225,8 +226,8 @@ impl PackedWeight {
                             out as isize,
                             1,
                             MR as isize,
-                            1,
-                            inp as isize,
+                            rhs_rs,
+                            rhs_cs,
                             1.0,
                             1.0,
                             status,
@@ -237,6 +238,51 @@ impl PackedWeight {
                         );
                     }
                 }
+            }
+        }
+    }
+}
+
+/// x as the microkernel reads it: in place (a tile's `NR` rows each `inp` apart), or, for
+/// products of more than gemm's threshold of outputs (2048 here), packed once per product
+/// into tiles of `NR` rows for each depth block, as gemm packs it: there each tile of x is
+/// read again for every block of `mc` outputs.
+enum Rhs<'a> {
+    Rows { x: &'a [f32], inp: usize },
+    Packed { x: Vec<f32>, rows_padded: usize },
+}
+
+impl<'a> Rhs<'a> {
+    /// `x` (rows, inp) for `w`'s product.
+    fn new(w: &PackedWeight, x: &'a [f32], rows: usize) -> Self {
+        let inp = w.inp;
+        if w.out <= gemm::get_rhs_packing_threshold() * MR {
+            return Self::Rows { x, inp };
+        }
+        let rows_padded = rows.div_ceil(NR) * NR;
+        let mut packed = vec![0.0; rows_padded * inp];
+        for (d0, kl) in w.depth_blocks() {
+            for (r, row) in x.chunks_exact(inp).enumerate() {
+                let at = d0 * rows_padded + (r / NR) * NR * kl + r % NR;
+                for (d, &v) in row[d0..d0 + kl].iter().enumerate() {
+                    packed[at + d * NR] = v;
+                }
+            }
+        }
+        Self::Packed {
+            x: packed,
+            rows_padded,
+        }
+    }
+
+    /// (start, depth stride, row stride) of the tile of rows from `r0` in the depth block
+    /// at `d0` of `kl`.
+    fn tile(&self, r0: usize, d0: usize, kl: usize) -> (*const f32, isize, isize) {
+        match self {
+            Self::Rows { x, inp } => (x[r0 * inp + d0..].as_ptr(), 1, *inp as isize),
+            Self::Packed { x, rows_padded } => {
+                let at = d0 * rows_padded + r0 * kl;
+                (x[at..].as_ptr(), NR as isize, 1)
             }
         }
     }
@@ -392,7 +438,12 @@ mod tests {
             return;
         }
         let dev = candle_core::Device::Cpu;
-        for &(rows, out, inp) in &[(5, 33, 700), (207, 96, 384), (64, 300, 1100)] {
+        for &(rows, out, inp) in &[
+            (5, 33, 700),
+            (207, 96, 384),
+            (64, 300, 1100),
+            (40, 2100, 300),
+        ] {
             let x = Tensor::from_vec(values(rows * inp, 3), (rows, inp), &dev).unwrap();
             let w = values(out * inp, 4);
             let b = Tensor::from_vec(values(out, 5), out, &dev).unwrap();
