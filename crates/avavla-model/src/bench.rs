@@ -38,6 +38,9 @@ pub struct BenchReport {
     pub preset: String,
     pub params: usize,
     pub gemm_peak_gflops: f64,
+    /// Whether the models kept their linear weights packed for the inference product
+    /// (`ops::kernels::PackedWeight`: AVX2 + FMA without AVX-512).
+    pub packed_weights: bool,
     pub rows: Vec<BenchRow>,
 }
 
@@ -172,6 +175,7 @@ pub fn run(
         preset: cfg.name.clone(),
         params,
         gemm_peak_gflops,
+        packed_weights: ops::kernels::packs_weights() && dev.is_cpu(),
         rows,
     })
 }

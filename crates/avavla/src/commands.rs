@@ -164,10 +164,14 @@ pub fn bench(args: BenchArgs) -> anyhow::Result<()> {
         println!("{}", serde_json::to_string(&report)?);
     } else {
         println!(
-            "parameters {} ({}); f32 GEMM peak {:.1} GFLOP/s",
+            "parameters {} ({}); f32 GEMM peak {:.1} GFLOP/s; linear weights {}",
             human(report.params),
             report.params,
-            report.gemm_peak_gflops
+            report.gemm_peak_gflops,
+            match report.packed_weights {
+                true => "packed once (AVX2 + FMA)",
+                false => "packed by gemm at every product",
+            }
         );
     }
     Ok(())
