@@ -89,6 +89,35 @@ pub fn linear(x: &Tensor, w: &Tensor, b: Option<&Tensor>) -> Result<Tensor> {
     }
 }
 
+/// The output of a linear kernel for x (..., in) and a weight of (`outputs`, `inputs`):
+/// the shapes checked, y (rows, out) started as the bias repeated (or zeros), then
+/// `product(y, rows)` adds x W^T to it (it must accumulate where there is a bias).
+pub(super) fn linear_output(
+    name: &str,
+    lx: &Layout,
+    (outputs, inputs): (usize, usize),
+    b: Option<&[f32]>,
+    product: impl FnOnce(&mut [f32], usize) -> Result<()>,
+) -> Result<(CpuStorage, Shape)> {
+    let Some((&x_inputs, lead)) = lx.dims().split_last() else {
+        bail!("{name}: expects x (..., in), got {:?}", lx.dims());
+    };
+    if x_inputs != inputs || b.is_some_and(|b| b.len() != outputs) {
+        bail!(
+            "{name}: x {:?}, a ({outputs}, {inputs}) weight and a bias of {:?} do not fit",
+            lx.dims(),
+            b.map(|b| b.len())
+        );
+    }
+    let rows = lead.iter().product::<usize>();
+    let mut y = match b {
+        Some(b) => b.repeat(rows),
+        None => vec![0f32; rows * outputs],
+    };
+    product(&mut y, rows)?;
+    Ok(out(y, &Shape::from([lead, &[outputs]].concat())))
+}
+
 struct LinearOp;
 
 impl LinearOp {
@@ -99,41 +128,22 @@ impl LinearOp {
         (w, lw): (&[f32], &Layout),
         b: Option<&[f32]>,
     ) -> Result<(CpuStorage, Shape)> {
-        let (Some((&inputs, lead)), &[outputs, w_inputs]) = (lx.dims().split_last(), lw.dims())
-        else {
-            bail!(
-                "{}: expects x (..., in) and a 2-D w, got {:?} and {:?}",
-                Self::NAME,
-                lx.dims(),
-                lw.dims()
-            );
+        let &[outputs, inputs] = lw.dims() else {
+            bail!("{}: expects a 2-D w, got {:?}", Self::NAME, lw.dims());
         };
-        let rows = lead.iter().product::<usize>();
-        if inputs != w_inputs || b.is_some_and(|b| b.len() != outputs) {
-            bail!(
-                "{}: x {:?}, w {:?} and a bias of {:?} do not fit",
-                Self::NAME,
-                lx.dims(),
-                lw.dims(),
-                b.map(|b| b.len())
-            );
-        }
-        let mut y = match b {
-            Some(b) => b.repeat(rows),
-            None => vec![0f32; rows * outputs],
-        };
-        let x = View {
-            data: x,
-            rs: inputs,
-            cs: 1,
-        };
-        let wt = View {
-            data: w,
-            rs: 1,
-            cs: inputs,
-        };
-        gemm_into(&mut y, (rows, outputs, inputs), x, wt, 1.0, b.is_some())?;
-        Ok(out(y, &Shape::from([lead, &[outputs]].concat())))
+        linear_output(Self::NAME, lx, (outputs, inputs), b, |y, rows| {
+            let x = View {
+                data: x,
+                rs: inputs,
+                cs: 1,
+            };
+            let wt = View {
+                data: w,
+                rs: 1,
+                cs: inputs,
+            };
+            gemm_into(y, (rows, outputs, inputs), x, wt, 1.0, b.is_some())
+        })
     }
 
     /// (dx, dw) = (g W, g^T x) over the rows, outside the graph (as every backward pass

@@ -15,7 +15,8 @@ use std::sync::{Arc, OnceLock};
 use candle_core::{bail, CpuStorage, CustomOp1, CustomOp2, Layout, Result, Shape, Tensor};
 use gemm_f32::microkernel::fma::f32::UKR;
 
-use super::{data, out};
+use super::data;
+use super::matmul::linear_output;
 
 /// Rows of a microkernel's tile of the weight (two AVX2 registers of f32).
 const MR: usize = 16;
@@ -315,31 +316,9 @@ impl PackedLinear {
         (x, lx): (&[f32], &Layout),
         b: Option<&[f32]>,
     ) -> Result<(CpuStorage, Shape)> {
-        let (outputs, inputs) = self.0.dims();
-        let (Some((&x_inputs, lead)), true) =
-            (lx.dims().split_last(), b.is_none_or(|b| b.len() == outputs))
-        else {
-            bail!(
-                "{}: x {:?} and a bias of {:?} for a ({outputs}, {inputs}) weight",
-                Self::NAME,
-                lx.dims(),
-                b.map(|b| b.len())
-            );
-        };
-        if x_inputs != inputs {
-            bail!(
-                "{}: x {:?} for a ({outputs}, {inputs}) weight",
-                Self::NAME,
-                lx.dims()
-            );
-        }
-        let rows = lead.iter().product::<usize>();
-        let mut y = match b {
-            Some(b) => b.repeat(rows),
-            None => vec![0f32; rows * outputs],
-        };
-        self.0.matmul_into(x, rows, &mut y, b.is_some())?;
-        Ok(out(y, &Shape::from([lead, &[outputs]].concat())))
+        linear_output(Self::NAME, lx, self.0.dims(), b, |y, rows| {
+            self.0.matmul_into(x, rows, y, b.is_some())
+        })
     }
 }
 
@@ -465,5 +444,30 @@ mod tests {
                 );
             }
         }
+    }
+
+    /// A mismatched x or bias, and an x inside an autodiff graph, are errors that say so.
+    #[test]
+    fn refuses_what_it_cannot_compute() {
+        if !can_pack() {
+            return;
+        }
+        let dev = candle_core::Device::Cpu;
+        let packed = Arc::new(PackedWeight::new(&values(12, 1), 4, 3).unwrap().unwrap());
+        let x = Tensor::zeros((2, 5), candle_core::DType::F32, &dev).unwrap();
+        let err = packed_linear(&x, &packed, None).unwrap_err().to_string();
+        assert!(err.contains("[2, 5]") && err.contains("(4, 3)"), "{err}");
+        let x = Tensor::zeros((2, 3), candle_core::DType::F32, &dev).unwrap();
+        let b = Tensor::zeros(5, candle_core::DType::F32, &dev).unwrap();
+        let err = packed_linear(&x, &packed, Some(&b))
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("bias of Some(5)"), "{err}");
+        let var = candle_core::Var::from_tensor(&x).unwrap();
+        let err = packed_linear(var.as_tensor(), &packed, None)
+            .unwrap_err()
+            .to_string();
+        assert!(err.contains("autodiff graph"), "{err}");
+        assert!(PackedWeight::new(&values(11, 1), 4, 3).is_err());
     }
 }
