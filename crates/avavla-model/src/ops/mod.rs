@@ -99,11 +99,11 @@ pub struct Linear {
 }
 
 /// A linear layer's weight: the tensor, or in a model built by [`with_packed_weights`]
-/// only its packed form (the same values, no second copy kept).
+/// only its packed form (the same values, no second copy kept; always on the CPU).
 #[derive(Debug, Clone)]
 enum Weight {
     Plain(Tensor),
-    Packed(Arc<kernels::PackedWeight>, Device),
+    Packed(Arc<kernels::PackedWeight>),
 }
 
 thread_local! {
@@ -146,7 +146,7 @@ impl Linear {
             false => None,
         };
         let weight = match packed {
-            Some(p) => Weight::Packed(Arc::new(p), weight.device().clone()),
+            Some(p) => Weight::Packed(Arc::new(p)),
             None => Weight::Plain(weight),
         };
         Ok(Self { weight, bias })
@@ -156,7 +156,7 @@ impl Linear {
     pub fn weight(&self) -> Result<Tensor> {
         match &self.weight {
             Weight::Plain(w) => Ok(w.clone()),
-            Weight::Packed(p, device) => Tensor::from_vec(p.unpack(), p.dims(), device),
+            Weight::Packed(p) => Tensor::from_vec(p.unpack(), p.dims(), &Device::Cpu),
         }
     }
 }
@@ -217,7 +217,7 @@ impl Module for Linear {
         let dims = x.dims();
         let in_dim = dims[dims.len() - 1];
         let rows: usize = dims[..dims.len() - 1].iter().product();
-        if let Weight::Packed(packed, _) = &self.weight {
+        if let Weight::Packed(packed) = &self.weight {
             let mut inputs = vec![x];
             inputs.extend(&self.bias);
             if !x.track_op() && kernels::supported(&inputs) {
