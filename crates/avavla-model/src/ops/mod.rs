@@ -547,7 +547,19 @@ mod tests {
         composite: impl Fn(&[&Tensor]) -> Result<Tensor>,
         tol: f32,
     ) {
-        let ts: Vec<&Tensor> = inputs.iter().map(|v| v.as_tensor()).collect();
+        let ts: Vec<Tensor> = inputs.iter().map(|v| v.as_tensor().clone()).collect();
+        check_inputs(&ts, kernel, composite, tol);
+    }
+
+    /// [`check`] on inputs of which only the tracked ones (variables) take a gradient:
+    /// the kernel's backward gives none to the others.
+    fn check_inputs(
+        inputs: &[Tensor],
+        kernel: impl Fn(&[&Tensor]) -> Result<Tensor>,
+        composite: impl Fn(&[&Tensor]) -> Result<Tensor>,
+        tol: f32,
+    ) {
+        let ts: Vec<&Tensor> = inputs.iter().collect();
         let (yk, yc) = (kernel(&ts).unwrap(), composite(&ts).unwrap());
         assert!(
             max_abs_diff(&yk, &yc) < tol,
@@ -555,19 +567,13 @@ mod tests {
             max_abs_diff(&yk, &yc)
         );
         let r = var(yk.dims(), 99);
-        let gk = (&yk * r.as_tensor())
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
-        let gc = (&yc * r.as_tensor())
-            .unwrap()
-            .sum_all()
-            .unwrap()
-            .backward()
-            .unwrap();
+        let grads = |y: &Tensor| (y * r.as_tensor()).unwrap().sum_all().unwrap().backward();
+        let (gk, gc) = (grads(&yk).unwrap(), grads(&yc).unwrap());
         for (i, t) in ts.iter().enumerate() {
+            if !t.track_op() {
+                assert!(gk.get(t).is_none(), "input {i} takes no gradient");
+                continue;
+            }
             let (a, b) = (
                 gk.get(t).expect("kernel gradient"),
                 gc.get(t).expect("gradient"),
@@ -753,6 +759,39 @@ mod tests {
             &[q, k],
             |t| kernels::attention_probs(t[0], t[1], None, 0.5),
             composite,
+            1e-5,
+        );
+    }
+
+    #[test]
+    fn backward_products_skip_inputs_without_gradients() {
+        // Past gemm's small-matrix paths (the backward's products fill fresh buffers
+        // without zeroing them first), with inputs that take no gradient, as the patches
+        // of the ViT, a frozen weight and an attention mask do.
+        let constant = |dims: &[usize], seed| var(dims, seed).as_tensor().detach();
+        let (x, w, b) = (var(&[3, 40, 37], 23), var(&[45, 37], 21), var(&[45], 22));
+        let linear = |t: &[&Tensor]| t[0].broadcast_matmul(&t[1].t()?)?.broadcast_add(t[2]);
+        let x_const = constant(&[3, 40, 37], 23);
+        let w_const = constant(&[45, 37], 21);
+        for inputs in [
+            [&x_const, w.as_tensor(), b.as_tensor()],
+            [x.as_tensor(), &w_const, b.as_tensor()],
+            [x.as_tensor(), w.as_tensor(), &constant(&[45], 22)],
+        ] {
+            let inputs = inputs.map(Tensor::clone);
+            let kernel = |t: &[&Tensor]| kernels::linear(t[0], t[1], Some(t[2]));
+            check_inputs(&inputs, kernel, linear, 1e-4);
+        }
+        let (q, k) = (var(&[2, 2, 33, 20], 24), var(&[2, 2, 41, 20], 25));
+        let scores = |t: &[&Tensor]| {
+            let s = (t[0].matmul(&t[1].t()?)? * 0.3)?.broadcast_add(t[2])?;
+            candle_nn::ops::softmax(&s, D::Minus1)
+        };
+        let inputs = [q.as_tensor(), k.as_tensor(), &constant(&[2, 1, 33, 41], 26)];
+        check_inputs(
+            &inputs.map(Tensor::clone),
+            |t| kernels::attention_probs(t[0], t[1], Some(t[2]), 0.3),
+            scores,
             1e-5,
         );
     }

@@ -8,7 +8,8 @@
 //! node, on the (B, H, L, L) score tensors the largest of the step (perf on the
 //! quickstart's training step: this bookkeeping was about a fifth of the time). The forward
 //! passes here call `gemm`, candle's own GEMM, with the bias written into the destination
-//! first; the backward passes are candle matrix products of the saved inputs.
+//! first; the backward passes are gemm products of the saved inputs ([`Product`]), only
+//! for the inputs that take a gradient.
 
 use candle_core::{bail, CpuStorage, CustomOp2, CustomOp3, Layout, Result, Shape, Tensor};
 use gemm::Parallelism;
@@ -23,7 +24,15 @@ struct View<'a> {
     cs: usize,
 }
 
-impl View<'_> {
+impl<'a> View<'a> {
+    /// The same strides from `start` on (no elements where `start` is past the end).
+    fn skip(self, start: usize) -> View<'a> {
+        View {
+            data: self.data.get(start..).unwrap_or(&[]),
+            ..self
+        }
+    }
+
     /// Whether every element of a `rows` x `cols` matrix lies inside `data`.
     fn covers(&self, rows: usize, cols: usize) -> bool {
         rows == 0 || cols == 0 || (rows - 1) * self.rs + (cols - 1) * self.cs < self.data.len()
@@ -43,38 +52,141 @@ fn gemm_into(
     if dst.len() != m * n || !lhs.covers(m, k) || !rhs.covers(k, n) {
         bail!("gemm: operands do not cover an ({m}, {k}) x ({k}, {n}) product");
     }
+    // SAFETY: the checks above keep every index gemm forms inside the three slices, and
+    // `dst` is borrowed mutably, so it aliases neither operand.
+    unsafe { gemm_raw(dst.as_mut_ptr(), (m, n, k), lhs, rhs, scale, accumulate) };
+    Ok(())
+}
+
+/// `scale * lhs_i @ rhs_i` for `batch` products, each (m, k) `lhs_i` and (k, n) `rhs_i`
+/// starting `steps` values after the one before, as one new (batch, m, n) buffer that
+/// gemm writes without a zero-fill first (it only writes a destination it does not read).
+fn gemm_new(
+    batch: usize,
+    (m, n, k): (usize, usize, usize),
+    (lhs, rhs): (View, View),
+    steps: (usize, usize),
+    scale: f32,
+) -> Result<Vec<f32>> {
+    // The last product's operands (the earlier ones start before them).
+    let last = batch.max(1) - 1;
+    if !lhs.skip(last * steps.0).covers(m, k) || !rhs.skip(last * steps.1).covers(k, n) {
+        bail!("gemm: operands do not cover {batch} ({m}, {k}) x ({k}, {n}) products");
+    }
+    if k == 0 {
+        return Ok(vec![0.0; batch * m * n]);
+    }
+    let mut dst = Vec::<f32>::with_capacity(batch * m * n);
+    for i in 0..batch {
+        // SAFETY: the checks above keep every operand index inside `lhs` and `rhs`, the
+        // i-th (m, n) block lies inside `dst`'s capacity, and gemm overwrites all of it
+        // without reading it (`accumulate` false), so `dst` is initialised to its end.
+        unsafe {
+            let out = dst.as_mut_ptr().add(i * m * n);
+            let (lhs, rhs) = (lhs.skip(i * steps.0), rhs.skip(i * steps.1));
+            gemm_raw(out, (m, n, k), lhs, rhs, scale, false);
+        }
+    }
+    // SAFETY: every block was written above.
+    unsafe { dst.set_len(batch * m * n) };
+    Ok(dst)
+}
+
+/// gemm's product on candle's thread count.
+///
+/// # Safety
+/// `dst` points at m * n writable values that alias neither operand (initialised where
+/// `accumulate`), and `lhs` and `rhs` cover (m, k) and (k, n) matrices.
+unsafe fn gemm_raw(
+    dst: *mut f32,
+    (m, n, k): (usize, usize, usize),
+    lhs: View,
+    rhs: View,
+    scale: f32,
+    accumulate: bool,
+) {
     let threads = candle_core::utils::get_num_threads();
     let parallelism = if threads > 1 {
         Parallelism::Rayon(threads)
     } else {
         Parallelism::None
     };
-    // SAFETY: the checks above keep every index gemm forms inside the three slices, and
-    // `dst` is borrowed mutably, so it aliases neither operand.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            dst.as_mut_ptr(),
-            1,
-            n as isize,
-            accumulate,
-            lhs.data.as_ptr(),
-            lhs.cs as isize,
-            lhs.rs as isize,
-            rhs.data.as_ptr(),
-            rhs.cs as isize,
-            rhs.rs as isize,
-            1.0,
-            scale,
-            false,
-            false,
-            false,
-            parallelism,
-        );
+    gemm::gemm(
+        m,
+        n,
+        k,
+        dst,
+        1,
+        n as isize,
+        accumulate,
+        lhs.data.as_ptr(),
+        lhs.cs as isize,
+        lhs.rs as isize,
+        rhs.data.as_ptr(),
+        rhs.cs as isize,
+        rhs.rs as isize,
+        1.0,
+        scale,
+        false,
+        false,
+        false,
+        parallelism,
+    );
+}
+
+/// The matrix products of the backward passes: `scale * a @ b`, or (`a_t`) `scale * a^T @
+/// b`, over the last two dimensions of `a` and `b`, which share their leading (batch)
+/// dimensions. A kernel without a backward; candle's `matmul` would zero-fill its output
+/// first, and the scale would be one more pass.
+#[derive(Clone, Copy)]
+struct Product {
+    a_t: bool,
+    scale: f32,
+}
+
+/// [`Product`] of `a` and `b`.
+fn product(a: &Tensor, b: &Tensor, a_t: bool, scale: f32) -> Result<Tensor> {
+    a.contiguous()?
+        .apply_op2_no_bwd(&b.contiguous()?, &Product { a_t, scale })
+}
+
+impl CustomOp2 for Product {
+    fn name(&self) -> &'static str {
+        "avavla-product"
     }
-    Ok(())
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+    ) -> Result<(CpuStorage, Shape)> {
+        let (a, b) = (data(s1, l1, self.name())?, data(s2, l2, self.name())?);
+        let (da, db) = (l1.dims(), l2.dims());
+        let fits = da.len() >= 2 && da.len() == db.len();
+        let (lead, &[r, c]) = da.split_at(da.len().saturating_sub(2)) else {
+            bail!("{}: expects matrices, got {da:?}", self.name());
+        };
+        let (m, k) = if self.a_t { (c, r) } else { (r, c) };
+        if !fits || lead != &db[..lead.len()] || db[lead.len()] != k {
+            bail!("{}: {da:?} and {db:?} do not fit", self.name());
+        }
+        let n = db[lead.len() + 1];
+        let lhs = View {
+            data: a,
+            rs: if self.a_t { 1 } else { c },
+            cs: if self.a_t { c } else { 1 },
+        };
+        let rhs = View {
+            data: b,
+            rs: n,
+            cs: 1,
+        };
+        let batch = lead.iter().product();
+        let y = gemm_new(batch, (m, n, k), (lhs, rhs), (r * c, k * n), self.scale)?;
+        Ok(out(y, &Shape::from([lead, &[m, n]].concat())))
+    }
 }
 
 // ---------------------------------------------------------------- linear
@@ -147,14 +259,22 @@ impl LinearOp {
     }
 
     /// (dx, dw) = (g W, g^T x) over the rows, outside the graph (as every backward pass
-    /// here); also g as (rows, out), for the bias's gradient.
-    fn grads(x: &Tensor, w: &Tensor, g: &Tensor) -> Result<(Tensor, Tensor, Tensor)> {
+    /// here), each only where its input is tracked (PyTorch's autograd computes no
+    /// gradient for an input that needs none either: the patches, a frozen weight); also
+    /// g as (rows, out), for the bias's gradient.
+    fn grads(x: &Tensor, w: &Tensor, g: &Tensor) -> Result<Grads3> {
         let (outputs, inputs) = w.dims2()?;
         let rows = x.elem_count() / inputs.max(1);
-        let x2 = x.detach().reshape((rows, inputs))?;
-        let g = g.detach().contiguous()?.reshape((rows, outputs))?;
-        let dx = g.matmul(&w.detach())?.reshape(x.shape())?;
-        Ok((dx, g.t()?.matmul(&x2)?, g))
+        let g = g.contiguous()?.reshape((rows, outputs))?;
+        let dx = match x.track_op() {
+            true => Some(product(&g, w, false, 1.0)?.reshape(x.shape())?),
+            false => None,
+        };
+        let dw = match w.track_op() {
+            true => Some(product(&g, &x.reshape((rows, inputs))?, true, 1.0)?),
+            false => None,
+        };
+        Ok((dx, dw, g))
     }
 }
 
@@ -182,7 +302,7 @@ impl CustomOp2 for LinearOp {
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let (dx, dw, _) = Self::grads(x, w, g)?;
-        Ok((Some(dx), Some(dw)))
+        Ok((dx, dw))
     }
 }
 
@@ -215,11 +335,14 @@ impl CustomOp3 for LinearOp {
         let (dx, dw, g) = Self::grads(x, w, g)?;
         // db, the sum of g's rows, by the broadcast kernel (candle's sum over dimension 0
         // walks the rows element by element: 8 % of the training step in perf).
-        let db = g.apply_op2_no_bwd(
-            &g,
-            &Backward::BroadcastOperand(Broadcast::new(g.shape(), b.shape(), false)?),
-        )?;
-        Ok((Some(dx), Some(dw), Some(db)))
+        let db = match b.track_op() {
+            true => Some(g.apply_op2_no_bwd(
+                &g,
+                &Backward::BroadcastOperand(Broadcast::new(g.shape(), b.shape(), false)?),
+            )?),
+            false => None,
+        };
+        Ok((dx, dw, db))
     }
 }
 
@@ -307,16 +430,24 @@ impl Scores {
     }
 
     /// (dq, dk, ds) from the probabilities `p` and their gradient `g`, where ds is the
-    /// gradient of the scores before the scale (the bias's, before its broadcast).
-    fn grads(&self, q: &Tensor, k: &Tensor, p: &Tensor, g: &Tensor) -> Result<[Tensor; 3]> {
-        let (q, k) = (q.detach(), k.detach());
+    /// gradient of the scores before the scale (the bias's, before its broadcast); dq and
+    /// dk only where q and k are tracked.
+    fn grads(&self, q: &Tensor, k: &Tensor, p: &Tensor, g: &Tensor) -> Result<Grads3> {
         let ds = p.apply_op2_no_bwd(&g.contiguous()?, &Backward::Softmax)?;
-        let scale = f64::from(self.scale);
-        let dq = (ds.matmul(&k)? * scale)?;
-        let dk = (ds.transpose(2, 3)?.matmul(&q)? * scale)?;
-        Ok([dq, dk, ds])
+        let dq = match q.track_op() {
+            true => Some(product(&ds, k, false, self.scale)?),
+            false => None,
+        };
+        let dk = match k.track_op() {
+            true => Some(product(&ds, q, true, self.scale)?),
+            false => None,
+        };
+        Ok((dq, dk, ds))
     }
 }
+
+/// Gradients of the first two inputs of a node (`None`: not asked for) and one more.
+type Grads3 = (Option<Tensor>, Option<Tensor>, Tensor);
 
 impl CustomOp2 for Scores {
     fn name(&self) -> &'static str {
@@ -341,8 +472,8 @@ impl CustomOp2 for Scores {
         p: &Tensor,
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>)> {
-        let [dq, dk, _] = self.grads(q, k, p, g)?;
-        Ok((Some(dq), Some(dk)))
+        let (dq, dk, _) = self.grads(q, k, p, g)?;
+        Ok((dq, dk))
     }
 }
 
@@ -372,9 +503,14 @@ impl CustomOp3 for Scores {
         p: &Tensor,
         g: &Tensor,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let [dq, dk, ds] = self.grads(q, k, p, g)?;
-        let reduce = Backward::BroadcastOperand(Broadcast::new(ds.shape(), bias.shape(), false)?);
-        let dbias = ds.apply_op2_no_bwd(&ds, &reduce)?;
-        Ok((Some(dq), Some(dk), Some(dbias)))
+        let (dq, dk, ds) = self.grads(q, k, p, g)?;
+        let dbias = match bias.track_op() {
+            true => {
+                let reduce = Broadcast::new(ds.shape(), bias.shape(), false)?;
+                Some(ds.apply_op2_no_bwd(&ds, &Backward::BroadcastOperand(reduce))?)
+            }
+            false => None,
+        };
+        Ok((dq, dk, dbias))
     }
 }
