@@ -79,6 +79,15 @@ for p in presets:
         print(f"| {p} | {name} | {rust[0]['gflops_per_step']:.3f} | {med(ms(rust)):.2f} | "
               f"{med(ms(torch)):.2f} | {ratio(zip(ms(rust), ms(torch)))} |")
 print()
+for kind, label in [("", "one episode"), ("_batch", "batch of 8")]:
+    for p in presets:
+        sides = [[json.load(open(f"{work}/{side}{kind}_{p}_{r}.json"))["ava_over_oft"] for r in rounds]
+                 for side in ("rust", "torch")]
+        print(f"AVA over OFT, {p}, {label} (the rows taking turns in one process; median "
+              f"[range] of the rounds): avavla {med(sides[0]):.3f}x [{min(sides[0]):.3f}-"
+              f"{max(sides[0]):.3f}], PyTorch {med(sides[1]):.3f}x [{min(sides[1]):.3f}-"
+              f"{max(sides[1]):.3f}]")
+print()
 print("| preset | batch of 8 episodes | avavla ms | PyTorch ms | ratio | avavla episode-steps/s per core | PyTorch |")
 print("|---|---|---|---|---|---|---|")
 for p in presets:

@@ -14,7 +14,8 @@ FLOPs are counted like `ops::matmul` (2*m*n*k for every matrix product, from the
 actually run), so `gflops_per_step` must equal the Rust bench's per row: that checks the
 replica. Rows: AVA on at prune 0 / 0.5 / 0.7 / 0.9, then the OFT baseline (AVA and
 state-init off); one observation per step, median over `--iters` after warm-up, under
-`torch.inference_mode()`. A training row follows: forward + backward + AdamW over a TBPTT
+`torch.inference_mode()`; the rows take turns, one step each per round, as in `avavla
+bench`, and AVA over OFT is the median of the rounds' ratios. A training row follows: forward + backward + AdamW over a TBPTT
 window (`crates/avavla-train/src/loss.rs`, `run_window`: r carried across steps, detached
 every `--detach-after` steps, one backward per gradient segment).
 
@@ -527,36 +528,49 @@ def policy_step(model, obs, r_prev, prune_ratio):
     return (r if r is not None else r_prev), seq_len
 
 
-def measure_step(model, obs, ratio, iters, warmup=3):
-    """bench::measure_step: median latency and FLOPs of one step (state carried)."""
-    cfg = model.cfg
-    batch = obs["proprio"].shape[0]
-    r = torch.zeros(batch, cfg["action_tokens"], cfg["llm"]["hidden"])
-    for _ in range(warmup):
-        r, _ = policy_step(model, obs, r, ratio)
-    times = []
-    for _ in range(max(iters, 1)):
+class StepTimer:
+    """bench::StepTimer: one row's steps (state carried), timed one at a time."""
+
+    def __init__(self, model, obs, ratio, warmup=3):
+        self.model, self.obs, self.ratio, self.times = model, obs, ratio, []
+        batch = obs["proprio"].shape[0]
+        self.r = torch.zeros(batch, model.cfg["action_tokens"], model.cfg["llm"]["hidden"])
+        for _ in range(warmup):
+            self.r, _ = policy_step(model, obs, self.r, ratio)
+
+    def step(self):
         f0, t0 = FLOPS[0], time.perf_counter()
-        r, seq_len = policy_step(model, obs, r, ratio)
-        times.append(time.perf_counter() - t0)
-        flops = FLOPS[0] - f0
-    ms = statistics.median(times) * 1e3
-    gflops = flops / 1e9
-    return {"batch": batch, "ava": cfg["use_ava"], "prune_ratio": ratio, "seq_len": seq_len,
-            "gflops_per_step": gflops, "step_ms_median": ms, "achieved_gflops": gflops / (ms / 1e3),
-            "step_ms_min": min(times) * 1e3}
+        self.r, self.seq_len = policy_step(self.model, self.obs, self.r, self.ratio)
+        self.times.append(time.perf_counter() - t0)
+        self.flops = FLOPS[0] - f0
+
+    def row(self):
+        ms = statistics.median(self.times) * 1e3
+        gflops = self.flops / 1e9
+        return {"batch": self.obs["proprio"].shape[0], "ava": self.model.cfg["use_ava"],
+                "prune_ratio": self.ratio, "seq_len": self.seq_len,
+                "gflops_per_step": gflops, "step_ms_median": ms,
+                "achieved_gflops": gflops / (ms / 1e3), "step_ms_min": min(self.times) * 1e3}
 
 
 def bench_rows(preset, iters, batch=1):
-    rows, params = [], None
+    """bench::run: both models built, then rounds of one step per row (the rows take
+    turns, so that they share the machine's drift). Returns (rows, parameters, AVA over
+    OFT: the median of the rounds' ratios of the unpruned AVA step to the OFT step)."""
     obs = random_observation(load_config(preset), torch.Generator().manual_seed(0), batch)
-    for ava, ratios in ((True, PRUNE_RATIOS), (False, PRUNE_RATIOS[:1])):
+    models = []
+    for ava in (True, False):
         torch.manual_seed(0)
-        model = Vla(load_config(preset, use_ava=ava, state_init=ava)).eval()
-        params = params or sum(p.numel() for p in model.parameters())
-        with torch.inference_mode():
-            rows.extend(measure_step(model, obs, ratio, iters) for ratio in ratios)
-    return rows, params
+        models.append(Vla(load_config(preset, use_ava=ava, state_init=ava)).eval())
+    params = sum(p.numel() for p in models[0].parameters())
+    with torch.inference_mode():
+        timers = [StepTimer(models[0], obs, r) for r in PRUNE_RATIOS]
+        timers.append(StepTimer(models[1], obs, PRUNE_RATIOS[0]))
+        for _ in range(max(iters, 1)):
+            for timer in timers:
+                timer.step()
+    ava_over_oft = statistics.median(a / o for a, o in zip(timers[0].times, timers[-1].times))
+    return [t.row() for t in timers], params, ava_over_oft
 
 
 # ---------------------------------------------------------------- training row --------
@@ -650,10 +664,10 @@ def main():
     torch.set_num_interop_threads(1)
     USE_SDPA[0] = args.sdpa
 
-    rows, params = bench_rows(args.preset, args.iters, args.policy_batch)
+    rows, params, ava_over_oft = bench_rows(args.preset, args.iters, args.policy_batch)
     report = {"preset": args.preset, "params": params, "threads": args.threads,
               "torch": torch.__version__, "attention": "sdpa" if args.sdpa else "explicit",
-              "rows": rows}
+              "ava_over_oft": ava_over_oft, "rows": rows}
     if args.train_iters > 0:
         report["train"] = train_row(
             args.train_preset, args.window, args.batch, args.detach_after, args.train_iters
@@ -662,7 +676,8 @@ def main():
         print(json.dumps(report))
         return
     print(f"preset {args.preset} (torch {torch.__version__}, {args.threads} threads, "
-          f"{report['attention']} attention, {params} parameters)")
+          f"{report['attention']} attention, {params} parameters; AVA over OFT "
+          f"{ava_over_oft:.3f}x, the rows taking turns)")
     print(f"{'ava':>5} {'prune':>6} {'seq_len':>8} {'GFLOP/step':>12} {'step ms':>12} "
           f"{'GFLOP/s':>10}")
     for r in rows:

@@ -5,6 +5,10 @@
 //! FLOPs are those of the matrix products actually run (counted by `ops::matmul` from the
 //! operand shapes), so pruned rows report the work they really did. Models are randomly
 //! initialised: latency does not depend on the weights' values.
+//!
+//! The rows take turns, one step each per round, so that they share the machine's drift
+//! (a shared VM's speed moves by tens of percent from one minute to the next): their
+//! ratios, AVA over OFT among them, compare like for like.
 
 use std::time::Instant;
 
@@ -41,6 +45,8 @@ pub struct BenchReport {
     /// Whether the models kept their linear weights packed for the inference product
     /// (`ops::kernels::PackedWeight`: AVX2 + FMA without AVX-512).
     pub packed_weights: bool,
+    /// The unpruned AVA step's time over the OFT step's: the median of the rounds' ratios.
+    pub ava_over_oft: f64,
     pub rows: Vec<BenchRow>,
 }
 
@@ -95,6 +101,63 @@ pub fn gemm_gflops(m: usize, k: usize, n: usize, iters: usize, dev: &Device) -> 
     Ok(2.0 * (m * k * n) as f64 / median(times) / 1e9)
 }
 
+/// One row's timing: a model stepping its episodes (one each, stepped together) at one
+/// prune ratio, the recurrent state carried from step to step.
+struct StepTimer<'a> {
+    model: &'a VlaModel,
+    obs: &'a [Observation],
+    opts: StepOptions,
+    state: Vec<EpisodeState>,
+    times: Vec<f64>,
+    flops: u64,
+    seq_len: usize,
+}
+
+impl<'a> StepTimer<'a> {
+    /// After one warm-up step, which also moves the state off zero as in a running episode.
+    fn new(model: &'a VlaModel, obs: &'a [Observation], ratio: f64) -> Result<Self> {
+        let opts = StepOptions { prune_ratio: ratio };
+        let mut state = vec![EpisodeState::default(); obs.len()];
+        model.step_batch(obs, &mut state, &opts)?;
+        Ok(Self {
+            model,
+            obs,
+            opts,
+            state,
+            times: Vec::new(),
+            flops: 0,
+            seq_len: 0,
+        })
+    }
+
+    /// Times one step.
+    fn step(&mut self) -> Result<()> {
+        let f0 = ops::flops_so_far();
+        let t = Instant::now();
+        let out = self
+            .model
+            .step_batch(self.obs, &mut self.state, &self.opts)?;
+        self.times.push(t.elapsed().as_secs_f64());
+        self.flops = ops::flops_so_far() - f0;
+        self.seq_len = out[0].seq_len;
+        Ok(())
+    }
+
+    fn row(&self) -> BenchRow {
+        let ms = median(self.times.clone()) * 1e3;
+        let gflops = self.flops as f64 / 1e9;
+        BenchRow {
+            batch: self.obs.len(),
+            ava: self.model.config().use_ava,
+            prune_ratio: self.opts.prune_ratio,
+            seq_len: self.seq_len,
+            gflops_per_step: gflops,
+            step_ms_median: ms,
+            achieved_gflops: gflops / (ms / 1e3),
+        }
+    }
+}
+
 /// Median latency and FLOPs of one policy step of `model` on the episodes of `obs` (one
 /// each, stepped together) at `ratio`, after one warm-up step.
 pub fn measure_step(
@@ -103,41 +166,21 @@ pub fn measure_step(
     ratio: f64,
     iters: usize,
 ) -> Result<BenchRow> {
-    let opts = StepOptions { prune_ratio: ratio };
-    let mut state = vec![EpisodeState::default(); obs.len()];
-    // Warm-up; it also moves the recurrent state off zero as in a running episode.
-    model.step_batch(obs, &mut state, &opts)?;
-    let mut times = Vec::with_capacity(iters);
-    let mut flops = 0;
-    let mut seq_len = 0;
+    let mut timer = StepTimer::new(model, obs, ratio)?;
     for _ in 0..iters.max(1) {
-        let f0 = ops::flops_so_far();
-        let t = Instant::now();
-        let out = model.step_batch(obs, &mut state, &opts)?;
-        times.push(t.elapsed().as_secs_f64());
-        flops = ops::flops_so_far() - f0;
-        seq_len = out[0].seq_len;
+        timer.step()?;
     }
-    let ms = median(times) * 1e3;
-    let gflops = flops as f64 / 1e9;
-    Ok(BenchRow {
-        batch: obs.len(),
-        ava: model.config().use_ava,
-        prune_ratio: ratio,
-        seq_len,
-        gflops_per_step: gflops,
-        step_ms_median: ms,
-        achieved_gflops: gflops / (ms / 1e3),
-    })
+    Ok(timer.row())
 }
 
-/// Runs the benchmark for `cfg` (whose `use_ava` / `state_init` are overridden per row);
-/// `on_row` sees each row as soon as it is measured.
+/// Runs the benchmark for `cfg` (whose `use_ava` / `state_init` are overridden per row):
+/// every row's model built first, then `opts.iters` rounds of one step per row, each
+/// reported to `on_round` (rounds done, of how many) as it ends.
 pub fn run(
     cfg: &VlaConfig,
     tokenizer: &PromptTokenizer,
     opts: BenchOptions,
-    mut on_row: impl FnMut(&BenchRow),
+    mut on_round: impl FnMut(usize, usize),
 ) -> Result<BenchReport> {
     let dev = &opts.device;
     let mut full = cfg.clone();
@@ -150,20 +193,36 @@ pub fn run(
     let obs: Vec<Observation> = (0..opts.batch.max(1) as u64)
         .map(|seed| random_observation(cfg, seed))
         .collect();
-    let mut rows = Vec::new();
-    let mut seq_len = 0;
-    for (ava, ratios) in [(true, &PRUNE_RATIOS[..]), (false, &PRUNE_RATIOS[..1])] {
+    let mut models = Vec::new();
+    for ava in [true, false] {
         let mut variant = full.clone();
         variant.use_ava = ava;
         variant.state_init = ava;
-        let model = VlaModel::random(&variant, tokenizer.clone(), 0, dev)?;
-        for &ratio in ratios {
-            let row = measure_step(&model, &obs, ratio, opts.iters)?;
-            seq_len = seq_len.max(row.seq_len);
-            on_row(&row);
-            rows.push(row);
-        }
+        models.push(VlaModel::random(&variant, tokenizer.clone(), 0, dev)?);
     }
+    let (ava, oft) = (&models[0], &models[1]);
+    let mut timers = Vec::new();
+    for (model, &ratio) in PRUNE_RATIOS.iter().map(|r| (ava, r)).chain([(oft, &0.0)]) {
+        timers.push(StepTimer::new(model, &obs, ratio)?);
+    }
+    let rounds = opts.iters.max(1);
+    for round in 1..=rounds {
+        for timer in &mut timers {
+            timer.step()?;
+        }
+        on_round(round, rounds);
+    }
+    let rows: Vec<BenchRow> = timers.iter().map(StepTimer::row).collect();
+    // AVA (unpruned) over OFT, round by round: the steps of a round ran a moment apart.
+    let (ava_times, oft_times) = (&timers[0].times, &timers[timers.len() - 1].times);
+    let ava_over_oft = median(
+        ava_times
+            .iter()
+            .zip(oft_times)
+            .map(|(a, o)| a / o)
+            .collect(),
+    );
+    let seq_len = rows.iter().map(|r| r.seq_len).max().unwrap_or(0);
     let gemm_peak_gflops = gemm_gflops(
         seq_len.max(256),
         cfg.llm.hidden,
@@ -176,6 +235,7 @@ pub fn run(
         params,
         gemm_peak_gflops,
         packed_weights: ops::kernels::packs_weights() && dev.is_cpu(),
+        ava_over_oft,
         rows,
     })
 }

@@ -104,7 +104,8 @@ pub struct BenchArgs {
     /// Print one JSON object instead of a table.
     #[arg(long)]
     json: bool,
-    /// Timed steps per row (after one warm-up step); the median is reported.
+    /// Timed steps per row (after one warm-up step; the rows take turns, one step each);
+    /// the median is reported.
     #[arg(long, default_value_t = 5)]
     iters: usize,
     /// Episodes stepped together in each row (the server's dynamic batch; 1: one policy
@@ -137,15 +138,15 @@ pub fn bench(args: BenchArgs) -> anyhow::Result<()> {
             r.ava, r.prune_ratio, r.seq_len, r.gflops_per_step, r.step_ms_median, r.achieved_gflops
         )
     };
-    if !args.json {
-        println!(
-            "preset {} ({} threads, {} episode(s) per step)",
-            cfg.name,
-            candle_core::utils::get_num_threads(),
-            args.batch.max(1)
-        );
-        println!("{header}");
-    }
+    // The models are built first, then the rows take turns step by step.
+    let bar = match args.json {
+        true => indicatif::ProgressBar::hidden(),
+        false => indicatif::ProgressBar::new(args.iters.max(1) as u64).with_style(
+            indicatif::ProgressStyle::with_template(
+                "bench {bar:30} {pos}/{len} rounds (a step of every row each) eta {eta}",
+            )?,
+        ),
+    };
     let report = bench::run(
         &cfg,
         &tokenizer,
@@ -154,19 +155,28 @@ pub fn bench(args: BenchArgs) -> anyhow::Result<()> {
             batch: args.batch,
             device: device(),
         },
-        |row| {
-            if !args.json {
-                println!("{}", line(row));
-            }
-        },
+        |done, _| bar.set_position(done as u64),
     )?;
+    bar.finish_and_clear();
+    if !args.json {
+        println!(
+            "preset {} ({} threads, {} episode(s) per step)",
+            cfg.name,
+            candle_core::utils::get_num_threads(),
+            args.batch.max(1)
+        );
+        println!("{header}");
+        report.rows.iter().for_each(|row| println!("{}", line(row)));
+    }
     if args.json {
         println!("{}", serde_json::to_string(&report)?);
     } else {
         println!(
-            "parameters {} ({}); f32 GEMM peak {:.1} GFLOP/s; linear weights {}",
+            "parameters {} ({}); AVA over OFT {:.3}x (the rows took turns, one step each); \
+             f32 GEMM peak {:.1} GFLOP/s; linear weights {}",
             human(report.params),
             report.params,
+            report.ava_over_oft,
             report.gemm_peak_gflops,
             match report.packed_weights {
                 true => "packed once (AVX2 + FMA)",

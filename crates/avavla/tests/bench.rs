@@ -35,6 +35,7 @@ fn bench_json_has_the_rows_side_by_side_reads() {
     assert_eq!(report["preset"], "tiny");
     assert!(report["gemm_peak_gflops"].as_f64().unwrap() > 0.0);
     assert!(report["packed_weights"].is_boolean());
+    assert!(report["ava_over_oft"].as_f64().unwrap() > 0.0);
     let rows = report["rows"].as_array().expect("rows");
     let key = |r: &Value| {
         (
