@@ -80,16 +80,26 @@ pub fn parameter_shapes(cfg: &VlaConfig) -> Result<ParamSpecs> {
     Ok(specs)
 }
 
-/// Creates parameters as trainable `Var`s in a `VarMap`, each drawn from an RNG seeded by
-/// (seed, parameter name).
+/// Creates parameters as trainable `Var`s in a `VarMap` (or, [`SeededInit::plain`], as
+/// plain tensors), each drawn from an RNG seeded by (seed, parameter name).
 pub struct SeededInit {
-    varmap: VarMap,
+    varmap: Option<VarMap>,
     seed: u64,
 }
 
 impl SeededInit {
     pub fn new(varmap: VarMap, seed: u64) -> Self {
-        Self { varmap, seed }
+        Self {
+            varmap: Some(varmap),
+            seed,
+        }
+    }
+
+    /// The same values as plain tensors, drawn as the model asks for them and held by
+    /// nothing but the model: an inference model of random weights without a second copy
+    /// of them in a `VarMap` (1.22 B parameters at the qwen2.5-0.5b preset).
+    pub fn plain(seed: u64) -> Self {
+        Self { varmap: None, seed }
     }
 
     fn draw(
@@ -99,6 +109,9 @@ impl SeededInit {
         init: Init,
         dev: &Device,
     ) -> candle_core::Result<Tensor> {
+        if let Some(table) = position_table(name, shape, dev)? {
+            return Ok(table);
+        }
         let n = shape.elem_count();
         let mut hasher = std::hash::DefaultHasher::new();
         hasher.write_u64(self.seed);
@@ -124,6 +137,22 @@ impl SeededInit {
     }
 }
 
+/// The ViTs' learned `pos_embed` (1, N, d) over an n x n patch grid starts as the 2-D
+/// sin-cos table (as MAE initialises it) instead of noise: a model trained from scratch
+/// then knows from step 0 where each patch lies, which the actions depend on.
+fn position_table(name: &str, shape: &Shape, dev: &Device) -> candle_core::Result<Option<Tensor>> {
+    let &[1, n, d] = shape.dims() else {
+        return Ok(None);
+    };
+    let grid = (n as f64).sqrt().round() as usize;
+    if !name.ends_with(".pos_embed") || grid * grid != n {
+        return Ok(None);
+    }
+    let table = crate::ava::sincos_2d(grid, 1, d, crate::ava::SinCos::Halves, dev)
+        .map_err(|e| candle_core::Error::Msg(format!("{name}: {e}")))?;
+    Ok(Some(table.unsqueeze(0)?))
+}
+
 impl SimpleBackend for SeededInit {
     fn get(
         &self,
@@ -133,7 +162,10 @@ impl SimpleBackend for SeededInit {
         dtype: DType,
         dev: &Device,
     ) -> candle_core::Result<Tensor> {
-        let mut data = self.varmap.data().lock().expect("varmap lock");
+        let Some(varmap) = &self.varmap else {
+            return self.draw(&s, name, h, dev)?.to_dtype(dtype);
+        };
+        let mut data = varmap.data().lock().expect("varmap lock");
         if let Some(var) = data.get(name) {
             if var.shape() != &s {
                 candle_core::bail!("{name}: shape {:?} requested, {:?} stored", s, var.shape());
@@ -146,18 +178,17 @@ impl SimpleBackend for SeededInit {
         Ok(tensor)
     }
     fn get_unchecked(&self, name: &str, _: DType, _: &Device) -> candle_core::Result<Tensor> {
-        let data = self.varmap.data().lock().expect("varmap lock");
-        match data.get(name) {
-            Some(v) => Ok(v.as_tensor().clone()),
-            None => candle_core::bail!("{name} not initialised"),
-        }
+        let var = self.varmap.as_ref().and_then(|varmap| {
+            let data = varmap.data().lock().expect("varmap lock");
+            data.get(name).map(|v| v.as_tensor().clone())
+        });
+        var.ok_or_else(|| candle_core::Error::Msg(format!("{name} not initialised")))
     }
     fn contains_tensor(&self, name: &str) -> bool {
-        self.varmap
-            .data()
-            .lock()
-            .expect("varmap lock")
-            .contains_key(name)
+        self.varmap.as_ref().is_some_and(|varmap| {
+            let data = varmap.data().lock().expect("varmap lock");
+            data.contains_key(name)
+        })
     }
 }
 
@@ -176,27 +207,21 @@ pub fn init_model(
         dev.clone(),
     );
     let vla = Vla::new(vb, cfg, special_tokens(tokenizer))?;
-    init_position_embeddings(&varmap, dev)?;
     Ok((vla, varmap))
 }
 
-/// The ViTs' learned `pos_embed` (1, N, d) over an n x n patch grid starts as the 2-D
-/// sin-cos table (as MAE initialises it) instead of noise: a model trained from scratch
-/// then knows from step 0 where each patch lies, which the actions depend on. `Var::set`
-/// writes in place, so the modules built above see the new values.
-fn init_position_embeddings(varmap: &VarMap, dev: &Device) -> Result<()> {
-    let data = varmap.data().lock().unwrap_or_else(|p| p.into_inner());
-    for (name, var) in data.iter() {
-        let &[1, n, d] = var.dims() else { continue };
-        let grid = (n as f64).sqrt().round() as usize;
-        if !name.ends_with(".pos_embed") || grid * grid != n {
-            continue;
-        }
-        let table =
-            crate::ava::sincos_2d(grid, 1, d, crate::ava::SinCos::Halves, dev)?.unsqueeze(0)?;
-        var.set(&table)?;
-    }
-    Ok(())
+/// A model of the same random weights as [`init_model`]'s, as plain tensors that autodiff
+/// does not track ([`SeededInit::plain`]).
+pub fn random_model(
+    cfg: &VlaConfig,
+    tokenizer: &PromptTokenizer,
+    seed: u64,
+    dev: &Device,
+) -> Result<Vla> {
+    check_vocab(cfg, tokenizer)?;
+    let backend = Box::new(SeededInit::plain(seed));
+    let vb = VarBuilder::from_backend(backend, DType::F32, dev.clone());
+    Ok(Vla::new(vb, cfg, special_tokens(tokenizer))?)
 }
 
 /// An inference copy of parameters held in a `VarMap`: plain tensors (sharing storage)

@@ -138,10 +138,8 @@ impl VlaModel {
         seed: u64,
         device: &Device,
     ) -> Result<Self> {
-        let (_, varmap) = checkpoint::init_model(cfg, &tokenizer, seed, device)?;
-        let vla = ops::with_packed_weights(|| {
-            checkpoint::frozen_model(cfg, &varmap, &tokenizer, device)
-        })?;
+        let vla =
+            ops::with_packed_weights(|| checkpoint::random_model(cfg, &tokenizer, seed, device))?;
         Ok(Self::new(cfg.clone(), vla, tokenizer, device.clone()))
     }
 

@@ -4,6 +4,7 @@ mod common;
 
 use std::sync::Arc;
 
+use avavla_model::ava::{sincos_2d, SinCos};
 use avavla_model::checkpoint::{
     frozen_model, init_model, parameter_shapes, save_checkpoint, varmap_tensors,
 };
@@ -399,6 +400,36 @@ fn checkpoint_round_trip_is_bit_exact() {
     let mut p2 = Policy::new(Arc::new(loaded));
     for _ in 0..2 {
         assert_eq!(p1.step(&obs).unwrap(), p2.step(&obs).unwrap());
+    }
+}
+
+#[test]
+fn a_random_model_has_the_initialised_weights_without_a_varmap() {
+    // `VlaModel::random` draws each weight as the model asks for it, held by nothing but
+    // the model; the values are `init_model`'s, the ViTs' sin-cos position tables among
+    // them.
+    let cfg = tiny_config(true, true);
+    let tok = tokenizer();
+    let (_, varmap) = init_model(&cfg, &tok, 9, &Device::Cpu).unwrap();
+    let vla = ops::with_packed_weights(|| frozen_model(&cfg, &varmap, &tok, &Device::Cpu)).unwrap();
+    let from_varmap = Arc::new(VlaModel::new(cfg.clone(), vla, tok, Device::Cpu));
+    let obs = observation(&cfg, 2, "pick the yellow cup");
+    let (mut p1, mut p2) = (Policy::new(from_varmap), Policy::new(build(&cfg, 9)));
+    for _ in 0..2 {
+        assert_eq!(p1.step(&obs).unwrap(), p2.step(&obs).unwrap());
+    }
+    let tensors = varmap_tensors(&varmap);
+    let tables: Vec<_> = tensors
+        .iter()
+        .filter(|(name, _)| name.ends_with(".pos_embed"))
+        .collect();
+    assert_eq!(tables.len(), cfg.vision.len(), "one table per ViT branch");
+    for (name, t) in tables {
+        let (_, n, d) = t.dims3().unwrap();
+        let grid = (n as f64).sqrt() as usize;
+        let table = sincos_2d(grid, 1, d, SinCos::Halves, &Device::Cpu).unwrap();
+        let diff = max_tensor_diff(&t.squeeze(0).unwrap(), &table);
+        assert_eq!(diff, 0.0, "{name} is not the sin-cos table");
     }
 }
 
