@@ -11,7 +11,8 @@
 //! - [`ShapeRecorder`] lists names and shapes without allocating (dry runs of 7B models,
 //!   and the expected-tensor list the loader validates a file against);
 //! - [`SeededInit`] creates trainable `Var`s with a per-name seeded RNG (reproducible
-//!   `init --seed`, independent of construction order);
+//!   `init --seed`, independent of construction order), or the same values as plain
+//!   tensors for an inference model of random weights ([`random_model`]);
 //! - the safetensors file itself (memory-mapped) for inference.
 
 use std::collections::{BTreeMap, HashMap};
