@@ -175,12 +175,12 @@ pub fn measure_step(
 
 /// Runs the benchmark for `cfg` (whose `use_ava` / `state_init` are overridden per row):
 /// every row's model built first, then `opts.iters` rounds of one step per row, each
-/// reported to `on_round` (rounds done, of how many) as it ends.
+/// reported to `on_round` (the rounds done) as it ends.
 pub fn run(
     cfg: &VlaConfig,
     tokenizer: &PromptTokenizer,
     opts: BenchOptions,
-    mut on_round: impl FnMut(usize, usize),
+    mut on_round: impl FnMut(usize),
 ) -> Result<BenchReport> {
     let dev = &opts.device;
     let mut full = cfg.clone();
@@ -205,12 +205,11 @@ pub fn run(
     for (model, &ratio) in PRUNE_RATIOS.iter().map(|r| (ava, r)).chain([(oft, &0.0)]) {
         timers.push(StepTimer::new(model, &obs, ratio)?);
     }
-    let rounds = opts.iters.max(1);
-    for round in 1..=rounds {
+    for round in 1..=opts.iters.max(1) {
         for timer in &mut timers {
             timer.step()?;
         }
-        on_round(round, rounds);
+        on_round(round);
     }
     let rows: Vec<BenchRow> = timers.iter().map(StepTimer::row).collect();
     // AVA (unpruned) over OFT, round by round: the steps of a round ran a moment apart.

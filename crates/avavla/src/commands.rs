@@ -155,7 +155,7 @@ pub fn bench(args: BenchArgs) -> anyhow::Result<()> {
             batch: args.batch,
             device: device(),
         },
-        |done, _| bar.set_position(done as u64),
+        |done| bar.set_position(done as u64),
     )?;
     bar.finish_and_clear();
     if !args.json {
