@@ -366,20 +366,25 @@ fn batched_step_equals_per_episode_steps() {
     }
 }
 
+/// The tiny full model's initial weights (seed 9) in a VarMap, and an inference model of
+/// them built the way `VlaModel::load` builds (weights packed where this CPU packs them).
+fn initialised_model() -> (VarMap, Arc<VlaModel>) {
+    let (cfg, tok) = (tiny_config(true, true), tokenizer());
+    let (_, varmap) = init_model(&cfg, &tok, 9, &Device::Cpu).unwrap();
+    let vla = ops::with_packed_weights(|| frozen_model(&cfg, &varmap, &tok, &Device::Cpu)).unwrap();
+    (varmap, Arc::new(VlaModel::new(cfg, vla, tok, Device::Cpu)))
+}
+
 #[test]
 fn checkpoint_round_trip_is_bit_exact() {
-    let cfg = tiny_config(true, true);
-    let tok = tokenizer();
-    let (_, varmap) = init_model(&cfg, &tok, 9, &Device::Cpu).unwrap();
-    // Built the way `VlaModel::load` builds (weights packed where this CPU packs them).
-    let vla = ops::with_packed_weights(|| frozen_model(&cfg, &varmap, &tok, &Device::Cpu)).unwrap();
+    let (varmap, original) = initialised_model();
+    let (cfg, tok) = (original.config().clone(), original.tokenizer().clone());
     let dir = tempfile::tempdir().unwrap();
     let ckpt = dir.path().join("ckpt");
     let tensors = varmap_tensors(&varmap);
     save_checkpoint(&ckpt, &cfg, &tensors, &tok).unwrap();
     let loaded = VlaModel::load(&ckpt, &Device::Cpu).unwrap();
     assert_eq!(loaded.config(), &cfg);
-    let original = Arc::new(VlaModel::new(cfg.clone(), vla, tok, Device::Cpu));
     let reread =
         candle_core::safetensors::load(ckpt.join("model.safetensors"), &Device::Cpu).unwrap();
     assert_eq!(reread.len(), tensors.len());
@@ -408,11 +413,8 @@ fn a_random_model_has_the_initialised_weights_without_a_varmap() {
     // `VlaModel::random` draws each weight as the model asks for it, held by nothing but
     // the model; the values are `init_model`'s, the ViTs' sin-cos position tables among
     // them.
-    let cfg = tiny_config(true, true);
-    let tok = tokenizer();
-    let (_, varmap) = init_model(&cfg, &tok, 9, &Device::Cpu).unwrap();
-    let vla = ops::with_packed_weights(|| frozen_model(&cfg, &varmap, &tok, &Device::Cpu)).unwrap();
-    let from_varmap = Arc::new(VlaModel::new(cfg.clone(), vla, tok, Device::Cpu));
+    let (varmap, from_varmap) = initialised_model();
+    let cfg = from_varmap.config().clone();
     let obs = observation(&cfg, 2, "pick the yellow cup");
     let (mut p1, mut p2) = (Policy::new(from_varmap), Policy::new(build(&cfg, 9)));
     for _ in 0..2 {
