@@ -271,7 +271,12 @@ impl LinearOp {
             false => None,
         };
         let dw = match w.track_op() {
-            true => Some(product(&g, &x.reshape((rows, inputs))?, true, 1.0)?),
+            true => Some(product(
+                &g,
+                &x.detach().reshape((rows, inputs))?,
+                true,
+                1.0,
+            )?),
             false => None,
         };
         Ok((dx, dw, g))
