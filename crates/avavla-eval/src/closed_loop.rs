@@ -10,8 +10,9 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use avavla_data::UnnormStatistics;
+use avavla_model::vla::PruneRule;
 use avavla_model::PolicyProcessor;
-use avavla_model::{CameraImage, EpisodeState, Observation, OmegaGrid, StepOptions, VlaModel};
+use avavla_model::{CameraImage, EpisodeState, Observation, PatchGrid, StepOptions, VlaModel};
 use avavla_sim::{Env, SimConfig, Suite, TaskSpec, CAMERA_NAMES};
 use indicatif::ProgressBar;
 use serde::Serialize;
@@ -30,6 +31,8 @@ pub struct EvalOptions {
     pub seed_base: u64,
     /// Fraction of the model's visual tokens pruned ([`evaluate`]; other policies ignore it).
     pub prune_ratio: f64,
+    /// Which tokens pruning takes.
+    pub prune_rule: PruneRule,
     /// Where to write one omega strip per task (first episode), if anywhere.
     pub strip_dir: Option<PathBuf>,
     /// Fully observable tasks without their distractors ([`SimConfig::target_only`]): a
@@ -60,6 +63,13 @@ pub struct TaskResult {
     pub chance: f64,
     /// 95 % Wilson score interval of the success rate.
     pub ci95: [f64; 2],
+    /// Where omega looked (policies with omega only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub localisation: Option<Localisation>,
+    /// Where the LLM's action read-out attended among the visual tokens (the model's
+    /// unpruned runs; any variant).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub attention_localisation: Option<Localisation>,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -68,6 +78,77 @@ pub struct SuiteResult {
     pub successes: usize,
     pub rate: f64,
     pub tasks: BTreeMap<String, TaskResult>,
+    /// Where omega looked over every task's steps (policies with omega only).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub localisation: Option<Localisation>,
+    /// [`TaskResult::attention_localisation`] over every task's steps.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub attention_localisation: Option<Localisation>,
+}
+
+/// The share of the visual tokens that omega ranks highest.
+pub const LOCALISATION_TOP: f64 = 0.3;
+
+/// Where omega looks, measured against the simulator's own segmentation
+/// ([`Env::relevant_patches`]: the goal's objects, the cues and the gripper) at every
+/// policy step of the evaluation episodes. A measurement only: nothing trains on it.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct Localisation {
+    /// Policy steps measured.
+    pub steps: usize,
+    /// Mean over the steps of the share of the top [`LOCALISATION_TOP`] tokens by omega
+    /// (both cameras ranked together; a tie at the cut counts in expectation) that show
+    /// task-relevant pixels.
+    pub top: f64,
+    /// Mean over the steps of the share of all visual tokens that do: what a random
+    /// choice of the same count gets in expectation.
+    pub random: f64,
+}
+
+impl Localisation {
+    /// Adds one step: `omega` and `relevant` over the same tokens.
+    fn add(&mut self, omega: &[f32], relevant: &[bool]) {
+        let n = omega.len();
+        let k = ((LOCALISATION_TOP * n as f64).round() as usize).clamp(1, n);
+        let mut sorted = omega.to_vec();
+        sorted.sort_by(|a, b| b.total_cmp(a));
+        let cut = sorted[k - 1];
+        let above = omega.iter().filter(|&&w| w > cut).count();
+        let tied = omega.iter().filter(|&&w| w == cut).count();
+        let hits = |keep: &dyn Fn(f32) -> bool| {
+            omega
+                .iter()
+                .zip(relevant)
+                .filter(|(&w, &r)| r && keep(w))
+                .count() as f64
+        };
+        let top = hits(&|w| w > cut) + hits(&|w| w == cut) * (k - above) as f64 / tied as f64;
+        self.top += top / k as f64;
+        self.random += relevant.iter().filter(|&&r| r).count() as f64 / n as f64;
+        self.steps += 1;
+    }
+
+    /// Adds the sums of `other`.
+    fn merge(&mut self, other: &Localisation) {
+        self.top += other.top;
+        self.random += other.random;
+        self.steps += other.steps;
+    }
+
+    /// Adds the sums of `other`, if any, to `sum` (started when absent).
+    fn merge_into(sum: &mut Option<Localisation>, other: Option<&Localisation>) {
+        if let Some(other) = other {
+            sum.get_or_insert_with(Localisation::default).merge(other);
+        }
+    }
+
+    /// The sums as means.
+    fn means(mut self) -> Self {
+        let n = self.steps.max(1) as f64;
+        self.top /= n;
+        self.random /= n;
+        self
+    }
 }
 
 /// 95 % Wilson score interval for `k` successes out of `n`.
@@ -119,7 +200,9 @@ pub fn to_policy_observation(
 #[derive(Debug, Clone, PartialEq)]
 pub struct Chunk {
     pub actions: Vec<Vec<f32>>,
-    pub omega: Option<Vec<OmegaGrid>>,
+    pub omega: Option<Vec<PatchGrid>>,
+    /// Where the LLM's action read-out attended among the visual tokens, per camera.
+    pub visual_attention: Option<Vec<PatchGrid>>,
 }
 
 /// What the closed loop evaluates: given the observations of a batch of running episodes
@@ -151,8 +234,13 @@ pub struct ModelPolicy<'a> {
 }
 
 impl<'a> ModelPolicy<'a> {
-    /// Checks that the model takes the simulator's cameras in the simulator's order.
+    /// Checks that the model takes the simulator's cameras in the simulator's order. An
+    /// unpruned policy also reads where the LLM attends ([`Chunk::visual_attention`]).
     pub fn new(model: &'a VlaModel, options: StepOptions) -> anyhow::Result<Self> {
+        let options = StepOptions {
+            visual_attention: options.prune_ratio == 0.0,
+            ..options
+        };
         let cameras = &model.config().cameras;
         anyhow::ensure!(
             cameras.iter().map(String::as_str).eq(CAMERA_NAMES),
@@ -191,6 +279,7 @@ impl ChunkPolicy for ModelPolicy<'_> {
             .map(|out| Chunk {
                 actions: out.actions,
                 omega: out.omega,
+                visual_attention: out.visual_attention,
             })
             .collect())
     }
@@ -204,6 +293,35 @@ struct TaskTally {
     /// Sums of |a - a*| over translation components, and their numbers: first chunks,
     /// later chunks.
     expert_l1: [(f64, usize); 2],
+    /// Sums of the steps' localisation of omega and of the LLM's attention, when the
+    /// policy returns them.
+    localisation: Option<Localisation>,
+    attention_localisation: Option<Localisation>,
+}
+
+/// Adds where `grids` (one per camera) put their highest values in `env`'s current
+/// frame to `tally`.
+fn tally_localisation(
+    env: &Env,
+    grids: Option<&Vec<PatchGrid>>,
+    tally: &mut Option<Localisation>,
+) -> anyhow::Result<()> {
+    let Some(grids) = grids else {
+        return Ok(());
+    };
+    let grid = grids.first().map_or(1, |g| g.rows);
+    let relevant = env.relevant_patches(grid).concat();
+    let values: Vec<f32> = grids.iter().flat_map(|g| g.values.clone()).collect();
+    anyhow::ensure!(
+        values.len() == relevant.len(),
+        "{} token values for {} patches of the cameras",
+        values.len(),
+        relevant.len()
+    );
+    tally
+        .get_or_insert_with(Localisation::default)
+        .add(&values, &relevant);
+    Ok(())
 }
 
 /// Adds the chunk's disagreement with the expert's chunk from `env`'s state (the expert
@@ -323,9 +441,12 @@ fn run_episodes<P: ChunkPolicy>(
             states[i] = state;
             if i == 0 && record {
                 if let Some(last) = strip.last_mut() {
-                    last.omega = chunk.omega;
+                    last.omega = chunk.omega.clone();
                 }
             }
+            tally_localisation(&envs[i], chunk.omega.as_ref(), &mut tally.localisation)?;
+            let attention = chunk.visual_attention.as_ref();
+            tally_localisation(&envs[i], attention, &mut tally.attention_localisation)?;
             let later = &mut tally.expert_l1[usize::from(envs[i].t() > 0)];
             tally_expert_l1(&envs[i], &chunk.actions, processor, later)?;
             execute_chunk(&mut envs[i], chunk.actions, processor)?;
@@ -366,6 +487,8 @@ pub fn evaluate(
 ) -> anyhow::Result<SuiteResult> {
     let step = StepOptions {
         prune_ratio: opts.prune_ratio,
+        prune_rule: opts.prune_rule,
+        ..StepOptions::default()
     };
     let processor = PolicyProcessor::new(model.config(), Some(stats.clone()))?;
     evaluate_policy(
@@ -388,8 +511,11 @@ pub fn evaluate_policy<P: ChunkPolicy>(
 ) -> anyhow::Result<SuiteResult> {
     let mut tasks = BTreeMap::new();
     let (mut episodes, mut successes) = (0, 0);
+    let (mut localisation, mut attention) = (None, None);
     for task in suite.tasks() {
         let tally = run_task(policy, processor, &task, opts, bar)?;
+        Localisation::merge_into(&mut localisation, tally.localisation.as_ref());
+        Localisation::merge_into(&mut attention, tally.attention_localisation.as_ref());
         let k = tally.successes;
         let n = opts.episodes_per_task;
         episodes += n;
@@ -405,6 +531,8 @@ pub fn evaluate_policy<P: ChunkPolicy>(
                 rate: k as f64 / n.max(1) as f64,
                 chance: task.chance,
                 ci95: wilson95(k, n),
+                localisation: tally.localisation.map(Localisation::means),
+                attention_localisation: tally.attention_localisation.map(Localisation::means),
             },
         );
     }
@@ -413,5 +541,79 @@ pub fn evaluate_policy<P: ChunkPolicy>(
         successes,
         rate: successes as f64 / episodes.max(1) as f64,
         tasks,
+        localisation: localisation.map(Localisation::means),
+        attention_localisation: attention.map(Localisation::means),
     })
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// The share of the top k by omega that is relevant, averaged over every order in
+    /// which ties could be broken (all permutations of the tokens as tie-breaker).
+    fn naive_top_share(omega: &[f32], relevant: &[bool], k: usize) -> f64 {
+        fn permutations(items: Vec<usize>) -> Vec<Vec<usize>> {
+            if items.len() <= 1 {
+                return vec![items];
+            }
+            let mut out = Vec::new();
+            for i in 0..items.len() {
+                let mut rest = items.clone();
+                let first = rest.remove(i);
+                for mut p in permutations(rest) {
+                    p.insert(0, first);
+                    out.push(p);
+                }
+            }
+            out
+        }
+        let perms = permutations((0..omega.len()).collect());
+        let total: f64 = perms
+            .iter()
+            .map(|order| {
+                let mut idx = order.clone();
+                idx.sort_by(|&a, &b| omega[b].total_cmp(&omega[a]));
+                idx[..k].iter().filter(|&&j| relevant[j]).count() as f64 / k as f64
+            })
+            .sum();
+        total / perms.len() as f64
+    }
+
+    #[test]
+    fn localisation_counts_the_top_tokens_and_ties_in_expectation() {
+        let cases: [(&[f32], &[bool]); 4] = [
+            (
+                &[1.9, 0.1, 0.1, 1.9, 0.1, 0.1],
+                &[true, false, true, false, false, false],
+            ),
+            (
+                &[0.5, 0.4, 0.3, 0.2, 0.1, 0.0],
+                &[false, true, true, false, false, true],
+            ),
+            (&[1.0; 6], &[true, false, false, false, false, true]),
+            (
+                &[0.2, 0.9, 0.9, 0.9, 0.1, 0.9, 0.3],
+                &[true, true, false, false, true, true, false],
+            ),
+        ];
+        let mut all = Localisation::default();
+        for (omega, relevant) in cases {
+            let mut one = Localisation::default();
+            one.add(omega, relevant);
+            let k = ((LOCALISATION_TOP * omega.len() as f64).round() as usize).max(1);
+            let want = naive_top_share(omega, relevant, k);
+            assert!(
+                (one.top - want).abs() < 1e-12,
+                "{omega:?}: {} vs {want}",
+                one.top
+            );
+            let share = relevant.iter().filter(|&&r| r).count() as f64 / relevant.len() as f64;
+            assert!((one.random - share).abs() < 1e-12);
+            all.merge(&one);
+        }
+        let means = all.means();
+        assert_eq!(means.steps, 4);
+        assert!((means.top - all.top / 4.0).abs() < 1e-12);
+    }
 }

@@ -14,6 +14,7 @@ use std::time::Instant;
 use anyhow::Context;
 use avavla_data::{Dataset, FeatureMap, UnnormStatistics};
 use avavla_model::bench::{measure_step, random_observation};
+use avavla_model::vla::PruneRule;
 use avavla_model::VlaModel;
 use avavla_sim::{SimConfig, Suite};
 use avavla_train::{train_dataset, TrainOptions};
@@ -67,9 +68,9 @@ fn parallel_map<T: Sync, R: Send>(
     Ok(out)
 }
 
-/// Runs the whole quickstart into `out` on `device`; returns the report (also written to
-/// disk).
-pub fn run(out: &Path, quick: bool, device: &Device) -> anyhow::Result<Report> {
+/// Runs the whole quickstart into `out` on `device`, every variant trained with `seed`;
+/// returns the report (also written to disk).
+pub fn run(out: &Path, quick: bool, seed: u64, device: &Device) -> anyhow::Result<Report> {
     let started = Instant::now();
     let plan = Plan::new(quick);
     let workers = workers();
@@ -83,6 +84,7 @@ pub fn run(out: &Path, quick: bool, device: &Device) -> anyhow::Result<Report> {
     std::fs::create_dir_all(out).with_context(|| format!("creating {}", out.display()))?;
     let job = Job {
         plan,
+        seed,
         out,
         workers,
         device,
@@ -107,6 +109,7 @@ pub fn run(out: &Path, quick: bool, device: &Device) -> anyhow::Result<Report> {
         training,
         variants,
         prune_sweep,
+        seed,
         kernel_threads: candle_core::utils::get_num_threads(),
     };
     report::write(out, &report)?;
@@ -138,6 +141,7 @@ type EvaluatedVariant = (BTreeMap<String, SuiteResult>, VlaModel, UnnormStatisti
 /// The parts of a quickstart run, sharing its plan, folder, workers and progress bar.
 struct Job<'a> {
     plan: Plan,
+    seed: u64,
     out: &'a Path,
     workers: usize,
     device: &'a Device,
@@ -176,7 +180,8 @@ impl Job<'_> {
             self.workers
         ));
         parallel_map(&VARIANTS, self.workers, |&(name, use_ava, state_init)| {
-            let cfg = train_config(&self.plan, base, use_ava, state_init)?;
+            let mut cfg = train_config(&self.plan, base, use_ava, state_init)?;
+            cfg.seed = self.seed;
             let run_dir = self.out.join("train").join(name);
             if run_dir.exists() {
                 std::fs::remove_dir_all(&run_dir)
@@ -208,7 +213,7 @@ impl Job<'_> {
         })
     }
 
-    /// Evaluates every trained variant on both suites (omega strips of the full model's
+    /// Evaluates every trained variant on both suites (omega strips of the AVA variants'
     /// memory episodes).
     fn evaluate_variants(
         &self,
@@ -219,13 +224,16 @@ impl Job<'_> {
             let dir = &trained[variant_index(name)].1;
             let model = VlaModel::load(dir, self.device)?;
             let stats = crate::checkpoint_statistics(dir)?;
-            let strips = (name == "full").then(|| self.out.join("omega_strips"));
+            let strips = ["ava", "full"]
+                .contains(&name)
+                .then(|| self.out.join("omega_strips").join(name));
             let mut per_suite = BTreeMap::new();
             for suite in Suite::ALL {
                 let opts = EvalOptions {
                     episodes_per_task: self.plan.eval_episodes_per_task,
                     seed_base: EVAL_SEED_BASE,
                     prune_ratio: 0.0,
+                    prune_rule: PruneRule::Avavla,
                     strip_dir: strips.clone().filter(|_| suite == Suite::Memory),
                     target_only: false,
                     open_loop_steps: None,
@@ -250,6 +258,7 @@ impl Job<'_> {
                 episodes_per_task: self.plan.prune_episodes_per_task,
                 seed_base: EVAL_SEED_BASE,
                 prune_ratio: ratio,
+                prune_rule: PruneRule::Avavla,
                 strip_dir: None,
                 target_only: false,
                 open_loop_steps: None,
@@ -260,6 +269,12 @@ impl Job<'_> {
             ])
         })?;
         let obs = random_observation(full.config(), 0);
+        // The saving where it is real: at 32 visual tokens the quickstart's step barely
+        // shrinks; the `small` preset (random weights, 512 visual tokens) shows it.
+        let small_cfg = avavla_model::VlaConfig::preset(SMALL_PRESET)?;
+        let tokenizer = avavla_model::PromptTokenizer::word_level(avavla_sim::vocabulary())?;
+        let small = VlaModel::random(&small_cfg, tokenizer, 0, self.device)?;
+        let small_obs = random_observation(&small_cfg, 0);
         let mut prune_sweep = Vec::new();
         for (i, ratio) in PRUNE_RATIOS.into_iter().enumerate() {
             let [memory_rate, mdp_rate] = match i {
@@ -268,16 +283,21 @@ impl Job<'_> {
                 _ => pruned[i - 1],
             };
             let timing = measure_step(full, std::slice::from_ref(&obs), ratio, 10)?;
+            let small_timing = measure_step(&small, std::slice::from_ref(&small_obs), ratio, 5)?;
             prune_sweep.push(PruneRow {
                 ratio,
                 memory_rate,
                 mdp_rate,
                 step_ms: timing.step_ms_median,
+                small_step_ms: small_timing.step_ms_median,
             });
         }
         Ok(prune_sweep)
     }
 }
+
+/// The preset whose step time the prune sweep reports beside the quickstart's.
+const SMALL_PRESET: &str = "small";
 
 fn variant_index(name: &str) -> usize {
     VARIANTS

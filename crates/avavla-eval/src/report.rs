@@ -11,7 +11,7 @@ use plotters::prelude::*;
 use serde::Serialize;
 
 use crate::ablation::{Plan, VARIANTS};
-use crate::closed_loop::SuiteResult;
+use crate::closed_loop::{Localisation, SuiteResult};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct PruneRow {
@@ -19,6 +19,9 @@ pub struct PruneRow {
     pub memory_rate: f64,
     pub mdp_rate: f64,
     pub step_ms: f64,
+    /// The same pruning's step time on the `small` preset (random weights): where the
+    /// visual tokens are most of the sequence.
+    pub small_step_ms: f64,
 }
 
 #[derive(Debug, Clone, Serialize)]
@@ -37,6 +40,9 @@ pub struct Report {
     pub training: BTreeMap<String, TrainingRow>,
     pub variants: BTreeMap<String, BTreeMap<String, SuiteResult>>,
     pub prune_sweep: Vec<PruneRow>,
+    /// The training seed every variant used (init of the parts the base lacks, window
+    /// order).
+    pub seed: u64,
     /// Threads of candle's kernels during the run (the prune sweep's `step_ms` is a
     /// latency on this many threads).
     pub kernel_threads: usize,
@@ -109,26 +115,58 @@ pub fn markdown(r: &Report) -> String {
     for suite in SUITES {
         per_task_table(&mut s, r, suite);
     }
+    localisation_table(&mut s, r);
     let _ = writeln!(s, "\n## Token pruning of the full model\n");
-    let _ = writeln!(s, "| pruned | memory % | mdp % | step ms |");
-    let _ = writeln!(s, "|---|---|---|---|");
+    let _ = writeln!(
+        s,
+        "| pruned | memory % | mdp % | step ms | `small` preset step ms |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|");
     for p in &r.prune_sweep {
         let _ = writeln!(
             s,
-            "| {:.0} % | {} | {} | {:.2} |",
+            "| {:.0} % | {} | {} | {:.2} | {:.1} |",
             100.0 * p.ratio,
             pct(p.memory_rate),
             pct(p.mdp_rate),
-            p.step_ms
+            p.step_ms,
+            p.small_step_ms
         );
     }
     let _ = writeln!(
         s,
         "\nFiles: `success_rates.png`, `training_curves_<variant>.png`, \
-         `omega_strips/<task>_omega_strip.png` (full model, first episode of each memory task; \
-         blue = omega below 1, red = above)."
+         `omega_strips/<variant>/<task>_omega_strip.png` (ava and full, first episode of each \
+         memory task; blue = omega below 1, red = above)."
     );
     s
+}
+
+/// Where omega and the LLM's attention look, per variant and suite.
+fn localisation_table(s: &mut String, r: &Report) {
+    let _ = writeln!(
+        s,
+        "\n## Where the policy looks (share of the top 30 % visual tokens on task-relevant \
+         pixels, %; random choice in brackets)\n"
+    );
+    let _ = writeln!(s, "| variant | suite | omega | LLM attention |");
+    let _ = writeln!(s, "|---|---|---|---|");
+    let cell = |l: Option<&Localisation>| {
+        l.map_or("-".to_string(), |l| {
+            format!("{} [{}]", pct(l.top), pct(l.random))
+        })
+    };
+    for (name, _, _) in VARIANTS {
+        for suite in SUITES {
+            let v = &r.variants[name][suite];
+            let _ = writeln!(
+                s,
+                "| {name} | {suite} | {} | {} |",
+                cell(v.localisation.as_ref()),
+                cell(v.attention_localisation.as_ref())
+            );
+        }
+    }
 }
 
 /// The per-task table of `suite`: every variant's rate with its interval and wrong choices.

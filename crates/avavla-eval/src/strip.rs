@@ -11,7 +11,7 @@
 use std::path::Path;
 
 use anyhow::Context;
-use avavla_model::OmegaGrid;
+use avavla_model::PatchGrid;
 use image::{Rgb, RgbImage};
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
@@ -40,7 +40,7 @@ const HEAT_ALPHA: f32 = 0.4;
 pub struct StripFrame {
     pub t: usize,
     pub images: Vec<Vec<u8>>,
-    pub omega: Option<Vec<OmegaGrid>>,
+    pub omega: Option<Vec<PatchGrid>>,
 }
 
 /// Colour of omega on a blue-white-red scale over `[lo, hi]`.
@@ -160,7 +160,7 @@ fn paint_frame(
     layout: &Layout,
     (x0, y0): (u32, u32),
     img: &[u8],
-    grid: Option<((f32, f32), &OmegaGrid)>,
+    grid: Option<((f32, f32), &PatchGrid)>,
 ) {
     let (size, upscale) = (layout.image_size, layout.upscale);
     for y in 0..layout.cell {

@@ -22,6 +22,7 @@ use avavla_eval::closed_loop::{
     evaluate_policy, wilson95, Chunk, ChunkPolicy, EvalOptions, SuiteResult, EVAL_SEED_BASE,
 };
 use avavla_eval::demos::{task_cycle, write_demos};
+use avavla_model::vla::PruneRule;
 use avavla_model::{Observation, PolicyProcessor, VlaConfig};
 use avavla_sim::{
     record_expert_episode, record_expert_episode_with_answer, Env, Episode, SimConfig, Suite,
@@ -83,6 +84,7 @@ fn evaluate_open_loop(
         episodes_per_task: EPISODES,
         seed_base: EVAL_SEED_BASE,
         prune_ratio: 0.0,
+        prune_rule: PruneRule::Avavla,
         strip_dir: None,
         target_only: false,
         open_loop_steps,
@@ -216,6 +218,7 @@ impl ChunkPolicy for Replay {
                 Ok(Chunk {
                     actions: chunk,
                     omega: None,
+                    visual_attention: None,
                 })
             })
             .collect()
@@ -238,6 +241,7 @@ impl<F: Fn() -> Vec<f32>> ChunkPolicy for Blind<F> {
             .map(|_| Chunk {
                 actions: (0..preset().chunk_len).map(|_| (self.0)()).collect(),
                 omega: None,
+                visual_attention: None,
             })
             .collect())
     }

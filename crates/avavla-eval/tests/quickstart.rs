@@ -55,35 +55,55 @@ fn check_counts(v: &Value, what: &str) -> (u64, u64) {
     (episodes, successes)
 }
 
+/// Where the policy looked: `steps` > 0 and two shares in [0, 1].
+fn check_localisation(v: &Value, what: &str) {
+    assert_keys(object(v, what), &["steps", "top", "random"], what);
+    assert!(uint(&v["steps"], &format!("{what}.steps")) > 0);
+    rate(&v["top"], &format!("{what}.top"));
+    rate(&v["random"], &format!("{what}.random"));
+}
+
+/// The keys of a suite's or a task's result: `base`, the LLM attention's localisation
+/// and, with omega (`ava`), omega's.
+fn result_keys<'a>(base: &[&'a str], ava: bool) -> Vec<&'a str> {
+    let mut keys = base.to_vec();
+    keys.push("attention_localisation");
+    if ava {
+        keys.push("localisation");
+    }
+    keys
+}
+
 /// A suite's result: its counts are the sums over its tasks, each task ran
-/// `episodes_per_task` episodes and carries a chance level and a 95 % interval around
-/// its rate.
-fn check_suite(s: &Value, episodes_per_task: u64, what: &str) {
-    assert_keys(
-        object(s, what),
-        &["episodes", "successes", "rate", "tasks"],
-        what,
-    );
+/// `episodes_per_task` episodes and carries a chance level, a 95 % interval around its
+/// rate and where the policy looked (omega's too when `ava`).
+fn check_suite(s: &Value, episodes_per_task: u64, ava: bool, what: &str) {
+    let keys = result_keys(&["episodes", "successes", "rate", "tasks"], ava);
+    assert_keys(object(s, what), &keys, what);
+    let localised = keys.iter().skip(4);
+    for key in localised.clone() {
+        check_localisation(&s[key], &format!("{what}.{key}"));
+    }
     let (episodes, successes) = check_counts(s, what);
     let tasks = object(&s["tasks"], &format!("{what}.tasks"));
     assert!(!tasks.is_empty(), "{what}: no tasks");
     let (mut n, mut k) = (0, 0);
     for (name, t) in tasks {
         let what = format!("{what}.tasks.{name}");
-        assert_keys(
-            object(t, &what),
-            &[
-                "episodes",
-                "successes",
-                "wrong",
-                "expert_l1_first",
-                "expert_l1_later",
-                "rate",
-                "chance",
-                "ci95",
-            ],
-            &what,
-        );
+        let base = [
+            "episodes",
+            "successes",
+            "wrong",
+            "expert_l1_first",
+            "expert_l1_later",
+            "rate",
+            "chance",
+            "ci95",
+        ];
+        assert_keys(object(t, &what), &result_keys(&base, ava), &what);
+        for key in localised.clone() {
+            check_localisation(&t[key], &format!("{what}.{key}"));
+        }
         let (tn, tk) = check_counts(t, &what);
         let wrong = t["wrong"]
             .as_u64()
@@ -124,7 +144,7 @@ fn check_suite(s: &Value, episodes_per_task: u64, what: &str) {
 fn quick_quickstart_writes_the_report_files_with_the_documented_schema() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("qs");
-    avavla_eval::quickstart::run(&out, true, &candle_core::Device::Cpu).unwrap();
+    avavla_eval::quickstart::run(&out, true, 0, &candle_core::Device::Cpu).unwrap();
     for f in ["report.md", "report.json", "success_rates.png"]
         .into_iter()
         .map(String::from)
@@ -132,9 +152,11 @@ fn quick_quickstart_writes_the_report_files_with_the_documented_schema() {
     {
         assert!(out.join(&f).is_file(), "{f} missing");
     }
-    for task in avavla_sim::Suite::Memory.tasks() {
-        let strip = format!("omega_strips/{}_omega_strip.png", task.name);
-        assert!(out.join(&strip).is_file(), "{strip} missing");
+    for variant in ["ava", "full"] {
+        for task in avavla_sim::Suite::Memory.tasks() {
+            let strip = format!("omega_strips/{variant}/{}_omega_strip.png", task.name);
+            assert!(out.join(&strip).is_file(), "{strip} missing");
+        }
     }
     let report: Value =
         serde_json::from_str(&std::fs::read_to_string(out.join("report.json")).unwrap()).unwrap();
@@ -147,10 +169,12 @@ fn quick_quickstart_writes_the_report_files_with_the_documented_schema() {
             "training",
             "variants",
             "prune_sweep",
+            "seed",
             "kernel_threads",
         ],
         "report",
     );
+    assert_eq!(report["seed"].as_u64(), Some(0), "seed");
     assert!(float(&report["wall_seconds"], "wall_seconds") > 0.0);
 
     let plan = &report["plan"];
@@ -222,6 +246,7 @@ fn quick_quickstart_writes_the_report_files_with_the_documented_schema() {
             check_suite(
                 &variants[variant][suite],
                 per_task,
+                ["ava", "full"].contains(&variant),
                 &format!("variants.{variant}.{suite}"),
             );
         }
@@ -239,9 +264,16 @@ fn quick_quickstart_writes_the_report_files_with_the_documented_schema() {
         let what = format!("prune_sweep[{i}]");
         assert_keys(
             object(row, &what),
-            &["ratio", "memory_rate", "mdp_rate", "step_ms"],
+            &[
+                "ratio",
+                "memory_rate",
+                "mdp_rate",
+                "step_ms",
+                "small_step_ms",
+            ],
             &what,
         );
+        assert!(float(&row["small_step_ms"], &format!("{what}.small_step_ms")) > 0.0);
         rate(&row["memory_rate"], &format!("{what}.memory_rate"));
         rate(&row["mdp_rate"], &format!("{what}.mdp_rate"));
         assert!(float(&row["step_ms"], &format!("{what}.step_ms")) > 0.0);

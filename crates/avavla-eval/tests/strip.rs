@@ -5,7 +5,7 @@
 use std::path::Path;
 
 use avavla_eval::strip::{write_strip, StripFrame};
-use avavla_model::OmegaGrid;
+use avavla_model::PatchGrid;
 use avavla_sim::CAMERA_NAMES;
 use image::{Rgb, RgbImage};
 
@@ -36,7 +36,7 @@ fn frames() -> Vec<StripFrame> {
             omega: (col > 0).then(|| {
                 CAMERA_NAMES
                     .iter()
-                    .map(|c| OmegaGrid {
+                    .map(|c| PatchGrid {
                         camera: c.to_string(),
                         rows: 4,
                         cols: 4,

@@ -152,6 +152,11 @@ impl NormedAttention {
 pub struct AvaOutput {
     /// omega^t: (B, L_I) soft weights of the visual tokens.
     pub omega: Tensor,
+    /// (B, L_I) omega before the sink clamp (what the release's pruning ranks).
+    pub unclamped: Tensor,
+    /// (B, L_I) the score head's enhance-minus-weaken logit, before the temperature:
+    /// rho_0 = sigmoid(logit / tau). A loss on omega's ranking reads it.
+    pub enhance_logit: Tensor,
 }
 
 #[derive(Debug, Clone)]
@@ -246,8 +251,14 @@ impl AvaModule {
         let self_rope = (self.cameras > 1).then_some((&self.image_rope, &self.image_rope));
         let x = self.self_attn.forward(&x, &z_img, self_rope)?;
         let x = (&x + self.ffn.forward(&self.ffn_norm.forward(&x)?)?)?;
+        let logits = self.head_proj.forward(&self.head_norm.forward(&x)?)?;
+        let enhance_logit = (logits.narrow(D::Minus1, 0, 1)? - logits.narrow(D::Minus1, 1, 1)?)?
+            .squeeze(D::Minus1)?;
+        let unclamped = self.omega(&logits, tau)?;
         Ok(AvaOutput {
-            omega: self.omega(&x, tau)?,
+            omega: self.sink_clamp(&unclamped)?,
+            unclamped,
+            enhance_logit,
         })
     }
 
@@ -266,14 +277,17 @@ impl AvaModule {
         ops::broadcast_add(&ops::broadcast_mul(z_img, &(scale + 1.0)?)?, &shift)
     }
 
-    /// The score head and the sink clamp: (B, L_I, d') -> omega (B, L_I).
-    fn omega(&self, x: &Tensor, tau: f64) -> Result<Tensor> {
-        let logits = self.head_proj.forward(&self.head_norm.forward(x)?)?;
+    /// The score head's softmax: logits (B, L_I, 2) -> omega (B, L_I) before the sink clamp.
+    fn omega(&self, logits: &Tensor, tau: f64) -> Result<Tensor> {
         let rho = ops::softmax_last_dim(&(logits / tau)?)?;
         let rho_pos = rho.narrow(D::Minus1, 0, 1)?.squeeze(D::Minus1)?;
         let rho_neg = rho.narrow(D::Minus1, 1, 1)?.squeeze(D::Minus1)?;
         let a = &self.cfg;
-        let omega = (((rho_pos * a.s_pos)? + (rho_neg * a.s_neg)?)? + a.bias)?;
+        ((rho_pos * a.s_pos)? + (rho_neg * a.s_neg)?)? + a.bias
+    }
+
+    /// The sink clamp: omega (B, L_I) with the sink tokens lifted to at least 1.
+    pub fn sink_clamp(&self, omega: &Tensor) -> Result<Tensor> {
         // Sink clamp omega >= 1 as the release writes it, a straight-through lift:
         // omega + m * stopgrad(relu(1 - omega)), whose gradient is that of omega.
         let lift = omega

@@ -116,7 +116,10 @@ struct StepTimer<'a> {
 impl<'a> StepTimer<'a> {
     /// After one warm-up step, which also moves the state off zero as in a running episode.
     fn new(model: &'a VlaModel, obs: &'a [Observation], ratio: f64) -> Result<Self> {
-        let opts = StepOptions { prune_ratio: ratio };
+        let opts = StepOptions {
+            prune_ratio: ratio,
+            ..StepOptions::default()
+        };
         let mut state = vec![EpisodeState::default(); obs.len()];
         model.step_batch(obs, &mut state, &opts)?;
         Ok(Self {

@@ -28,7 +28,7 @@ pub mod vla;
 pub use config::VlaConfig;
 pub use error::{ModelError, Result};
 pub use policy::{
-    CameraImage, EpisodeState, Observation, OmegaGrid, Policy, StepOptions, StepOutput, VlaModel,
+    CameraImage, EpisodeState, Observation, PatchGrid, Policy, StepOptions, StepOutput, VlaModel,
 };
 pub use processor::PolicyProcessor;
 pub use tokenizer::PromptTokenizer;

@@ -49,13 +49,15 @@ impl DecoderLayer {
 
     /// `rows`: the sequence rows whose outputs are computed (queries, residual, MLP). Keys
     /// and values come from every row, so each computed row is what it is in a full pass.
+    /// With `probe`, also returns [`AttentionProbe::read`] of this layer.
     fn forward(
         &self,
         x: &Tensor,
         rope: &(Tensor, Tensor),
         bias: Option<&Tensor>,
         rows: &Range<usize>,
-    ) -> Result<Tensor> {
+        probe: Option<&AttentionProbe>,
+    ) -> Result<(Tensor, Option<Tensor>)> {
         let h = self.input_layernorm.forward(x)?;
         let pick = |t: &Tensor, dim: usize| -> Result<Tensor> {
             if rows.len() == t.dim(dim)? {
@@ -69,11 +71,42 @@ impl DecoderLayer {
         let n_rep = heads / kv_heads;
         let k = ops::repeat_kv(&k, n_rep)?;
         let v = ops::repeat_kv(&v, n_rep)?;
+        let probed = probe.map(|p| p.read(&q, &k, rows)).transpose()?;
         let attn = ops::attention(&q, &k, &v, bias.map(|b| pick(b, 2)).transpose()?.as_ref())?;
         let x = (pick(x, 1)? + self.o_proj.forward(&ops::merge_heads(&attn)?)?)?;
         let h = self.post_attention_layernorm.forward(&x)?;
         let mlp = ops::swiglu(&self.gate_proj.forward(&h)?, &self.up_proj.forward(&h)?)?;
-        x + self.down_proj.forward(&mlp)?
+        Ok(((x + self.down_proj.forward(&mlp)?)?, probed))
+    }
+}
+
+/// Where some query rows of the decoder put their attention: the softmax of their raw
+/// scores with `bias` (for example the padding mask without AVA's modulation), outside
+/// the autodiff graph. What a training loss that follows the LLM's own attention reads.
+#[derive(Debug, Clone)]
+pub struct AttentionProbe {
+    /// The query rows, inside every layer's computed rows.
+    pub rows: Range<usize>,
+    /// (B, 1, L, L) additive score bias, or none.
+    pub bias: Option<Tensor>,
+}
+
+impl AttentionProbe {
+    /// (B, L) the probe rows' attention over the keys, averaged over heads and rows, from
+    /// one layer's `q` (B, H, rows, hd) at the sequence rows `computed` and `k` (B, H, L, hd).
+    fn read(&self, q: &Tensor, k: &Tensor, computed: &Range<usize>) -> Result<Tensor> {
+        let q = q
+            .narrow(2, self.rows.start - computed.start, self.rows.len())?
+            .detach()
+            .contiguous()?;
+        let k = k.detach();
+        let scale = 1.0 / (q.dim(3)? as f64).sqrt();
+        let mut scores = (q.matmul(&k.t()?.contiguous()?)? * scale)?;
+        if let Some(b) = &self.bias {
+            let b = b.narrow(2, self.rows.start, self.rows.len())?;
+            scores = scores.broadcast_add(&b)?;
+        }
+        candle_nn::ops::softmax_last_dim(&scores)?.mean(2)?.mean(1)
     }
 }
 
@@ -82,6 +115,8 @@ impl DecoderLayer {
 pub struct LlmOutput {
     pub last: Tensor,
     pub tapped: Tensor,
+    /// (B, L) the [`AttentionProbe`]'s reading averaged over the layers, when asked.
+    pub attention: Option<Tensor>,
 }
 
 #[derive(Debug, Clone)]
@@ -122,7 +157,7 @@ impl Llm {
     /// `read`: the rows of both outputs. Only the last layer's output rows can be skipped
     /// (every earlier row is a key of a later layer), so it computes just these: reading
     /// the 56 action rows of 207 takes the `small` preset's step (`avavla bench`) from
-    /// 7.47 to 6.80 GFLOP.
+    /// 7.47 to 6.80 GFLOP. `probe`: rows inside `read` whose attention is returned.
     pub fn forward(
         &self,
         x: &Tensor,
@@ -130,14 +165,23 @@ impl Llm {
         bias: Option<&Tensor>,
         tap_layer: usize,
         read: Range<usize>,
+        probe: Option<&AttentionProbe>,
     ) -> Result<LlmOutput> {
         let rope = ops::rope_tables(positions, self.cfg.head_dim(), self.cfg.rope_theta)?;
         let (all, last) = (0..x.dim(1)?, self.layers.len().saturating_sub(1));
         let mut x = x.clone();
         let mut tapped = None;
+        let mut attention: Option<Tensor> = None;
         for (i, layer) in self.layers.iter().enumerate() {
             let rows = if i == last { &read } else { &all };
-            x = layer.forward(&x, &rope, bias, rows)?;
+            let (out, probed) = layer.forward(&x, &rope, bias, rows, probe)?;
+            x = out;
+            if let Some(p) = probed {
+                attention = Some(match attention {
+                    Some(sum) => (sum + p)?,
+                    None => p,
+                });
+            }
             if i == tap_layer {
                 tapped = Some(x.narrow(1, read.start - rows.start, read.len())?);
             }
@@ -148,9 +192,11 @@ impl Llm {
                 self.layers.len()
             ))
         })?;
+        let layers = self.layers.len() as f64;
         Ok(LlmOutput {
             last: self.norm.forward(&x)?,
             tapped,
+            attention: attention.map(|a| a / layers).transpose()?,
         })
     }
 }

@@ -19,7 +19,7 @@ use crate::error::{ModelError, Result};
 use crate::hf::{self, preprocess::ImagePipeline, HfCheckpoint, HfOptions};
 use crate::ops;
 use crate::tokenizer::PromptTokenizer;
-use crate::vla::{check_prune_ratio, ForwardOptions, StepInputs, Vla};
+use crate::vla::{check_prune_ratio, ForwardOptions, PruneRule, StepInputs, Vla};
 
 /// One camera image, HWC, 8-bit.
 #[derive(Debug, Clone, PartialEq)]
@@ -56,9 +56,10 @@ pub struct Observation {
     pub instruction: String,
 }
 
-/// omega over one camera's patch grid, row-major.
+/// One value per visual token of one camera (omega, or where the LLM attends), over its
+/// patch grid, row-major.
 #[derive(Debug, Clone, PartialEq)]
-pub struct OmegaGrid {
+pub struct PatchGrid {
     pub camera: String,
     pub rows: usize,
     pub cols: usize,
@@ -70,7 +71,10 @@ pub struct StepOutput {
     /// L_c x D actions in the normalised space.
     pub actions: Vec<Vec<f32>>,
     /// omega^t per camera, `None` when the model runs without AVA.
-    pub omega: Option<Vec<OmegaGrid>>,
+    pub omega: Option<Vec<PatchGrid>>,
+    /// Where the LLM's action read-out rows attend among the visual tokens, per camera
+    /// (`vla::StepForward::visual_attention`), when [`StepOptions::visual_attention`] asks.
+    pub visual_attention: Option<Vec<PatchGrid>>,
     /// LLM sequence length of this step (shorter with pruning).
     pub seq_len: usize,
 }
@@ -98,13 +102,21 @@ impl EpisodeState {
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StepOptions {
-    /// Fraction of visual tokens removed from the LLM sequence, in [0, 1).
+    /// Fraction of visual tokens pruned by omega, in [0, 1).
     pub prune_ratio: f64,
+    /// Which tokens pruning takes, and how.
+    pub prune_rule: PruneRule,
+    /// Return [`StepOutput::visual_attention`] (needs every visual token: no pruning).
+    pub visual_attention: bool,
 }
 
 impl Default for StepOptions {
     fn default() -> Self {
-        Self { prune_ratio: 0.0 }
+        Self {
+            prune_ratio: 0.0,
+            prune_rule: PruneRule::Avavla,
+            visual_attention: false,
+        }
     }
 }
 
@@ -317,6 +329,11 @@ impl VlaModel {
             return Ok(Vec::new());
         }
         check_prune_ratio(opts.prune_ratio, self.cfg.use_ava)?;
+        if opts.visual_attention && opts.prune_ratio > 0.0 {
+            return Err(ModelError::Unsupported(
+                "the LLM's attention over the visual tokens is read without pruning".into(),
+            ));
+        }
         let inputs = self.inputs(obs)?;
         let (l_a, d) = (self.cfg.action_tokens(), self.cfg.llm.hidden);
         let zero = Tensor::zeros((l_a, d), DType::F32, &self.device)?;
@@ -331,35 +348,40 @@ impl VlaModel {
             &ForwardOptions {
                 tau: self.cfg.ava.tau,
                 prune_ratio: opts.prune_ratio,
+                prune_rule: opts.prune_rule,
                 visual_hidden: false,
+                visual_attention: opts.visual_attention,
             },
         )?;
         let actions = fwd.actions.to_vec3::<f32>()?;
-        let omega = fwd.omega.as_ref().map(|o| o.to_vec2::<f32>()).transpose()?;
+        let rows = |t: &Option<Tensor>| t.as_ref().map(|o| o.to_vec2::<f32>()).transpose();
+        let (omega, attention) = (rows(&fwd.omega)?, rows(&fwd.visual_attention)?);
         if let Some(r) = &fwd.r {
             for (i, s) in states.iter_mut().enumerate() {
                 s.r = Some(r.get(i)?);
             }
         }
         let grid = self.cfg.grid();
+        let per_camera = |values: &[f32]| -> Vec<PatchGrid> {
+            self.cfg
+                .cameras
+                .iter()
+                .zip(values.chunks(grid * grid))
+                .map(|(camera, values)| PatchGrid {
+                    camera: camera.clone(),
+                    rows: grid,
+                    cols: grid,
+                    values: values.to_vec(),
+                })
+                .collect()
+        };
         Ok(actions
             .into_iter()
             .enumerate()
             .map(|(i, actions)| StepOutput {
                 actions,
-                omega: omega.as_ref().map(|o| {
-                    self.cfg
-                        .cameras
-                        .iter()
-                        .zip(o[i].chunks(grid * grid))
-                        .map(|(camera, values)| OmegaGrid {
-                            camera: camera.clone(),
-                            rows: grid,
-                            cols: grid,
-                            values: values.to_vec(),
-                        })
-                        .collect()
-                }),
+                omega: omega.as_ref().map(|o| per_camera(&o[i])),
+                visual_attention: attention.as_ref().map(|a| per_camera(&a[i])),
                 seq_len: fwd.seq_len,
             })
             .collect())

@@ -13,12 +13,13 @@
 
 use candle_core::{DType, Device, Module, Result, Tensor};
 use candle_nn::VarBuilder;
+use serde::{Deserialize, Serialize};
 
 use crate::action_head::ActionHead;
 use crate::ava::AvaModule;
 use crate::config::VlaConfig;
 use crate::error::ModelError;
-use crate::llm::Llm;
+use crate::llm::{AttentionProbe, Llm};
 use crate::ops::{self, SiluMlp};
 use crate::projector::{ProprioProjector, VisionProjector};
 use crate::vit::VisionBackbone;
@@ -57,12 +58,46 @@ pub struct StepInputs {
 pub struct ForwardOptions {
     /// Softmax temperature of the AVA score head.
     pub tau: f64,
-    /// Fraction of visual tokens removed from the LLM sequence, in [0, 1).
+    /// Fraction of visual tokens pruned by omega, in [0, 1).
     pub prune_ratio: f64,
+    /// Which tokens pruning takes, and how.
+    pub prune_rule: PruneRule,
     /// Return [`StepForward::visual_hidden`] (a training loss on the visual tokens reads
     /// it): the LLM's last layer then computes every row. Without it, that layer computes
     /// only the rows the action head and B read (the same values).
     pub visual_hidden: bool,
+    /// Return [`StepForward::visual_attention`].
+    pub visual_attention: bool,
+}
+
+/// How visual tokens are pruned by omega.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum PruneRule {
+    /// avavla's: the `round(N * (1 - ratio))` tokens of highest omega (after the sink
+    /// clamp, so sinks rank high) stay, the others are removed from the LLM sequence: the
+    /// cut is compute saved.
+    #[default]
+    Avavla,
+    /// The AVA-VLA release's (`SoftmaxScoreHead`): the lowest `int(N * ratio)` tokens by
+    /// omega BEFORE the sink clamp get omega 0, then the clamp lifts pruned sinks back to
+    /// 1 (sinks always survive, so the kept count can exceed `N - int(N * ratio)`); every
+    /// token stays in the sequence, a pruned one with weight 0 (no compute saved).
+    Released,
+}
+
+impl std::str::FromStr for PruneRule {
+    type Err = String;
+
+    fn from_str(s: &str) -> std::result::Result<Self, String> {
+        match s {
+            "avavla" => Ok(PruneRule::Avavla),
+            "released" => Ok(PruneRule::Released),
+            other => Err(format!(
+                "unknown prune rule {other:?}: expected avavla or released"
+            )),
+        }
+    }
 }
 
 /// What one step returns for the batch.
@@ -74,7 +109,8 @@ pub struct StepForward {
     pub omega: Option<Tensor>,
     /// (B, L_A, d) r^t = B(h^t), when the model is recurrent (the next step's r^{t-1}).
     pub r: Option<Tensor>,
-    /// Indices of the visual tokens that stayed in the sequence, per item, ascending.
+    /// Indices of the visual tokens that stayed in the sequence, per item, ascending
+    /// (with [`PruneRule::Released`] every token stays, a pruned one at omega 0).
     pub kept_tokens: Vec<Vec<usize>>,
     /// LLM sequence length that was run.
     pub seq_len: usize,
@@ -82,6 +118,14 @@ pub struct StepForward {
     /// loss on the visual tokens reads, e.g. the trainer's colour-word grounding), when
     /// [`ForwardOptions::visual_hidden`] asks for them.
     pub visual_hidden: Option<Tensor>,
+    /// (B, L_I) the AVA score head's enhance-minus-weaken logit, when `use_ava`.
+    pub omega_logit: Option<Tensor>,
+    /// (B, keep) where the LLM's action read-out rows attend among the kept visual tokens:
+    /// their attention probabilities without AVA's modulation (the scores with only the
+    /// padding mask), averaged over layers, heads and rows and normalised to sum 1 over
+    /// the visual tokens; outside the autodiff graph. When
+    /// [`ForwardOptions::visual_attention`] asks for it.
+    pub visual_attention: Option<Tensor>,
 }
 
 /// Token ids the sequence needs besides the prompt.
@@ -164,19 +208,18 @@ impl Vla {
         let ls = inputs.prompt_ids.dim(1)?;
         let prompt_mask = prompt_mask(&inputs.prompt_lens, ls, dev)?;
         let visual = self.visual_tokens(&inputs.pixels, &prompt, &prompt_mask)?;
-        let omega = match &self.ava {
+        check_prune_ratio(opts.prune_ratio, self.ava.is_some())
+            .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        let b = visual.dim(0)?;
+        let (omega, omega_logit, kept_tokens) = match &self.ava {
             Some(ava) => {
                 let (language, language_mask) = self.language_tokens(&prompt, &prompt_mask)?;
-                Some(
-                    ava.forward(&visual, &language, &language_mask, r_prev, opts.tau)?
-                        .omega,
-                )
+                let out = ava.forward(&visual, &language, &language_mask, r_prev, opts.tau)?;
+                let (omega, kept) = prune(ava, &out, opts)?;
+                (Some(omega), Some(out.enhance_logit), kept)
             }
-            None => None,
+            None => (None, None, vec![(0..l_i).collect(); b]),
         };
-
-        let b = visual.dim(0)?;
-        let kept_tokens = select_tokens(omega.as_ref(), b, l_i, opts.prune_ratio)?;
         let keep = kept_tokens[0].len();
         let (visual, kept_omega) = if keep == l_i {
             (visual, omega.clone())
@@ -207,9 +250,31 @@ impl Vla {
             action_rows..action_rows + l_a
         };
         let first_read = read.start;
-        let out = self
-            .llm
-            .forward(&x, &positions, bias.as_ref(), cfg.ava.state_layer, read)?;
+        let probe = opts
+            .visual_attention
+            .then(|| -> Result<AttentionProbe> {
+                Ok(AttentionProbe {
+                    rows: action_rows..action_rows + l_a,
+                    bias: attention_bias(None, &inputs.prompt_lens, ls, keep, seq_len, dev)?,
+                })
+            })
+            .transpose()?;
+        let out = self.llm.forward(
+            &x,
+            &positions,
+            bias.as_ref(),
+            cfg.ava.state_layer,
+            read,
+            probe.as_ref(),
+        )?;
+        let visual_attention = out
+            .attention
+            .as_ref()
+            .map(|a| {
+                let a = a.narrow(1, 1, keep)?;
+                a.broadcast_div(&a.sum_keepdim(1)?)
+            })
+            .transpose()?;
         let read = |h: &Tensor| h.narrow(1, action_rows - first_read, l_a);
         let actions = self.action_head.forward(&read(&out.last)?)?;
         let r = match &self.recurrent_state_mlp {
@@ -227,6 +292,8 @@ impl Vla {
             r,
             kept_tokens,
             seq_len,
+            omega_logit,
+            visual_attention,
         })
     }
 
@@ -322,7 +389,7 @@ impl Vla {
 }
 
 /// The rows `kept[i]` of item `i` of `x` (B, L, ...), stacked: (B, keep, ...).
-fn gather_tokens(x: &Tensor, kept: &[Vec<usize>]) -> Result<Tensor> {
+pub fn gather_tokens(x: &Tensor, kept: &[Vec<usize>]) -> Result<Tensor> {
     let dev = x.device();
     let rows = kept
         .iter()
@@ -361,26 +428,56 @@ pub fn check_prune_ratio(prune_ratio: f64, use_ava: bool) -> std::result::Result
     Ok(())
 }
 
-/// Number of visual tokens kept at `prune_ratio`.
+/// Number of visual tokens kept at `prune_ratio` by [`PruneRule::Avavla`].
 pub fn kept_count(visual_tokens: usize, prune_ratio: f64) -> usize {
     (((1.0 - prune_ratio) * visual_tokens as f64).round() as usize).clamp(1, visual_tokens)
 }
 
-/// Visual token indices that stay in the sequence: all of them without pruning, otherwise
-/// the top (1 - ratio) by omega (ties to the lower index), in ascending index order.
-fn select_tokens(
-    omega: Option<&Tensor>,
-    batch: usize,
-    visual_tokens: usize,
-    prune_ratio: f64,
-) -> Result<Vec<Vec<usize>>> {
-    check_prune_ratio(prune_ratio, omega.is_some())
-        .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
-    let keep = kept_count(visual_tokens, prune_ratio);
-    let Some(omega) = omega.filter(|_| keep < visual_tokens) else {
-        return Ok(vec![(0..visual_tokens).collect(); batch]);
-    };
-    omega
+/// Number of visual tokens [`PruneRule::Released`] zeroes at `prune_ratio`: the release's
+/// `int(N * (1 - kept))` with its kept fraction `kept = 1 - prune_ratio` (in floating
+/// point, as it computes it).
+pub fn released_pruned_count(visual_tokens: usize, prune_ratio: f64) -> usize {
+    let kept = 1.0 - prune_ratio;
+    ((visual_tokens as f64 * (1.0 - kept)) as usize).min(visual_tokens)
+}
+
+/// omega as the LLM uses it and the visual tokens that stay in the sequence, per item, at
+/// `opts`' prune ratio and rule.
+fn prune(
+    ava: &AvaModule,
+    out: &crate::ava::AvaOutput,
+    opts: &ForwardOptions,
+) -> Result<(Tensor, Vec<Vec<usize>>)> {
+    let (b, l_i) = out.omega.dims2()?;
+    let all = vec![(0..l_i).collect::<Vec<_>>(); b];
+    if opts.prune_ratio == 0.0 {
+        return Ok((out.omega.clone(), all));
+    }
+    match opts.prune_rule {
+        PruneRule::Avavla => {
+            let keep = kept_count(l_i, opts.prune_ratio);
+            Ok((out.omega.clone(), top_tokens(&out.omega, keep)?))
+        }
+        PruneRule::Released => {
+            let keep = l_i - released_pruned_count(l_i, opts.prune_ratio);
+            let survive: Vec<f32> = top_tokens(&out.unclamped, keep)?
+                .iter()
+                .flat_map(|kept| (0..l_i).map(|j| f32::from(u8::from(kept.contains(&j)))))
+                .collect();
+            let survive = Tensor::from_vec(survive, (b, l_i), out.omega.device())?;
+            Ok((ava.sink_clamp(&(&out.unclamped * survive)?)?, all))
+        }
+    }
+}
+
+/// The `keep` visual tokens of highest `scores` (B, L_I) per item (ties to the lower
+/// index), in ascending index order.
+fn top_tokens(scores: &Tensor, keep: usize) -> Result<Vec<Vec<usize>>> {
+    let visual_tokens = scores.dim(1)?;
+    if keep >= visual_tokens {
+        return Ok(vec![(0..visual_tokens).collect(); scores.dim(0)?]);
+    }
+    scores
         .to_vec2::<f32>()?
         .into_iter()
         .map(|row| {

@@ -8,7 +8,7 @@ use avavla_model::ava::{sincos_2d, SinCos};
 use avavla_model::checkpoint::{
     frozen_model, init_model, parameter_shapes, save_checkpoint, varmap_tensors,
 };
-use avavla_model::vla::{attention_bias, kept_count, ForwardOptions, StepInputs};
+use avavla_model::vla::{attention_bias, kept_count, ForwardOptions, PruneRule, StepInputs};
 use avavla_model::{ops, EpisodeState, ModelError, Policy, StepOptions, VlaConfig, VlaModel};
 use candle_core::{Device, Tensor, Var};
 use candle_nn::VarMap;
@@ -250,7 +250,9 @@ fn prune_ratio_zero_changes_nothing_and_pruning_keeps_the_top_k() {
                 &ForwardOptions {
                     tau: cfg.ava.tau,
                     prune_ratio: ratio,
+                    prune_rule: PruneRule::Avavla,
                     visual_hidden: false,
+                    visual_attention: false,
                 },
             )
             .unwrap()
@@ -344,7 +346,10 @@ fn batched_step_equals_per_episode_steps() {
         })
         .collect();
     for ratio in [0.0, 0.5] {
-        let opts = StepOptions { prune_ratio: ratio };
+        let opts = StepOptions {
+            prune_ratio: ratio,
+            ..StepOptions::default()
+        };
         let mut single: Vec<Vec<Vec<Vec<f32>>>> = Vec::new();
         for seq in &seqs {
             let mut p = Policy::new(model.clone());
@@ -636,7 +641,9 @@ fn every_trainable_parameter_gets_a_gradient() {
                 &ForwardOptions {
                     tau: 1.0,
                     prune_ratio: 0.0,
+                    prune_rule: PruneRule::Avavla,
                     visual_hidden: false,
+                    visual_attention: false,
                 },
             )
             .unwrap();
@@ -670,7 +677,9 @@ fn training_forms_equal_the_inference_kernels_on_the_whole_model() {
     let opts = ForwardOptions {
         tau: 0.5,
         prune_ratio: 0.0,
+        prune_rule: PruneRule::Avavla,
         visual_hidden: false,
+        visual_attention: false,
     };
     let (mut r_train, mut r_infer) = (zeros.clone(), zeros);
     for step in 0..2 {
@@ -721,7 +730,9 @@ fn the_last_layer_computing_only_the_rows_read_changes_no_output() {
                 let opts = ForwardOptions {
                     tau: 0.5,
                     prune_ratio: 0.5,
+                    prune_rule: PruneRule::Avavla,
                     visual_hidden,
+                    visual_attention: false,
                 };
                 vla.forward(&inputs, &r_prev, &opts).unwrap()
             };
@@ -745,81 +756,139 @@ fn the_last_layer_computing_only_the_rows_read_changes_no_output() {
     }
 }
 
-/// Pruning as run (the removed visual tokens leave the sequence, the kept ones keep their
-/// RoPE positions) equals the unpruned sequence with omega = 0 for the removed tokens: by
-/// the diagonal rule a removed token still attends to itself, but every other token gives
-/// it weight omega -> 0, so the other tokens' outputs agree up to float rounding.
+/// Pruning as the policy step runs it (`Vla::forward`: the removed visual tokens leave
+/// the sequence, the kept ones keep their RoPE positions, the prompts of the batch
+/// left-padded) equals the unpruned sequence with omega = 0 for the removed tokens
+/// (`PruneRule::Released` keeps every token and zeroes the pruned ones): by the diagonal
+/// rule a zeroed token still attends to itself, but every other token gives it weight 0,
+/// so the kept tokens' outputs, the actions and the next state agree up to float
+/// rounding. Without sinks and at an even split both rules take the same tokens.
 #[test]
-fn pruned_sequence_equals_omega_zero_for_the_removed_tokens() {
-    use avavla_model::llm::Llm;
-    use candle_nn::VarBuilder;
-    let dev = Device::Cpu;
-    let cfg = tiny_config(true, true);
-    let varmap = VarMap::new();
-    let vb = VarBuilder::from_varmap(&varmap, candle_core::DType::F32, &dev);
-    let llm = Llm::new(vb.pp("language_model"), &cfg.llm).unwrap();
-    let (n_visual, rest, d) = (10usize, 7usize, cfg.llm.hidden);
-    let seq = 1 + n_visual + rest;
-    let mut rng = rand::rngs::StdRng::seed_from_u64(11);
-    let x: Vec<f32> = (0..seq * d).map(|_| rng.random_range(-1.0..1.0)).collect();
-    let x = Tensor::from_vec(x, (1, seq, d), &dev).unwrap();
-    let omega: Vec<f32> = (0..n_visual).map(|_| rng.random_range(0.2..1.8)).collect();
-    let removed = [2usize, 5, 6, 9];
-    // Rows of the pruned sequence: BOS, the kept visual tokens, the rest.
-    let rows: Vec<u32> = (0..seq as u32)
-        .filter(|&i| !(1..=n_visual as u32).contains(&i) || !removed.contains(&(i as usize - 1)))
-        .collect();
-    let keep = n_visual - removed.len();
-    let kept_omega: Vec<f32> = (0..n_visual)
-        .filter(|j| !removed.contains(j))
-        .map(|j| omega[j])
-        .collect();
-    let zeroed: Vec<f32> = (0..n_visual)
-        .map(|j| if removed.contains(&j) { 0.0 } else { omega[j] })
-        .collect();
-    let rows_t = Tensor::new(rows.as_slice(), &dev).unwrap();
-    let bias = |w: &[f32], k: usize, len: usize| {
-        let w = Tensor::from_vec(w.to_vec(), (1, k), &dev).unwrap();
-        attention_bias(Some(&w), &[rest - 1], rest - 1, k, len, &dev).unwrap()
+fn pruned_step_equals_omega_zero_for_the_removed_tokens() {
+    let mut cfg = tiny_config(true, true);
+    cfg.ava.sink_tokens.clear();
+    let model = build(&cfg, 12);
+    let obs = [
+        observation(&cfg, 50, "put the red block in the bowl"),
+        observation(&cfg, 51, "open the drawer"),
+    ];
+    let inputs = model.inputs(&obs).unwrap();
+    assert_ne!(inputs.prompt_lens[0], inputs.prompt_lens[1]);
+    let shape = (2, cfg.action_tokens(), cfg.llm.hidden);
+    let r_prev = Tensor::randn(0f32, 1.0, shape, &Device::Cpu).unwrap();
+    let run = |prune_ratio, prune_rule| {
+        let opts = ForwardOptions {
+            tau: 0.5,
+            prune_ratio,
+            prune_rule,
+            visual_hidden: true,
+            visual_attention: false,
+        };
+        model.vla().forward(&inputs, &r_prev, &opts).unwrap()
     };
-    let full_pos = Tensor::arange(0u32, seq as u32, &dev)
-        .unwrap()
-        .unsqueeze(0)
+    let n = cfg.visual_tokens();
+    assert!(n.is_multiple_of(2));
+    let removed = run(0.5, PruneRule::Avavla);
+    let zeroed = run(0.5, PruneRule::Released);
+    assert_eq!(zeroed.kept_tokens, vec![(0..n).collect::<Vec<_>>(); 2]);
+    let omega = zeroed.omega.as_ref().unwrap().to_vec2::<f32>().unwrap();
+    for (item, kept) in removed.kept_tokens.iter().enumerate() {
+        assert_eq!(kept.len(), n / 2);
+        let nonzero: Vec<usize> = (0..n).filter(|&j| omega[item][j] > 0.0).collect();
+        assert_eq!(&nonzero, kept, "item {item}: the rules took other tokens");
+    }
+    assert_eq!(removed.seq_len + n / 2, zeroed.seq_len);
+    let kept_hidden = avavla_model::vla::gather_tokens(
+        zeroed.visual_hidden.as_ref().unwrap(),
+        &removed.kept_tokens,
+    )
+    .unwrap();
+    for (what, x, y) in [
+        ("actions", &removed.actions, &zeroed.actions),
+        ("r", removed.r.as_ref().unwrap(), zeroed.r.as_ref().unwrap()),
+        (
+            "kept tokens' outputs",
+            removed.visual_hidden.as_ref().unwrap(),
+            &kept_hidden,
+        ),
+    ] {
+        let d = max_tensor_diff(x, y);
+        assert!(d < 1e-4, "{what} differ by {d}");
+    }
+    // The removed tokens did matter where omega was not zeroed.
+    let unpruned = run(0.0, PruneRule::Avavla);
+    assert!(max_tensor_diff(&unpruned.actions, &removed.actions) > 1e-4);
+}
+
+/// The release's pruning, against its formula: the lowest `int(N * (1 - kept))` tokens by
+/// omega before the sink clamp get omega 0, pruned sinks come back at 1, the others keep
+/// their omega.
+#[test]
+fn released_pruning_zeroes_the_lowest_before_the_sink_clamp() {
+    use avavla_model::vla::released_pruned_count;
+    // The issue's example, N = 512: the release keeps 103 and 52 tokens at 80 / 90 %
+    // pruned, avavla's rule 102 and 51.
+    assert_eq!(512 - released_pruned_count(512, 0.8), 103);
+    assert_eq!(512 - released_pruned_count(512, 0.9), 52);
+    assert_eq!((kept_count(512, 0.8), kept_count(512, 0.9)), (102, 51));
+    assert_eq!(released_pruned_count(32, 0.5), 16);
+    let cfg = tiny_config(true, true);
+    assert!(!cfg.ava.sink_tokens.is_empty());
+    assert!(cfg.ava.s_pos > cfg.ava.s_neg, "the logit must rank omega");
+    let model = build(&cfg, 13);
+    let inputs = model
+        .inputs(&[observation(&cfg, 60, "press the green button")])
         .unwrap();
-    let full = llm
-        .forward(
-            &x,
-            &full_pos,
-            bias(&zeroed, n_visual, seq).as_ref(),
-            0,
-            0..seq,
-        )
+    let r_prev = Tensor::zeros(
+        (1, cfg.action_tokens(), cfg.llm.hidden),
+        candle_core::DType::F32,
+        &Device::Cpu,
+    )
+    .unwrap();
+    let run = |prune_ratio| {
+        let opts = ForwardOptions {
+            tau: 0.5,
+            prune_ratio,
+            prune_rule: PruneRule::Released,
+            visual_hidden: false,
+            visual_attention: false,
+        };
+        model.vla().forward(&inputs, &r_prev, &opts).unwrap()
+    };
+    let base = run(0.0);
+    let base_omega = base.omega.unwrap().to_vec2::<f32>().unwrap().remove(0);
+    // omega before the clamp rises with the enhance logit (s_pos > s_neg).
+    let logit = base
+        .omega_logit
         .unwrap()
-        .last;
-    let pruned = llm
-        .forward(
-            &x.index_select(&rows_t, 1).unwrap(),
-            &rows_t.unsqueeze(0).unwrap(),
-            bias(&kept_omega, keep, rows.len()).as_ref(),
-            0,
-            0..rows.len(),
-        )
+        .to_vec2::<f32>()
         .unwrap()
-        .last;
-    let d = max_tensor_diff(&full.index_select(&rows_t, 1).unwrap(), &pruned);
-    assert!(d < 1e-4, "kept tokens' outputs differ by {d}");
-    // And the removed tokens did matter where omega was not zeroed.
-    let unzeroed = llm
-        .forward(
-            &x,
-            &full_pos,
-            bias(&omega, n_visual, seq).as_ref(),
-            0,
-            0..seq,
-        )
-        .unwrap()
-        .last;
-    assert!(max_tensor_diff(&unzeroed.index_select(&rows_t, 1).unwrap(), &pruned) > 1e-3);
+        .remove(0);
+    let n = cfg.visual_tokens();
+    for ratio in [0.3, 0.7, 0.9] {
+        let mut order: Vec<usize> = (0..n).collect();
+        order.sort_by(|&a, &b| logit[a].total_cmp(&logit[b]));
+        let pruned = &order[..released_pruned_count(n, ratio)];
+        let omega = run(ratio)
+            .omega
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap()
+            .remove(0);
+        for j in 0..n {
+            let sink = cfg.ava.sink_tokens.contains(&j);
+            let want = match (pruned.contains(&j), sink) {
+                (true, true) => 1.0,
+                (true, false) => 0.0,
+                (false, _) => base_omega[j],
+            };
+            assert!(
+                (omega[j] - want).abs() < 1e-6,
+                "ratio {ratio}, token {j} (sink {sink}): omega {} want {want}",
+                omega[j]
+            );
+        }
+    }
 }
 
 #[test]

@@ -136,6 +136,11 @@ pub struct ServerConfig {
     /// Fraction of visual tokens pruned from the LLM sequence, in [0, 1).
     #[arg(long = "prune", default_value_t = 0.0)]
     pub prune_ratio: f64,
+    /// Which tokens pruning takes: `avavla` (the highest by omega stay, the others leave
+    /// the sequence) or `released` (the AVA-VLA release's rule: the lowest before the sink
+    /// clamp get omega 0 and stay in the sequence).
+    #[arg(long, default_value = "avavla")]
+    pub prune_rule: avavla_model::vla::PruneRule,
     /// Websocket sessions served at once; further connections get HTTP 503.
     #[arg(long, default_value_t = 64)]
     pub max_sessions: usize,
@@ -225,6 +230,8 @@ impl ServerConfig {
             enqueue_timeout: Duration::from_millis(self.queue_timeout_ms),
             step: StepOptions {
                 prune_ratio: self.prune_ratio,
+                prune_rule: self.prune_rule,
+                ..StepOptions::default()
             },
         }
     }

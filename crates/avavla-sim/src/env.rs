@@ -3,7 +3,7 @@
 //! [`record_expert_episode`] rolls the scripted expert out into a demonstration.
 
 use crate::expert;
-use crate::render::{build_scene, render, Camera, MASK_THIRD, MASK_WRIST};
+use crate::render::{build_scene, render, render_labels, Camera, Label, MASK_THIRD, MASK_WRIST};
 use crate::tasks::{self, Goal, TaskSpec};
 use crate::world::World;
 use serde::{Deserialize, Serialize};
@@ -63,19 +63,20 @@ pub fn proprio_of(world: &World) -> [f32; 8] {
     [g.pos[0], g.pos[1], g.pos[2], 0.0, 0.0, 0.0, half, -half]
 }
 
+/// The two cameras with their masks, in [`CAMERA_NAMES`] order.
+fn cameras(world: &World) -> [(Camera, u8); 2] {
+    [
+        (Camera::third_person(), MASK_THIRD),
+        (Camera::wrist(world.gripper.pos), MASK_WRIST),
+    ]
+}
+
 /// Both cameras' images of `world` and its proprio state.
 pub fn observe_world(world: &World, cfg: &SimConfig) -> Observation {
     let scene = build_scene(world);
     let size = cfg.image_size.max(1);
     let ss = cfg.supersample.clamp(1, 8);
-    let third = render(&scene, &Camera::third_person(), MASK_THIRD, size, ss);
-    let wrist = render(
-        &scene,
-        &Camera::wrist(world.gripper.pos),
-        MASK_WRIST,
-        size,
-        ss,
-    );
+    let [third, wrist] = cameras(world).map(|(cam, mask)| render(&scene, &cam, mask, size, ss));
     Observation {
         images: vec![third, wrist],
         proprio: proprio_of(world),
@@ -196,6 +197,41 @@ impl Env {
     /// Render both cameras and read the proprio state.
     pub fn observe(&self) -> Observation {
         observe_world(&self.world, &self.cfg)
+    }
+
+    /// Which patches of a `grid x grid` split of each camera image (cameras in
+    /// [`CAMERA_NAMES`] order, patches row-major) show anything task-relevant, from the
+    /// simulator's own segmentation ([`render_labels`] at the supersampled resolution the
+    /// images are filtered from): the objects the goal names, the cues (objects of a kind
+    /// the goal does not name: `color_match`'s lamp, the shell game's block) and the
+    /// gripper. A patch counts when any of its samples does. For measuring where a
+    /// policy looks; nothing a policy may be trained on.
+    pub fn relevant_patches(&self, grid: usize) -> Vec<Vec<bool>> {
+        let world = &self.world;
+        let named = self.goal.objects();
+        let named_kinds: Vec<_> = named.iter().map(|&i| world.objects[i].kind).collect();
+        let relevant = |label: Label| match label {
+            Label::Gripper => true,
+            Label::Object(i) => named.contains(&i) || !named_kinds.contains(&world.objects[i].kind),
+            Label::Scenery => false,
+        };
+        let scene = build_scene(world);
+        let n = self.cfg.image_size.max(1) * self.cfg.supersample.clamp(1, 8);
+        let grid = grid.clamp(1, n);
+        cameras(world)
+            .iter()
+            .map(|(cam, mask)| {
+                let labels = render_labels(&scene, cam, *mask, n);
+                let mut patches = vec![false; grid * grid];
+                for (p, &label) in labels.iter().enumerate() {
+                    if relevant(label) {
+                        let (y, x) = (p / n, p % n);
+                        patches[(y * grid / n) * grid + x * grid / n] = true;
+                    }
+                }
+                patches
+            })
+            .collect()
     }
 
     /// Apply one 7-D action `[dx, dy, dz, droll, dpitch, dyaw, gripper]`.

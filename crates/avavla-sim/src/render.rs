@@ -75,12 +75,29 @@ pub struct Tri {
     pub n: Vec3,
     pub rgb: [u8; 3],
     pub mask: u8,
+    /// What the triangle belongs to (see [`Label`]): the segmentation [`render_labels`]
+    /// draws.
+    pub label: Label,
+}
+
+/// What a pixel shows, for the simulator's own segmentation ([`render_labels`]).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+pub enum Label {
+    /// Background, table, the gripper's shadow.
+    #[default]
+    Scenery,
+    /// `World::objects[i]`.
+    Object(usize),
+    /// Fingers and palm.
+    Gripper,
 }
 
 /// Triangles of one frame, shared by both cameras.
 #[derive(Clone, Debug, Default)]
 pub struct Scene {
     pub tris: Vec<Tri>,
+    /// The label the next triangles get.
+    label: Label,
 }
 
 fn shade(rgb: Rgb, n: Vec3, emissive: bool) -> [u8; 3] {
@@ -95,17 +112,20 @@ fn shade(rgb: Rgb, n: Vec3, emissive: bool) -> [u8; 3] {
 impl Scene {
     fn quad(&mut self, q: [Vec3; 4], n: Vec3, rgb: Rgb, emissive: bool, mask: u8) {
         let rgb = shade(rgb, n, emissive);
+        let label = self.label;
         self.tris.push(Tri {
             v: [q[0], q[1], q[2]],
             n,
             rgb,
             mask,
+            label,
         });
         self.tris.push(Tri {
             v: [q[0], q[2], q[3]],
             n,
             rgb,
             mask,
+            label,
         });
     }
 
@@ -204,6 +224,7 @@ impl Scene {
                     n,
                     rgb: col,
                     mask,
+                    label: self.label,
                 });
             } else {
                 let i0 = [c[0] + r_in * c0, c[1] + r_in * s0, z];
@@ -335,6 +356,7 @@ impl Scene {
 pub fn build_scene(world: &World) -> Scene {
     let mut s = Scene {
         tris: Vec::with_capacity(768),
+        label: Label::Scenery,
     };
     let (x0, x1, y0, y1) = (-0.6, 0.6, -0.32, 0.7);
     s.quad(
@@ -353,9 +375,11 @@ pub fn build_scene(world: &World) -> Scene {
     );
     let g = world.gripper.pos;
     s.ring([g[0], g[1]], 0.0008, 0.0, 0.03, SHADOW, true, BOTH);
-    for o in &world.objects {
+    for (i, o) in world.objects.iter().enumerate() {
+        s.label = Label::Object(i);
         s.object(o);
     }
+    s.label = Label::Gripper;
     s.gripper(world);
     s
 }
@@ -497,9 +521,47 @@ fn raster(p: [[f32; 3]; 3], rgb: [u8; 3], t: &mut Target) {
 /// whose mask intersects `mask` are drawn; `ss` is the supersampling factor per axis.
 pub fn render(scene: &Scene, cam: &Camera, mask: u8, size: usize, ss: usize) -> Vec<u8> {
     let ss = ss.max(1);
-    let n = size * ss;
     let bg = shade(BACKGROUND, [0.0, 0.0, 1.0], true);
-    let mut col = vec![bg; n * n];
+    let col = rasterise(scene, cam, mask, size * ss, bg, |tri| tri.rgb);
+    downsample(&col, size, ss)
+}
+
+/// The simulator's segmentation: which [`Label`] each pixel of an `n x n` view of `scene`
+/// through `cam` shows (row-major), drawn by the same rasteriser as [`render`] at the
+/// same triangles, depth test and culling, so a label map at `size * ss` is the
+/// supersampled image [`render`] box-filters down.
+pub fn render_labels(scene: &Scene, cam: &Camera, mask: u8, n: usize) -> Vec<Label> {
+    // A label travels through the rasteriser's colour buffer as three bytes: the kind
+    // and, for an object, its index.
+    let encode = |label: Label| match label {
+        Label::Scenery => [0, 0, 0],
+        Label::Object(i) => [1, (i >> 8) as u8, i as u8],
+        Label::Gripper => [2, 0, 0],
+    };
+    rasterise(scene, cam, mask, n, encode(Label::Scenery), |tri| {
+        encode(tri.label)
+    })
+    .into_iter()
+    .map(|[kind, hi, lo]| match kind {
+        1 => Label::Object((hi as usize) << 8 | lo as usize),
+        2 => Label::Gripper,
+        _ => Label::Scenery,
+    })
+    .collect()
+}
+
+/// Projects, clips, culls and z-buffers the triangles of `scene` whose mask intersects
+/// `mask` into an `n x n` buffer, each pixel taking `pixel(tri)` of its nearest triangle
+/// (`background` where none).
+fn rasterise(
+    scene: &Scene,
+    cam: &Camera,
+    mask: u8,
+    n: usize,
+    background: [u8; 3],
+    pixel: impl Fn(&Tri) -> [u8; 3],
+) -> Vec<[u8; 3]> {
+    let mut col = vec![background; n * n];
     let mut zb = vec![0.0f32; n * n];
     let mut t = Target {
         w: n,
@@ -513,6 +575,7 @@ pub fn render(scene: &Scene, cam: &Camera, mask: u8, size: usize, ss: usize) -> 
         if tri.mask & mask == 0 || dot(tri.n, sub(tri.v[0], cam.eye)) >= 0.0 {
             continue;
         }
+        let rgb = pixel(tri);
         let cs = tri.v.map(|v| {
             let d = sub(v, cam.eye);
             [dot(d, cam.right), dot(d, cam.up), dot(d, cam.fwd)]
@@ -522,19 +585,19 @@ pub fn render(scene: &Scene, cam: &Camera, mask: u8, size: usize, ss: usize) -> 
             [half + f * v[0] * iz, half - f * v[1] * iz, iz]
         };
         if cs.iter().all(|v| v[2] >= NEAR) {
-            raster(cs.map(proj), tri.rgb, &mut t);
+            raster(cs.map(proj), rgb, &mut t);
         } else {
             let (poly, k) = clip_near(&cs);
             for j in 1..k.saturating_sub(1) {
                 raster(
                     [proj(poly[0]), proj(poly[j]), proj(poly[j + 1])],
-                    tri.rgb,
+                    rgb,
                     &mut t,
                 );
             }
         }
     }
-    downsample(&col, size, ss)
+    col
 }
 
 /// Box filter `ss x ss` blocks of an `(size*ss)^2` buffer into a `size^2` RGB image.

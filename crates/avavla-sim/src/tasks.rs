@@ -214,6 +214,17 @@ pub enum Goal {
     Lift { cup: usize },
 }
 
+impl Goal {
+    /// Indices of the objects the goal names.
+    pub fn objects(&self) -> Vec<usize> {
+        match *self {
+            Goal::Place { block, bowl } => vec![block, bowl],
+            Goal::Press { button } => vec![button],
+            Goal::Lift { cup } => vec![cup],
+        }
+    }
+}
+
 /// A freshly sampled episode.
 pub(crate) struct Setup {
     pub world: World,
@@ -262,12 +273,7 @@ fn fill(template: &str, words: &[&str]) -> String {
 
 /// The goal's objects only, with the goal re-indexed into them.
 fn only_goal_objects(objects: Vec<Object>, goal: Goal) -> (Vec<Object>, Goal) {
-    let keep = match goal {
-        Goal::Place { block, bowl } => vec![block, bowl],
-        Goal::Press { button } => vec![button],
-        Goal::Lift { cup } => vec![cup],
-    };
-    let objects = keep.iter().map(|&i| objects[i].clone()).collect();
+    let objects = goal.objects().iter().map(|&i| objects[i].clone()).collect();
     let goal = match goal {
         Goal::Place { .. } => Goal::Place { block: 0, bowl: 1 },
         Goal::Press { .. } => Goal::Press { button: 0 },

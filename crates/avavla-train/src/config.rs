@@ -315,6 +315,17 @@ pub struct TrainConfig {
     /// `linear` (default) or `exponential` (the AVA-VLA release's).
     #[serde(default)]
     pub tau_schedule: TauSchedule,
+    /// beta, the weight of L_follow, the loss that makes omega rank the visual tokens as
+    /// the LLM's action read-out attends to them (`loss` module; a departure from the
+    /// paper). 0 (default): off.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub omega_follow: f64,
+    /// Shares of the visual tokens pruned by omega while training, taken in turn by the
+    /// optimiser steps (step k uses entry k mod len), so the action loss sees what
+    /// pruning does (a departure from the paper, which prunes only at inference). Empty
+    /// (default): never. AVA only.
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    pub train_prune_ratios: Vec<f64>,
     #[serde(default)]
     pub lora: LoraConfig,
     /// The colour-word grounding loss (a departure from the paper, see
@@ -334,6 +345,12 @@ pub struct TrainConfig {
     /// One metrics line (means over the interval) every this many steps.
     #[serde(default = "d_log_every")]
     pub log_every: usize,
+}
+
+/// Whether an optional weight is off (such keys are left out of written configs, so a
+/// config that does not use them keeps its hash).
+fn is_zero(v: &f64) -> bool {
+    *v == 0.0
 }
 
 /// Keys that only decide bookkeeping; a resumed run may change them.
@@ -467,10 +484,18 @@ impl TrainConfig {
             ("max_grad_norm", self.max_grad_norm),
             ("lambda_omega", self.lambda_omega),
             ("omega_target", self.omega_target),
+            ("omega_follow", self.omega_follow),
         ] {
             if !(v >= 0.0 && v.is_finite()) {
                 problems.push(format!("{key} must be >= 0, found {v}"));
             }
+        }
+        if let Some(r) = self
+            .train_prune_ratios
+            .iter()
+            .find(|r| !(0.0..1.0).contains(*r))
+        {
+            problems.push(format!("train_prune_ratios must be in [0, 1), found {r}"));
         }
         if self.adam_betas.iter().any(|b| !(0.0..1.0).contains(b)) {
             problems.push(format!(
@@ -510,6 +535,15 @@ impl TrainConfig {
             h = h.wrapping_mul(0x0100_0000_01b3);
         }
         format!("{h:016x}")
+    }
+
+    /// The share of visual tokens pruned at (0-based) optimiser step `step`
+    /// ([`Self::train_prune_ratios`]).
+    pub fn prune_ratio_at(&self, step: usize) -> f64 {
+        match self.train_prune_ratios.len() {
+            0 => 0.0,
+            n => self.train_prune_ratios[step % n],
+        }
     }
 
     /// Softmax temperature at (0-based) optimiser step `step`: from `tau_start`, reaching

@@ -187,6 +187,17 @@ pub struct GroundingTargets {
     pub mask: Tensor,
 }
 
+impl GroundingTargets {
+    /// The targets of the visual tokens that stayed in a pruned step's sequence
+    /// (`StepForward::kept_tokens`).
+    pub fn kept(&self, kept: &[Vec<usize>]) -> Result<Self> {
+        Ok(Self {
+            labels: avavla_model::vla::gather_tokens(&self.labels, kept)?,
+            mask: self.mask.clone(),
+        })
+    }
+}
+
 /// The trained head, zero-initialised (so its first gradients reach only itself and the
 /// run's start does not depend on a seed).
 pub struct GroundingHead {

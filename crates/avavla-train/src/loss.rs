@@ -8,6 +8,16 @@
 //! - `L_omega^t = mean_n | mu(omega^{t,n}) - c |`, mu the mean over the visual tokens
 //!   (only with AVA; steps past an episode end excluded).
 //!
+//! and, as a departure from the paper when its weight is above 0, `+ beta * L_follow^t`:
+//! `L_follow^t = mean_n KL(q^{t,n} || softmax_j(s^{t,n}_j))`, where s_j is the score head's
+//! enhance-minus-weaken logit of visual token j (rho_0 = sigmoid(s / tau)) and q the
+//! distribution of the LLM's own attention from its action read-out rows over the visual
+//! tokens, without AVA's modulation (`StepForward::visual_attention`, no gradient). It
+//! makes omega rank the tokens the way the policy's LLM reads them, where the action
+//! loss alone let omega settle on a fixed position prior; L_omega still sets how many of
+//! them are enhanced. A window may also run with a share of its visual tokens pruned by
+//! omega ([`LossOptions::prune_ratio`]), so the action loss sees what pruning does.
+//!
 //! The paper sums over the N sequences of the batch; we take the batch mean instead, so
 //! the learning rate does not depend on the batch size (a constant factor otherwise).
 //! The unroll starts from r^{-1} = 0 and feeds r^t = B(h^t) to the next step. The state is
@@ -18,7 +28,7 @@
 //! back-propagated (and its graph freed) as soon as the segment ends; [`run_window`] hands
 //! every finished segment to a callback for that, which halves the activation memory.
 
-use avavla_model::vla::{ForwardOptions, StepForward, Vla};
+use avavla_model::vla::{gather_tokens, ForwardOptions, PruneRule, StepForward, Vla};
 use candle_core::{DType, Tensor};
 
 use crate::batch::{StepBatch, WindowBatch};
@@ -38,6 +48,10 @@ pub struct LossOptions {
     pub omega_target: f64,
     /// Weight of the grounding loss (used when the run has a grounding head).
     pub grounding_weight: f64,
+    /// beta, the weight of L_follow (AVA only; 0: off, as in the paper).
+    pub omega_follow: f64,
+    /// Share of the visual tokens pruned by omega in this window's steps (AVA only).
+    pub prune_ratio: f64,
 }
 
 /// Whether the recurrent state entering (0-based) step `t` is detached.
@@ -55,6 +69,8 @@ pub struct StepTerms<T> {
     pub l_omega: Option<T>,
     /// Mean omega over tokens and valid items (AVA only; for logging).
     pub omega_mean: Option<T>,
+    /// L_follow^t (AVA with `omega_follow > 0`).
+    pub l_follow: Option<T>,
     /// The colour-word grounding loss (see [`crate::grounding`]), when trained.
     pub grounding: Option<T>,
     /// L^t + lambda L_omega^t (+ the grounding loss times its weight).
@@ -71,6 +87,7 @@ impl StepLoss {
             l1: num(&self.l1)?,
             l_omega: self.l_omega.as_ref().map(num).transpose()?,
             omega_mean: self.omega_mean.as_ref().map(num).transpose()?,
+            l_follow: self.l_follow.as_ref().map(num).transpose()?,
             grounding: self.grounding.as_ref().map(num).transpose()?,
             total: num(&self.total)?,
         })
@@ -95,6 +112,17 @@ pub fn omega_penalty(omega: &Tensor, step: &StepBatch, c: f64) -> Result<(Tensor
     Ok((penalty, mean))
 }
 
+/// L_follow^t: `mean_n KL(q_n || softmax(s_n))` over the valid items, `s` (B, L) the score
+/// logits and `q` (B, L) the LLM's attention over the same tokens (rows sum to 1).
+pub fn follow_loss(logits: &Tensor, attention: &Tensor, step: &StepBatch) -> Result<Tensor> {
+    let count = step.valid_count.max(1) as f64;
+    let log_p = candle_nn::ops::log_softmax(logits, 1)?;
+    // q log q with 0 log 0 = 0: q is floored inside the log only.
+    let log_q = attention.clamp(1e-12f32, 1.0f32)?.log()?;
+    let kl = (attention * (log_q - log_p)?)?.sum(1)?;
+    Ok(((kl * &step.valid)?.sum_all()? / count)?)
+}
+
 /// One step's loss terms from the model's outputs (and the grounding head's, when the
 /// run trains one).
 pub fn step_loss(
@@ -113,6 +141,24 @@ pub fn step_loss(
         }
         None => (None, None, l1.clone()),
     };
+    // Pruned steps keep only some visual tokens: the per-token terms read those.
+    let visual_tokens = omega.map(|o| o.dim(1)).transpose()?;
+    let pruned = visual_tokens.is_some_and(|n| out.kept_tokens.first().map_or(n, Vec::len) < n);
+    let l_follow = match (&out.omega_logit, &out.visual_attention) {
+        (Some(logits), Some(attention)) => {
+            let logits = if pruned {
+                gather_tokens(logits, &out.kept_tokens)?
+            } else {
+                logits.clone()
+            };
+            Some(follow_loss(&logits, attention, step)?)
+        }
+        _ => None,
+    };
+    let total = match &l_follow {
+        Some(f) => (total + (f * opts.omega_follow)?)?,
+        None => total,
+    };
     let grounding = match (grounding, &step.grounding) {
         (Some(head), Some(targets)) => {
             let hidden = out
@@ -124,6 +170,13 @@ pub fn step_loss(
                           (ForwardOptions::visual_hidden is off)"
                         .into(),
                 })?;
+            let kept;
+            let targets = if pruned {
+                kept = targets.kept(&out.kept_tokens)?;
+                &kept
+            } else {
+                targets
+            };
             Some(head.loss(hidden, targets)?)
         }
         _ => None,
@@ -136,6 +189,7 @@ pub fn step_loss(
         l1,
         l_omega,
         omega_mean,
+        l_follow,
         grounding,
         total,
     })
@@ -164,10 +218,13 @@ pub fn run_window(
     let dev = first.inputs.pixels.device();
     // r^{-1} = 0.
     let mut r_prev = Tensor::zeros((b, cfg.action_tokens(), cfg.llm.hidden), DType::F32, dev)?;
+    let ava = cfg.use_ava;
     let fwd_opts = ForwardOptions {
         tau: opts.tau,
-        prune_ratio: 0.0,
+        prune_ratio: if ava { opts.prune_ratio } else { 0.0 },
+        prune_rule: PruneRule::Avavla,
         visual_hidden: grounding.is_some(),
+        visual_attention: ava && opts.omega_follow > 0.0,
     };
     let mut values = Vec::with_capacity(batch.steps.len());
     let mut segment: Vec<StepLoss> = Vec::new();

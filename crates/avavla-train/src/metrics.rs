@@ -31,6 +31,9 @@ pub struct Metrics {
     /// The grounding loss, mean over the window's steps (when the run trains it).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub grounding: Option<f64>,
+    /// L_follow^t (`loss` module), mean over the window's steps (when the run trains it).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub l_follow: Option<f64>,
     pub lr: f64,
     pub tau: f64,
     /// Global gradient norm before clipping.
@@ -47,7 +50,16 @@ pub(crate) struct Sums {
     pub l_omega: f64,
     pub omega_mean: f64,
     pub grounding: Option<f64>,
+    pub l_follow: Option<f64>,
     pub grad_norm: f64,
+}
+
+/// The sum of two optional terms (absent when both are).
+fn add_optional(a: Option<f64>, b: Option<f64>) -> Option<f64> {
+    match (a, b) {
+        (None, None) => None,
+        (a, b) => Some(a.unwrap_or(0.0) + b.unwrap_or(0.0)),
+    }
 }
 
 impl Sums {
@@ -65,10 +77,8 @@ impl Sums {
         self.l1 += other.l1;
         self.l_omega += other.l_omega;
         self.omega_mean += other.omega_mean;
-        self.grounding = match (self.grounding, other.grounding) {
-            (None, None) => None,
-            (a, b) => Some(a.unwrap_or(0.0) + b.unwrap_or(0.0)),
-        };
+        self.grounding = add_optional(self.grounding, other.grounding);
+        self.l_follow = add_optional(self.l_follow, other.l_follow);
         self.grad_norm += other.grad_norm;
     }
 
@@ -80,10 +90,14 @@ impl Sums {
         self.l1 += values.iter().map(|v| v.l1).sum::<f64>() / t / accum;
         self.l_omega += values.iter().filter_map(|v| v.l_omega).sum::<f64>() / t / accum;
         self.omega_mean += values.iter().filter_map(|v| v.omega_mean).sum::<f64>() / t / accum;
-        if values.iter().any(|v| v.grounding.is_some()) {
-            let g = values.iter().filter_map(|v| v.grounding).sum::<f64>() / t / accum;
-            self.grounding = Some(self.grounding.unwrap_or(0.0) + g);
-        }
+        // An optional term's mean over the window's steps, when any step has it.
+        let mean = |term: fn(&StepValues) -> Option<f64>| {
+            let mut present = values.iter().filter_map(term).peekable();
+            present.peek()?;
+            Some(present.sum::<f64>() / t / accum)
+        };
+        self.grounding = add_optional(self.grounding, mean(|v| v.grounding));
+        self.l_follow = add_optional(self.l_follow, mean(|v| v.l_follow));
     }
 
     pub fn metrics(&self, step: usize, lr: f64, tau: f64, ava: bool, steps_per_s: f64) -> Metrics {
@@ -95,6 +109,7 @@ impl Sums {
             l_omega: ava.then_some(self.l_omega / n),
             omega_mean: ava.then_some(self.omega_mean / n),
             grounding: self.grounding.map(|g| g / n),
+            l_follow: self.l_follow.map(|f| f / n),
             lr,
             tau,
             grad_norm: self.grad_norm / n,

@@ -349,11 +349,13 @@ pub fn check_parameters(
     }
 }
 
-/// A run's model config from its starting one: the `[model]` overrides, and the center
-/// crop that inference applies to a model trained with `[data] random_crop`.
+/// A run's model config from its starting one: the `[model]` overrides, the center
+/// crop that inference applies to a model trained with `[data] random_crop`, and the
+/// score head's temperature the training anneals to (`tau_end`), which inference keeps.
 fn run_model_config(cfg: &TrainConfig, model_cfg: &mut VlaConfig) -> Result<()> {
     cfg.model.apply_overrides(model_cfg)?;
     model_cfg.center_crop_area = cfg.data.random_crop.then_some(cfg.data.crop_area);
+    model_cfg.ava.tau = cfg.tau_end;
     Ok(())
 }
 

@@ -536,6 +536,8 @@ fn optimiser_step(
         lambda_omega: cfg.lambda_omega,
         omega_target: cfg.omega_target,
         grounding_weight: cfg.grounding.as_ref().map_or(0.0, |g| g.weight),
+        omega_follow: cfg.omega_follow,
+        prune_ratio: cfg.prune_ratio_at(step),
     };
     let vla = model.store.build_vla()?;
     let mut grads = BTreeMap::new();

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use avavla_data::DatasetStatistics;
 use avavla_model::checkpoint::{init_model, save_checkpoint, varmap_tensors};
-use avavla_model::vla::{ForwardOptions, StepInputs};
+use avavla_model::vla::{ForwardOptions, PruneRule, StepInputs};
 use avavla_model::{PromptTokenizer, VlaConfig, VlaModel};
 use avavla_train::batch::PreparedData;
 use avavla_train::checkpoint::{step_dir, FINAL_DIR, LATEST_FILE};
@@ -121,6 +121,8 @@ fn detach_stops_the_gradient_between_segments_and_the_state_carries_it_within() 
             lambda_omega: 1.0,
             omega_target: 0.6,
             grounding_weight: 0.0,
+            omega_follow: 0.0,
+            prune_ratio: 0.0,
         };
         let mut losses = Vec::new();
         run_window(&vla, &batch, &opts, None, |seg| {
@@ -189,6 +191,8 @@ fn detach_stops_the_gradient_between_segments_and_the_state_carries_it_within() 
         lambda_omega: 1.0,
         omega_target: 0.6,
         grounding_weight: 0.0,
+        omega_follow: 0.0,
+        prune_ratio: 0.0,
     };
     run_window(&vla, &batch, &opts, None, |seg| {
         losses.extend_from_slice(seg);
@@ -219,6 +223,8 @@ fn steps_past_every_window_end_are_skipped_because_their_loss_is_exactly_zero() 
         lambda_omega: 1.0,
         omega_target: 0.6,
         grounding_weight: 0.0,
+        omega_follow: 0.0,
+        prune_ratio: 0.0,
     };
     // The premise: a padding step's loss (L1 and L_omega) is exactly 0 whatever the state.
     let state = Tensor::ones(
@@ -230,7 +236,9 @@ fn steps_past_every_window_end_are_skipped_because_their_loss_is_exactly_zero() 
     let fwd = ForwardOptions {
         tau: 1.0,
         prune_ratio: 0.0,
+        prune_rule: PruneRule::Avavla,
         visual_hidden: false,
+        visual_attention: false,
     };
     for step in &batch.steps[3..] {
         let out = vla.forward(&step.inputs, &state, &fwd).unwrap();
@@ -500,7 +508,9 @@ fn lora_trains_only_adapters_and_full_groups_and_merge_reproduces_it() {
     let opts = ForwardOptions {
         tau: 0.1,
         prune_ratio: 0.0,
+        prune_rule: PruneRule::Avavla,
         visual_hidden: false,
+        visual_attention: false,
     };
     let mut r_lora = Tensor::zeros((2, 56, 64), DType::F32, &dev).unwrap();
     let mut r_merged = r_lora.clone();
@@ -905,11 +915,15 @@ fn grounding_targets_mark_the_named_colour_in_sim_frames() {
         lambda_omega: 1.0,
         omega_target: 0.6,
         grounding_weight: 1.0,
+        omega_follow: 0.0,
+        prune_ratio: 0.0,
     };
     let fwd = ForwardOptions {
         tau: 1.0,
         prune_ratio: 0.0,
+        prune_rule: PruneRule::Avavla,
         visual_hidden: true,
+        visual_attention: false,
     };
     let state = Tensor::zeros(
         (3, store.config().action_tokens(), store.config().llm.hidden),
@@ -922,6 +936,7 @@ fn grounding_targets_mark_the_named_colour_in_sim_frames() {
     // Without the visual tokens' outputs the loss cannot run, and says so.
     let no_hidden = ForwardOptions {
         visual_hidden: false,
+        visual_attention: false,
         ..fwd
     };
     let without = vla.forward(&step.inputs, &state, &no_hidden).unwrap();

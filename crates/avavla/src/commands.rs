@@ -380,6 +380,11 @@ pub struct EvalArgs {
     /// Key of dataset_statistics.json to use (default: its only key).
     #[arg(long)]
     unnorm_key: Option<String>,
+    /// Which tokens pruning takes: `avavla` (the round(N (1 - prune)) highest by omega
+    /// stay, the others leave the sequence) or `released` (the AVA-VLA release's: the
+    /// int(N prune) lowest before the sink clamp get omega 0 and stay in the sequence).
+    #[arg(long, default_value = "avavla")]
+    prune_rule: avavla_model::vla::PruneRule,
     /// Write an omega heatmap strip of the first episode of every task here.
     #[arg(long)]
     strips: Option<PathBuf>,
@@ -409,6 +414,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         episodes_per_task: args.episodes,
         seed_base: avavla_eval::closed_loop::EVAL_SEED_BASE,
         prune_ratio: args.prune,
+        prune_rule: args.prune_rule,
         strip_dir: args.strips.clone(),
         target_only: args.target_only,
         open_loop_steps: args.open_loop_steps,
@@ -423,6 +429,19 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
         let r = avavla_eval::closed_loop::evaluate(&model, &stats, suite, &opts, &bar)?;
         bar.suspend(|| {
             println!("suite {suite}: {}/{} = {:.1} %", r.successes, r.episodes, 100.0 * r.rate);
+            for (what, l) in [
+                ("omega", &r.localisation),
+                ("LLM attention", &r.attention_localisation),
+            ] {
+                if let Some(l) = l {
+                    println!(
+                        "  {what}: top 30 % tokens on task-relevant pixels {:.1} % (random {:.1} %, {} steps)",
+                        100.0 * l.top,
+                        100.0 * l.random,
+                        l.steps
+                    );
+                }
+            }
             for (name, t) in &r.tasks {
                 println!(
                     "  {name:<14} {:>3}/{:<3} {:>5.1} %  95% CI [{:>5.1}, {:>5.1}]  chance {:>5.1} %  \
@@ -445,10 +464,13 @@ pub struct QuickstartArgs {
     /// The CI-sized run (a few minutes; numbers too small to mean anything).
     #[arg(long)]
     quick: bool,
+    /// Training seed of every variant (init of the parts the base lacks, window order).
+    #[arg(long, default_value_t = 0)]
+    seed: u64,
 }
 
 pub fn quickstart(args: QuickstartArgs) -> anyhow::Result<()> {
-    let report = avavla_eval::quickstart::run(&args.out, args.quick, &device())?;
+    let report = avavla_eval::quickstart::run(&args.out, args.quick, args.seed, &device())?;
     println!("{}", avavla_eval::report::markdown(&report));
     for path in avavla_eval::quickstart::outputs(&args.out) {
         println!("wrote {}", path.display());
