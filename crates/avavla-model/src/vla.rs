@@ -208,18 +208,8 @@ impl Vla {
         let ls = inputs.prompt_ids.dim(1)?;
         let prompt_mask = prompt_mask(&inputs.prompt_lens, ls, dev)?;
         let visual = self.visual_tokens(&inputs.pixels, &prompt, &prompt_mask)?;
-        check_prune_ratio(opts.prune_ratio, self.ava.is_some())
-            .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
-        let b = visual.dim(0)?;
-        let (omega, omega_logit, kept_tokens) = match &self.ava {
-            Some(ava) => {
-                let (language, language_mask) = self.language_tokens(&prompt, &prompt_mask)?;
-                let out = ava.forward(&visual, &language, &language_mask, r_prev, opts.tau)?;
-                let (omega, kept) = prune(ava, &out, opts)?;
-                (Some(omega), Some(out.enhance_logit), kept)
-            }
-            None => (None, None, vec![(0..l_i).collect(); b]),
-        };
+        let (omega, omega_logit, kept_tokens) =
+            self.score_visual_tokens(&visual, &prompt, &prompt_mask, r_prev, opts)?;
         let keep = kept_tokens[0].len();
         let (visual, kept_omega) = if keep == l_i {
             (visual, omega.clone())
@@ -230,16 +220,9 @@ impl Vla {
         let x = self.sequence(&visual, &inputs.proprio, &prompt, r_prev)?;
         let seq_len = x.dim(1)?;
         let first_placeholder = 2 + keep + ls;
-
         let positions = positions(&kept_tokens, &inputs.prompt_lens, ls, l_i, l_a, dev)?;
-        let bias = attention_bias(
-            kept_omega.as_ref(),
-            &inputs.prompt_lens,
-            ls,
-            keep,
-            seq_len,
-            dev,
-        )?;
+        let lens = &inputs.prompt_lens;
+        let bias = attention_bias(kept_omega.as_ref(), lens, ls, keep, seq_len, dev)?;
         // The action head and B read the positions one to the left of each placeholder.
         // The visual tokens' outputs (rows 1..=keep) are most of the sequence: with them
         // the last layer computes every row.
@@ -250,13 +233,13 @@ impl Vla {
             action_rows..action_rows + l_a
         };
         let first_read = read.start;
+        // Where the action read-out attends, without AVA's modulation: the padding mask only.
         let probe = opts
             .visual_attention
             .then(|| -> Result<AttentionProbe> {
-                Ok(AttentionProbe {
-                    rows: action_rows..action_rows + l_a,
-                    bias: attention_bias(None, &inputs.prompt_lens, ls, keep, seq_len, dev)?,
-                })
+                let bias = attention_bias(None, lens, ls, keep, seq_len, dev)?;
+                let rows = action_rows..action_rows + l_a;
+                Ok(AttentionProbe { rows, bias })
             })
             .transpose()?;
         let out = self.llm.forward(
@@ -270,17 +253,12 @@ impl Vla {
         let visual_attention = out
             .attention
             .as_ref()
-            .map(|a| {
-                let a = a.narrow(1, 1, keep)?;
-                a.broadcast_div(&a.sum_keepdim(1)?)
-            })
+            .map(|a| normalised(&a.narrow(1, 1, keep)?))
             .transpose()?;
         let read = |h: &Tensor| h.narrow(1, action_rows - first_read, l_a);
         let actions = self.action_head.forward(&read(&out.last)?)?;
-        let r = match &self.recurrent_state_mlp {
-            Some(mlp) => Some(mlp.forward(&read(&out.tapped)?)?),
-            None => None,
-        };
+        let r = self.recurrent_state_mlp.as_ref();
+        let r = r.map(|mlp| mlp.forward(&read(&out.tapped)?)).transpose()?;
         let visual_hidden = opts
             .visual_hidden
             .then(|| out.last.narrow(1, 1, keep))
@@ -295,6 +273,29 @@ impl Vla {
             omega_logit,
             visual_attention,
         })
+    }
+
+    /// omega^t as the LLM uses it and the score head's logits (with AVA), and the visual
+    /// tokens that stay in the sequence per item at `opts`' pruning (all without AVA).
+    #[allow(clippy::type_complexity)]
+    fn score_visual_tokens(
+        &self,
+        visual: &Tensor,
+        prompt: &Tensor,
+        prompt_mask: &Tensor,
+        r_prev: &Tensor,
+        opts: &ForwardOptions,
+    ) -> Result<(Option<Tensor>, Option<Tensor>, Vec<Vec<usize>>)> {
+        check_prune_ratio(opts.prune_ratio, self.ava.is_some())
+            .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
+        let Some(ava) = &self.ava else {
+            let (b, l_i) = (visual.dim(0)?, self.cfg.visual_tokens());
+            return Ok((None, None, vec![(0..l_i).collect(); b]));
+        };
+        let (language, language_mask) = self.language_tokens(prompt, prompt_mask)?;
+        let out = ava.forward(visual, &language, &language_mask, r_prev, opts.tau)?;
+        let (omega, kept) = prune(ava, &out, opts)?;
+        Ok((Some(omega), Some(out.enhance_logit), kept))
     }
 
     /// z_I^t: (B, L_I, d) the projected visual tokens, cameras in order, patches row-major
@@ -400,6 +401,11 @@ pub fn gather_tokens(x: &Tensor, kept: &[Vec<usize>]) -> Result<Tensor> {
         })
         .collect::<Result<Vec<_>>>()?;
     Tensor::stack(&rows, 0)
+}
+
+/// `x` (B, L) with every row scaled to sum 1.
+fn normalised(x: &Tensor) -> Result<Tensor> {
+    x.broadcast_div(&x.sum_keepdim(1)?)
 }
 
 /// (B, Ls) 1.0 at real prompt tokens, 0.0 at the left padding.
