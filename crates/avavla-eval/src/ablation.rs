@@ -110,8 +110,25 @@ pub fn train_config(
     cfg.keep_last = 1;
     cfg.log_every = (plan.train_steps / 50).max(1);
     cfg.grounding = Some(sim_grounding());
+    cfg.omega_target = OMEGA_TARGET;
+    if use_ava {
+        cfg.omega_follow = OMEGA_FOLLOW;
+    }
     Ok(cfg)
 }
+
+/// beta, the weight of L_follow (omega ranks the visual tokens as the LLM's action
+/// read-out attends to them; `avavla_train::loss`), for the variants with AVA: a
+/// departure from the paper. Trained by the action loss alone, omega settled on a fixed
+/// position prior (the same patches in every scene) and pruning by it collapsed the
+/// full model's success (memory 47.5 / 27.5 % at 50 / 70 % pruned); with it, 90.0 / 85.0 %
+/// (README, "Active Visual Attention").
+pub const OMEGA_FOLLOW: f64 = 1.0;
+
+/// c, the target mean of omega: 1 (the score range's middle, so the modulation is neutral
+/// on average) instead of the paper's LIBERO 0.6, a departure; with 0.6 and L_follow the
+/// full model's memory rate was 73.8 %, with 1.0 85.0 % (one run each, README).
+pub const OMEGA_TARGET: f64 = 1.0;
 
 /// The grounding loss over the simulator's named colours (see
 /// `avavla_train::grounding`): the same for every variant.

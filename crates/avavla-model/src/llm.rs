@@ -200,3 +200,57 @@ impl Llm {
         })
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// The probe's reading against a naive loop over softmax(q k^T / sqrt(d) + bias),
+    /// averaged over heads and the probed rows.
+    #[test]
+    fn attention_probe_reads_the_mean_softmax_of_its_rows() {
+        let dev = Device::Cpu;
+        let (b, h, l, hd) = (2, 3, 7, 4);
+        let q = Tensor::randn(0f32, 1.0, (b, h, l, hd), &dev).unwrap();
+        let k = Tensor::randn(0f32, 1.0, (b, h, l, hd), &dev).unwrap();
+        let bias = Tensor::randn(0f32, 1.0, (b, 1, l, l), &dev).unwrap();
+        let rows = 3..6;
+        let probe = AttentionProbe {
+            rows: rows.clone(),
+            bias: Some(bias.clone()),
+        };
+        // The layer computed the sequence rows 1..l, so its q holds those.
+        let got = probe
+            .read(&q.narrow(2, 1, l - 1).unwrap(), &k, &(1..l))
+            .unwrap()
+            .to_vec2::<f32>()
+            .unwrap();
+        let q = q.flatten(0, 1).unwrap().to_vec3::<f32>().unwrap();
+        let k = k.flatten(0, 1).unwrap().to_vec3::<f32>().unwrap();
+        let bias = bias.squeeze(1).unwrap().to_vec3::<f32>().unwrap();
+        for item in 0..b {
+            let mut want = vec![0f64; l];
+            for head in 0..h {
+                let (q, k) = (&q[item * h + head], &k[item * h + head]);
+                for i in rows.clone() {
+                    let scores: Vec<f64> = (0..l)
+                        .map(|j| {
+                            let dot: f64 = (0..hd).map(|c| (q[i][c] * k[j][c]) as f64).sum();
+                            dot / (hd as f64).sqrt() + bias[item][i][j] as f64
+                        })
+                        .collect();
+                    let max = scores.iter().cloned().fold(f64::MIN, f64::max);
+                    let z: f64 = scores.iter().map(|s| (s - max).exp()).sum();
+                    for j in 0..l {
+                        want[j] += (scores[j] - max).exp() / z / (h * rows.len()) as f64;
+                    }
+                }
+            }
+            for j in 0..l {
+                let d = (got[item][j] as f64 - want[j]).abs();
+                assert!(d < 1e-5, "item {item}, key {j}: {} vs {}", got[item][j], want[j]);
+            }
+        }
+    }
+}

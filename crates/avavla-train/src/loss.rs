@@ -261,3 +261,54 @@ fn finish_segment(
     }
     Ok(())
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use candle_core::Device;
+
+    /// L_follow against a naive loop over KL(q || softmax(s)) on the valid items.
+    #[test]
+    fn follow_loss_is_the_kl_of_the_attention_to_the_score_softmax() {
+        let dev = Device::Cpu;
+        let logits = [[0.3f32, -1.2, 2.0, 0.0, 0.7], [1.0, 1.0, -0.5, 0.2, 3.0], [0.0; 5]];
+        let attention = [
+            [0.1f32, 0.4, 0.2, 0.3, 0.0],
+            [0.2, 0.2, 0.2, 0.2, 0.2],
+            [0.5, 0.5, 0.0, 0.0, 0.0],
+        ];
+        let valid = [1f32, 0.0, 1.0];
+        let tensor = |rows: &[[f32; 5]]| {
+            Tensor::from_vec(rows.concat(), (rows.len(), 5), &dev).unwrap()
+        };
+        let step = StepBatch {
+            inputs: avavla_model::vla::StepInputs {
+                pixels: Tensor::zeros((3, 1, 3, 1, 1), DType::F32, &dev).unwrap(),
+                proprio: Tensor::zeros((3, 1), DType::F32, &dev).unwrap(),
+                prompt_ids: Tensor::zeros((3, 1), DType::U32, &dev).unwrap(),
+                prompt_lens: vec![1; 3],
+            },
+            target: Tensor::zeros((3, 1, 1), DType::F32, &dev).unwrap(),
+            mask: Tensor::zeros((3, 1), DType::F32, &dev).unwrap(),
+            valid: Tensor::new(&valid, &dev).unwrap(),
+            mask_count: 0,
+            valid_count: 2,
+            grounding: None,
+        };
+        let got = follow_loss(&tensor(&logits), &tensor(&attention), &step)
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap() as f64;
+        let mut want = 0.0;
+        for n in [0, 2] {
+            let z: f64 = logits[n].iter().map(|&s| (s as f64).exp()).sum();
+            for j in 0..5 {
+                let (q, p) = (attention[n][j] as f64, (logits[n][j] as f64).exp() / z);
+                if q > 0.0 {
+                    want += q * (q / p).ln() / 2.0;
+                }
+            }
+        }
+        assert!((got - want).abs() < 1e-5, "{got} vs {want}");
+    }
+}

@@ -296,6 +296,39 @@ fn tiny_overfits_a_few_episodes() {
     assert!(tmp.path().join("out/training_curves.png").is_file());
 }
 
+/// L_follow and pruned training steps (with the grounding loss reading the kept
+/// tokens' outputs) train end to end: L_follow is logged and falls, and the final model
+/// keeps the temperature the training annealed to.
+#[test]
+fn follow_loss_and_pruned_steps_train_and_the_final_tau_is_kept() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = open(&sim_dataset(&tmp.path().join("ds"), 3, 25, 32));
+    let mut cfg = tiny_config(40, 3);
+    cfg.omega_follow = 1.0;
+    cfg.train_prune_ratios = vec![0.0, 0.5];
+    cfg.tau_end = 0.5;
+    cfg.log_every = 4;
+    cfg.grounding = Some(colour_grounding());
+    let summary = train_dataset(&cfg, &ds, &tmp.path().join("out"), &quiet(), None).unwrap();
+    let records = avavla_train::metrics::read_metrics(&summary.metrics).unwrap();
+    let follow: Vec<f64> = records.iter().map(|m| m.l_follow.unwrap()).collect();
+    assert!(follow.iter().all(|f| f.is_finite() && *f >= 0.0), "{follow:?}");
+    assert!(
+        follow.last().unwrap() < follow.first().unwrap(),
+        "L_follow did not fall: {follow:?}"
+    );
+    assert!(records.iter().all(|m| m.loss.is_finite()));
+    let model = VlaModel::load(&tmp.path().join("out").join(FINAL_DIR), &Device::Cpu).unwrap();
+    assert_eq!(model.config().ava.tau, 0.5);
+    let bad = TrainConfig::from_toml(
+        "steps = 1\nbatch_size = 1\ntrain_prune_ratios = [0.5, 1.0]\n[model]\npreset = \"tiny\"\n",
+        "t.toml",
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(bad.contains("train_prune_ratios") && bad.contains("t.toml"), "{bad}");
+}
+
 fn file_bytes(p: &Path) -> Vec<u8> {
     std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
 }
