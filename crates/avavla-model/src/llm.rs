@@ -249,7 +249,12 @@ mod tests {
             }
             for j in 0..l {
                 let d = (got[item][j] as f64 - want[j]).abs();
-                assert!(d < 1e-5, "item {item}, key {j}: {} vs {}", got[item][j], want[j]);
+                assert!(
+                    d < 1e-5,
+                    "item {item}, key {j}: {} vs {}",
+                    got[item][j],
+                    want[j]
+                );
             }
         }
     }

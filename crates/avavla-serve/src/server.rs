@@ -233,6 +233,7 @@ fn metadata(model: &VlaModel, pre: &Preprocessor, config: &ServerConfig) -> serd
             "episode_id_key": EPISODE_ID_KEY,
         },
         "prune_ratio": config.prune_ratio,
+        "prune_rule": config.prune_rule,
         "max_batch": config.max_batch,
         "max_frame_bytes": config.max_frame_bytes,
     })

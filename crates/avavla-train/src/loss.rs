@@ -271,16 +271,19 @@ mod tests {
     #[test]
     fn follow_loss_is_the_kl_of_the_attention_to_the_score_softmax() {
         let dev = Device::Cpu;
-        let logits = [[0.3f32, -1.2, 2.0, 0.0, 0.7], [1.0, 1.0, -0.5, 0.2, 3.0], [0.0; 5]];
+        let logits = [
+            [0.3f32, -1.2, 2.0, 0.0, 0.7],
+            [1.0, 1.0, -0.5, 0.2, 3.0],
+            [0.0; 5],
+        ];
         let attention = [
             [0.1f32, 0.4, 0.2, 0.3, 0.0],
             [0.2, 0.2, 0.2, 0.2, 0.2],
             [0.5, 0.5, 0.0, 0.0, 0.0],
         ];
         let valid = [1f32, 0.0, 1.0];
-        let tensor = |rows: &[[f32; 5]]| {
-            Tensor::from_vec(rows.concat(), (rows.len(), 5), &dev).unwrap()
-        };
+        let tensor =
+            |rows: &[[f32; 5]]| Tensor::from_vec(rows.concat(), (rows.len(), 5), &dev).unwrap();
         let step = StepBatch {
             inputs: avavla_model::vla::StepInputs {
                 pixels: Tensor::zeros((3, 1, 3, 1, 1), DType::F32, &dev).unwrap(),

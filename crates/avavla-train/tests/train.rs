@@ -312,7 +312,10 @@ fn follow_loss_and_pruned_steps_train_and_the_final_tau_is_kept() {
     let summary = train_dataset(&cfg, &ds, &tmp.path().join("out"), &quiet(), None).unwrap();
     let records = avavla_train::metrics::read_metrics(&summary.metrics).unwrap();
     let follow: Vec<f64> = records.iter().map(|m| m.l_follow.unwrap()).collect();
-    assert!(follow.iter().all(|f| f.is_finite() && *f >= 0.0), "{follow:?}");
+    assert!(
+        follow.iter().all(|f| f.is_finite() && *f >= 0.0),
+        "{follow:?}"
+    );
     assert!(
         follow.last().unwrap() < follow.first().unwrap(),
         "L_follow did not fall: {follow:?}"
@@ -326,7 +329,10 @@ fn follow_loss_and_pruned_steps_train_and_the_final_tau_is_kept() {
     )
     .unwrap_err()
     .to_string();
-    assert!(bad.contains("train_prune_ratios") && bad.contains("t.toml"), "{bad}");
+    assert!(
+        bad.contains("train_prune_ratios") && bad.contains("t.toml"),
+        "{bad}"
+    );
 }
 
 fn file_bytes(p: &Path) -> Vec<u8> {
