@@ -468,7 +468,9 @@ fn prune(
             let keep = l_i - released_pruned_count(l_i, opts.prune_ratio);
             let survive: Vec<f32> = top_tokens(&out.unclamped, keep)?
                 .iter()
-                .flat_map(|kept| (0..l_i).map(|j| f32::from(u8::from(kept.contains(&j)))))
+                .flat_map(|kept| {
+                    (0..l_i).map(|j| f32::from(u8::from(kept.binary_search(&j).is_ok())))
+                })
                 .collect();
             let survive = Tensor::from_vec(survive, (b, l_i), out.omega.device())?;
             Ok((ava.sink_clamp(&(&out.unclamped * survive)?)?, all))
