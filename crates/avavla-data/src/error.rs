@@ -43,14 +43,6 @@ pub enum DataError {
     )]
     UnsupportedVersion { path: PathBuf, found: String },
 
-    /// A feature or layout that is valid LeRobot but not implemented here.
-    #[error("{}: feature \"{feature}\": {what} is not supported yet", path.display())]
-    Unsupported {
-        path: PathBuf,
-        feature: String,
-        what: String,
-    },
-
     /// The file is not a readable parquet file (wrong magic, corrupt footer, truncated).
     #[error("{}: not a parquet file or corrupt ({source})", path.display())]
     Parquet {

@@ -1,8 +1,9 @@
 //! `avavla_data`: episode datasets for AVA-VLA training.
 //!
 //! - [`lerobot`]: reader and writer of the LeRobot v3.0 on-disk format (parquet with PNG
-//!   images; the reader also decodes video cameras with the `video` feature), with a [`FeatureMap`] naming which features are the cameras, the proprio
-//!   state and the action.
+//!   images; the reader also decodes video cameras: AV1 in pure Rust, other codecs with the
+//!   `ffmpeg` feature; v2.1 read too), with a [`FeatureMap`] naming which features are the
+//!   cameras, the proprio state and the action.
 //! - [`windows`]: training windows of `T` consecutive policy steps, one every `L_c` frames,
 //!   each with its chunk target and padding mask; deterministic shuffling and batching.
 //! - [`rgb`]: decoded camera frames ([`RgbImage`]) and their resize.

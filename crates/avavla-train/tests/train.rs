@@ -991,13 +991,11 @@ fn grounding_targets_mark_the_named_colour_in_sim_frames() {
 
 /// The lerobot-written AV1 dataset of avavla-data's fixtures (64x48 frames, episodes of 5
 /// to 7 frames).
-#[cfg(feature = "video")]
 fn lerobot_video_fixture() -> std::path::PathBuf {
     std::path::PathBuf::from(env!("CARGO_MANIFEST_DIR"))
         .join("../avavla-data/tests/fixtures/lerobot_v30_av1")
 }
 
-#[cfg(feature = "video")]
 #[test]
 fn a_lerobot_video_dataset_trains_and_a_broken_one_does_not_start() {
     // Frames decoded from AV1, resized from 64x48 to the tiny preset's 32 px; windows past
@@ -1175,7 +1173,6 @@ fn a_model_trained_with_random_crops_is_run_center_cropped() {
     assert_eq!(pixels, want);
 }
 
-#[cfg(feature = "video")]
 #[test]
 fn a_video_cut_short_stops_a_streamed_run_before_it_starts() {
     // Streamed, frames are decoded only when the steps reach them: the store reads every

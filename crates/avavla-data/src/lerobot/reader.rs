@@ -19,9 +19,9 @@
 //! per-episode files then read as v3.0's (their templates take the episode instead of a
 //! file index).
 //!
-//! Not supported yet (each a clear error): codebase versions other than v3.0 and v2.1, video
-//! features in a build without the `video` feature, images stored by `path` instead of
-//! bytes.
+//! Not supported yet (each a clear error): codebase versions other than v3.0 and v2.1, videos
+//! in codecs other than AV1 in a build without the `ffmpeg` feature, images stored by `path`
+//! instead of bytes.
 //!
 //! This module assembles episodes from the tables; decoding the Arrow columns of the
 //! parquet files is the job of the private `columns` module beside it.
@@ -492,13 +492,6 @@ fn check_feature_map(info_path: &Path, info: &Info, map: &FeatureMap) -> Result<
 
 /// `(H, W)` of the camera feature `key`, which must be an image or a video.
 fn image_shape(info_path: &Path, key: &str, f: &Feature) -> Result<(usize, usize)> {
-    if f.dtype == "video" && !video::SUPPORTED {
-        return Err(DataError::Unsupported {
-            path: info_path.to_path_buf(),
-            feature: key.to_string(),
-            what: video::FEATURE_OFF.into(),
-        });
-    }
     if f.dtype != "image" && f.dtype != "video" {
         return Err(DataError::invalid(
             info_path,
@@ -1206,6 +1199,9 @@ fn check_stream(
     (h, w): (usize, usize),
     stream: &video::StreamInfo,
 ) -> std::result::Result<(), String> {
+    if !video::decodes(&stream.codec) {
+        return Err(video::codec_needs_ffmpeg(&stream.codec));
+    }
     if (stream.height, stream.width) != (h, w) {
         return Err(format!(
             "expected a {h}x{w} video (meta/info.json shape), found {}x{} ({})",

@@ -231,26 +231,6 @@ fn info_json_missing_key_and_old_version() {
     assert_open_fails(dir.path(), &["meta/info.json", "invalid JSON"]);
 }
 
-/// Purpose: in a build without the `video` feature, a mapped camera stored as video is
-/// refused, naming the feature and the cargo feature that reads it.
-#[cfg(not(feature = "video"))]
-#[test]
-fn video_feature_needs_the_cargo_feature() {
-    let dir = fresh();
-    edit_info(dir.path(), |v| {
-        v["features"][CAM_WRIST]["dtype"] = "video".into()
-    });
-    assert_open_fails(
-        dir.path(),
-        &[
-            "meta/info.json",
-            &format!("feature \"{CAM_WRIST}\""),
-            "\"video\"",
-            "`video` cargo feature",
-        ],
-    );
-}
-
 /// Purpose: feature-map configs reject unknown keys, and a key missing from the dataset
 /// is reported with the features there are.
 #[test]

@@ -9,6 +9,5 @@ mod inspect;
 mod resize;
 mod roundtrip;
 mod stats;
-#[cfg(feature = "video")]
 mod video;
 mod windows;

@@ -2,7 +2,8 @@
 //! (tests/fixtures/make_lerobot_video_fixtures.py): the decoded frames against the frames
 //! lerobot's own loader returned for the same dataset (saved by the script in
 //! `reference.safetensors`), states and actions exactly; and the errors of broken video
-//! files. (Built only with the `video` feature.)
+//! files. AV1 decodes in every build; H.264 and HEVC need the `ffmpeg` feature, and are
+//! refused by name without it.
 
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
@@ -68,16 +69,71 @@ fn max_difference(name: &str) -> u8 {
     worst
 }
 
-/// Purpose: AV1 (lerobot's default encoder, libsvtav1), H.264 and HEVC videos packed
-/// three episodes to a file decode to lerobot's frames. Tolerance 0: lerobot's decoders
-/// and ours run FFmpeg's (bit-exact) decoders and swscale's bilinear yuv420p -> rgb24, so
-/// any difference would be a wrong frame or a wrong conversion, not rounding.
+/// Purpose: AV1 videos (lerobot's default encoder, libsvtav1) packed three episodes to a
+/// file decode to lerobot's frames in every build. Tolerance 0: AV1 decoding is bit-exact
+/// by specification (rav1d here, dav1d or libaom in lerobot's FFmpeg) and the YUV -> RGB
+/// conversion is swscale's arithmetic, so any difference is a wrong frame or a wrong
+/// conversion, not rounding.
 #[test]
-fn video_frames_match_lerobots_loader() {
-    for name in ["lerobot_v30_av1", "lerobot_v30_h264", "lerobot_v30_hevc"] {
+fn av1_frames_match_lerobots_loader() {
+    assert_eq!(max_difference("lerobot_v30_av1"), 0);
+    let problems = check(&fixture("lerobot_v30_av1"), &FeatureMap::default());
+    assert!(problems.is_empty(), "{problems:?}");
+}
+
+/// Purpose: with the `ffmpeg` feature, H.264 and HEVC decode to lerobot's frames exactly
+/// (FFmpeg's decoders and swscale on both sides).
+#[cfg(feature = "ffmpeg")]
+#[test]
+fn h264_and_hevc_frames_match_lerobots_loader() {
+    for name in ["lerobot_v30_h264", "lerobot_v30_hevc"] {
         assert_eq!(max_difference(name), 0, "{name}");
         let problems = check(&fixture(name), &FeatureMap::default());
         assert!(problems.is_empty(), "{name}: {problems:?}");
+    }
+}
+
+/// Purpose: without the `ffmpeg` feature, a dataset in another codec is refused when it
+/// opens (before any training), naming the file, the codec, the feature and the apt line.
+#[cfg(not(feature = "ffmpeg"))]
+#[test]
+fn other_codecs_are_refused_by_name_without_ffmpeg() {
+    for (name, codec) in [("lerobot_v30_h264", "h264"), ("lerobot_v30_hevc", "hevc")] {
+        assert_open_fails(
+            &fixture(name),
+            &[
+                "file-000.mp4",
+                &format!("the video is {codec}"),
+                "--features ffmpeg",
+                "apt-get update && apt-get install",
+            ],
+        );
+    }
+}
+
+/// Purpose: with the `ffmpeg` feature, the native AV1 path and FFmpeg's give the same
+/// frames for every episode's frames of both AV1 fixtures, and the same header facts.
+#[cfg(feature = "ffmpeg")]
+#[test]
+fn native_av1_equals_ffmpeg() {
+    use avavla_data::lerobot::video;
+    for name in ["lerobot_v30_av1", "lerobot_v21_av1"] {
+        let ds = Dataset::open(fixture(name), &FeatureMap::default()).unwrap();
+        for ep in &ds.episodes {
+            for cam in &ep.cameras {
+                let CameraFrames::Video(seg) = cam else {
+                    panic!("a video camera")
+                };
+                let times: Vec<f64> = ep
+                    .timestamps
+                    .iter()
+                    .map(|&t| seg.from_timestamp + f64::from(t))
+                    .collect();
+                let native = video::decode_frames(&seg.path, &times, 1e-4).unwrap();
+                let ffmpeg = video::decode_frames_through_ffmpeg(&seg.path, &times, 1e-4).unwrap();
+                assert!(native == ffmpeg, "{name} episode {}", ep.index);
+            }
+        }
     }
 }
 
