@@ -3,7 +3,9 @@
 # video dataset twice with the same binary, once with every frame decoded up front (the
 # default 4 GB cache holds them) and once streamed through a small cache, and prints each
 # run's wall time, peak RSS, and the frame store's decode rate against the rate the steps
-# consumed frames.
+# consumed frames; then the decode rate of the dataset's first video files on one thread
+# with each decoder the binary has (`avavla data decode-bench`; a binary built with
+# `--features ffmpeg` adds FFmpeg's row beside rav1d's).
 #   benches/streaming.sh DATASET [CACHE_MB (default 16)] [AVAVLA (default target/release/avavla)]
 # A 1,000-episode video dataset: `avavla sim demos --episodes 1000 --out png` then
 # `python benches/video_dataset.py png av1` (the real lerobot re-encodes it as AV1).
@@ -27,3 +29,8 @@ for run in resident streamed; do
   frames=$(grep -h "frames streamed" "$work/$run.out" || echo "all frames decoded up front")
   printf '| %s | %s | %s | %s |\n' "$run" "$wall" "$rss" "$frames"
 done
+echo
+mapfile -t videos < <(find "$data/videos" -name '*.mp4' | sort | head -n 2)
+if [ "${#videos[@]}" -gt 0 ]; then
+  "$bin" data decode-bench "${videos[@]}"
+fi

@@ -1106,6 +1106,68 @@ fn frame_store_streams_within_its_budget_and_prefetches() {
     assert!(stats.decoded >= 33 + 3, "{stats:?}");
 }
 
+/// Waits (at most 20 s) until `store` has decoded `n` frames; the workers run on their own.
+fn wait_for_decoded(store: &avavla_train::frames::FrameStore, n: u64) {
+    let deadline = std::time::Instant::now() + std::time::Duration::from_secs(20);
+    while store.stats().decoded < n {
+        assert!(std::time::Instant::now() < deadline, "{:?}", store.stats());
+        std::thread::sleep(std::time::Duration::from_millis(5));
+    }
+}
+
+#[test]
+fn an_av1_dataset_streams_the_frames_it_decodes_up_front_prefetched_ahead() {
+    // The lerobot-written AV1 fixture (2 cameras, episodes of 7, 5 and 7 frames), streamed
+    // through a cache of 4 frames by one worker, against every frame decoded up front.
+    use avavla_train::frames::FrameStore;
+    let ds = open(&lerobot_video_fixture());
+    let per_frame = 2 * 3 * 32 * 32;
+    let everything = FrameStore::new(&ds, 32, usize::MAX, 0).unwrap();
+    let store = FrameStore::new(&ds, 32, 4 * per_frame, 1).unwrap();
+    assert!(store.stats().streaming && !everything.stats().streaming);
+
+    // Micro-batch 1's window, prefetched while the trainer is at micro-batch 0: the worker
+    // decodes it before the step asks, so the step misses nothing.
+    store.now_at(0);
+    store.prefetch(1, 2, vec![1, 3, 5]);
+    wait_for_decoded(&store, 3);
+    store.now_at(1);
+    let got = store.get(2, &[1, 3, 5]).unwrap();
+    assert_eq!(got, everything.get(2, &[1, 3, 5]).unwrap());
+    assert_eq!(store.stats().misses, 0, "{:?}", store.stats());
+
+    // A job for micro-batch 0, which the trainer has passed, is dropped unread: the job
+    // queued behind it (micro-batch 2) is decoded, the stale one never is, and asking for
+    // its frames is a miss for each.
+    store.prefetch(0, 0, vec![0, 2]);
+    store.prefetch(2, 1, vec![4]);
+    wait_for_decoded(&store, 4);
+    assert_eq!(store.stats().decoded, 4, "{:?}", store.stats());
+    store.now_at(2);
+    assert_eq!(
+        store.get(1, &[4]).unwrap(),
+        everything.get(1, &[4]).unwrap()
+    );
+    assert_eq!(store.stats().misses, 0);
+    let stale = store.get(0, &[0, 2]).unwrap();
+    assert_eq!(stale, everything.get(0, &[0, 2]).unwrap());
+    assert_eq!(store.stats().misses, 2, "{:?}", store.stats());
+
+    // Every frame of every episode, streamed, equals the frame decoded up front.
+    for (e, ep) in ds.episodes.iter().enumerate() {
+        let all: Vec<usize> = (0..ep.len()).collect();
+        assert_eq!(
+            store.get(e, &all).unwrap(),
+            everything.get(e, &all).unwrap()
+        );
+    }
+    let stats = store.stats();
+    assert!(
+        stats.peak_bytes <= 4 * per_frame + 7 * per_frame,
+        "{stats:?}"
+    );
+}
+
 #[test]
 fn random_crop_is_drawn_per_micro_batch_and_full_area_is_the_identity() {
     let tmp = tempfile::tempdir().unwrap();

@@ -335,6 +335,58 @@ pub fn data_check(args: DataCheckArgs) -> anyhow::Result<()> {
     Ok(())
 }
 
+#[derive(Args)]
+pub struct DecodeBenchArgs {
+    /// MP4 files (for example a dataset's `videos/*/*/*.mp4`).
+    #[arg(required = true)]
+    files: Vec<PathBuf>,
+    /// Seconds of decoding per file and decoder (whole-file passes, at least one).
+    #[arg(long, default_value_t = 2.0)]
+    seconds: f64,
+}
+
+/// Decodes every frame of each file, pass after pass, on this thread, and prints the
+/// frames per second of each decoder this build has, in one table.
+pub fn decode_bench(args: DecodeBenchArgs) -> anyhow::Result<()> {
+    use avavla_data::lerobot::video;
+    type Decode =
+        fn(&std::path::Path, &[f64], f64) -> Result<Vec<avavla_data::RgbImage>, video::FrameError>;
+    let decoders: &[(&str, Decode)] = &[
+        ("avavla (rav1d)", video::decode_frames),
+        #[cfg(feature = "ffmpeg")]
+        ("FFmpeg (libaom for AV1)", video::decode_frames_through_ffmpeg),
+    ];
+    println!("| file | codec | size | frames | decoder | frames/s (1 thread) |");
+    println!("|---|---|---|---|---|---|");
+    for file in &args.files {
+        let info = video::stream_info(file)
+            .map_err(|e| anyhow::anyhow!("{}: {}", file.display(), e.message))?;
+        let frames = (info.duration_s * info.fps).round() as usize;
+        let times: Vec<f64> = (0..frames).map(|k| k as f64 / info.fps).collect();
+        for (name, decode) in decoders {
+            if info.codec != "av1" && name.starts_with("avavla") {
+                continue;
+            }
+            let started = std::time::Instant::now();
+            let mut decoded = 0usize;
+            while decoded == 0 || started.elapsed().as_secs_f64() < args.seconds {
+                decoded += decode(file, &times, 1e-4)
+                    .map_err(|e| anyhow::anyhow!("{}: {}", file.display(), e.message))?
+                    .len();
+            }
+            let rate = decoded as f64 / started.elapsed().as_secs_f64();
+            println!(
+                "| {} | {} | {}x{} | {frames} | {name} | {rate:.0} |",
+                file.display(),
+                info.codec,
+                info.width,
+                info.height
+            );
+        }
+    }
+    Ok(())
+}
+
 /// `mdp`, `memory` or `all`.
 pub fn parse_suites(name: &str) -> anyhow::Result<Vec<avavla_sim::Suite>> {
     if name == "all" {

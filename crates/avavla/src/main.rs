@@ -58,6 +58,9 @@ enum DataCommand {
     Info(commands::DataInfoArgs),
     /// Read the whole dataset and name every problem found (exit status 1 if any).
     Check(commands::DataCheckArgs),
+    /// Decode speed of MP4 video files, frames/s on one thread, with each decoder this
+    /// build has (rav1d for AV1; FFmpeg with the `ffmpeg` feature).
+    DecodeBench(commands::DecodeBenchArgs),
 }
 
 /// Keeps the memory of freed tensors in the process for the next ones, instead of glibc's
@@ -107,6 +110,7 @@ fn main() -> anyhow::Result<()> {
         Command::Sim(SimCommand::Demos(args)) => commands::demos(args),
         Command::Data(DataCommand::Info(args)) => commands::data_info(args),
         Command::Data(DataCommand::Check(args)) => commands::data_check(args),
+        Command::Data(DataCommand::DecodeBench(args)) => commands::decode_bench(args),
         Command::Eval(args) => commands::eval(args),
         Command::Quickstart(args) => commands::quickstart(args),
         Command::Serve(opts) => {

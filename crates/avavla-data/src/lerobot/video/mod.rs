@@ -66,7 +66,7 @@ impl FrameError {
     }
 }
 
-/// Whether this build decodes `codec` (a [`StreamInfo::codec`] name).
+/// Whether this build decodes `codec` (a [`StreamInfo::codec`] name; `av1` is 8-bit 4:2:0).
 pub fn decodes(codec: &str) -> bool {
     codec == "av1" || cfg!(feature = "ffmpeg")
 }
@@ -74,8 +74,8 @@ pub fn decodes(codec: &str) -> bool {
 /// What to tell a user whose video is in a codec this build cannot decode.
 pub fn codec_needs_ffmpeg(codec: &str) -> String {
     format!(
-        "the video is {codec}; this build decodes AV1 (lerobot's default) only: build avavla \
-         with `--features ffmpeg` to read {codec} (it links the system's FFmpeg: \
+        "the video is {codec}; this build decodes 8-bit 4:2:0 AV1 (lerobot's default) only: \
+         build avavla with `--features ffmpeg` to read it (it links the system's FFmpeg: \
          `apt-get update && apt-get install -y pkg-config clang libclang-dev libavformat-dev \
          libavcodec-dev libavutil-dev libswscale-dev`), or re-encode the dataset as AV1"
     )
@@ -83,7 +83,7 @@ pub fn codec_needs_ffmpeg(codec: &str) -> String {
 
 /// The header facts of the video stream of `path`.
 pub fn stream_info(path: &Path) -> Result<StreamInfo, FrameError> {
-    match mp4::Index::open(path) {
+    match mp4::Index::cached(path) {
         Ok(index) => Ok(index.info()),
         #[cfg(feature = "ffmpeg")]
         Err(_) if path.is_file() => ffmpeg::stream_info(path),
@@ -94,7 +94,7 @@ pub fn stream_info(path: &Path) -> Result<StreamInfo, FrameError> {
 /// The time of the last video frame whose data the file holds (a file cut short has lost
 /// its last frames, whatever its header says).
 pub fn last_frame_time(path: &Path) -> Result<f64, FrameError> {
-    match mp4::Index::open(path) {
+    match mp4::Index::cached(path) {
         Ok(index) => index.last_frame_time(),
         #[cfg(feature = "ffmpeg")]
         Err(_) if path.is_file() => ffmpeg::last_frame_time(path),
@@ -152,7 +152,7 @@ fn decode_frames_by(
 /// Decodes into `out` every frame from the keyframe at or before `first` up to the first
 /// frame at or after `out.last` (or the end of the stream), with the codec's decoder.
 fn decode_into(path: &Path, first: f64, out: &mut Decoded) -> Result<(), FrameError> {
-    let index = match mp4::Index::open(path) {
+    let index = match mp4::Index::cached(path) {
         Ok(index) => index,
         #[cfg(feature = "ffmpeg")]
         Err(_) if path.is_file() => return ffmpeg::decode_into(path, first, out),

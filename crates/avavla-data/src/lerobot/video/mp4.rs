@@ -1,9 +1,12 @@
 //! The index of an MP4 file's video track (codec, size, and each sample's place, time and
 //! keyframe flag), read with Rerun's demuxer `re_mp4`, and the samples' bytes.
 
+use std::collections::HashMap;
 use std::fs::File;
 use std::io::{BufReader, Read, Seek, SeekFrom};
 use std::path::{Path, PathBuf};
+use std::sync::{Arc, Mutex, OnceLock};
+use std::time::SystemTime;
 
 use re_mp4::{Mp4, StsdBoxContent, TrackKind};
 
@@ -39,9 +42,43 @@ pub(super) struct Index {
     pub file_len: u64,
 }
 
+/// Indexes read so far, with the length and modification time of the file they were read
+/// from: a v3.0 file packs many episodes, and training decodes one short window of it at a
+/// time, so its sample tables (tens of thousands of entries) are read once, not per window.
+type Cache = HashMap<PathBuf, (u64, SystemTime, Arc<Index>)>;
+
+/// Files whose index the cache keeps; past that it starts afresh.
+const CACHED_FILES: usize = 512;
+
 impl Index {
+    /// The index of `path`, from the cache when the file has not changed since it was read.
+    pub fn cached(path: &Path) -> Result<Arc<Index>, FrameError> {
+        static CACHE: OnceLock<Mutex<Cache>> = OnceLock::new();
+        let cache = CACHE.get_or_init(Default::default);
+        let stamp = std::fs::metadata(path)
+            .ok()
+            .and_then(|m| Some((m.len(), m.modified().ok()?)));
+        if let Some((len, modified)) = stamp {
+            let cache = cache.lock().expect("video index cache");
+            if let Some((l, m, index)) = cache.get(path) {
+                if (*l, *m) == (len, modified) {
+                    return Ok(index.clone());
+                }
+            }
+        }
+        let index = Arc::new(Index::open(path)?);
+        if let Some((len, modified)) = stamp {
+            let mut cache = cache.lock().expect("video index cache");
+            if cache.len() >= CACHED_FILES {
+                cache.clear();
+            }
+            cache.insert(path.to_path_buf(), (len, modified, index.clone()));
+        }
+        Ok(index)
+    }
+
     /// Reads the index of `path`'s first video track.
-    pub fn open(path: &Path) -> Result<Self, FrameError> {
+    fn open(path: &Path) -> Result<Self, FrameError> {
         if !path.is_file() {
             return Err(FrameError::file("missing video file"));
         }
@@ -141,10 +178,23 @@ impl Index {
     }
 }
 
-/// FFmpeg's codec name for an MP4 sample entry.
+/// FFmpeg's codec name for an MP4 sample entry; AV1 other than 8-bit 4:2:0 (lerobot's
+/// `yuv420p`, what the native decoder converts) carries its format, e.g. `av1 (10-bit 4:2:0)`.
 fn codec_name(entry: &StsdBoxContent) -> String {
     match entry {
-        StsdBoxContent::Av01(_) => "av1".into(),
+        StsdBoxContent::Av01(b) => {
+            let c = &b.av1c;
+            let sampling = match (c.monochrome, c.chroma_subsampling_x, c.chroma_subsampling_y) {
+                (true, _, _) => "4:0:0",
+                (false, 1, 1) => "4:2:0",
+                (false, 1, 0) => "4:2:2",
+                _ => "4:4:4",
+            };
+            match (c.bit_depth, sampling) {
+                (8, "4:2:0") => "av1".into(),
+                (bits, sampling) => format!("av1 ({bits}-bit {sampling})"),
+            }
+        }
         StsdBoxContent::Avc1(_) => "h264".into(),
         StsdBoxContent::Hvc1(_) | StsdBoxContent::Hev1(_) => "hevc".into(),
         StsdBoxContent::Vp08(_) => "vp8".into(),
