@@ -29,12 +29,19 @@ pub const NORM_EPS: f64 = 1e-8;
 /// The statistics' file name, next to a trained checkpoint (OpenVLA's name).
 pub const STATISTICS_FILE: &str = "dataset_statistics.json";
 
-/// Statistics of one vector feature (`action` or `proprio`), one entry per dimension.
+/// Statistics of one vector feature (`action` or `proprio`), one entry per dimension. The
+/// normalisation reads `q01`, `q99` and `mask` only; `mean`, `std`, `max` and `min` are
+/// recorded when computed here and may be absent from a file (empty then), as in the
+/// OpenVLA-OFT files that carry only what its normalisation uses.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FeatureStats {
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub mean: Vec<f64>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub std: Vec<f64>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub max: Vec<f64>,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub min: Vec<f64>,
     pub q01: Vec<f64>,
     pub q99: Vec<f64>,
@@ -161,13 +168,14 @@ impl FeatureStats {
 
     fn validate(&mut self, path: &Path, field: &str) -> Result<()> {
         let dim = self.q01.len();
-        for (name, len) in [
+        let optional = [
             ("mean", self.mean.len()),
             ("std", self.std.len()),
             ("max", self.max.len()),
             ("min", self.min.len()),
-            ("q99", self.q99.len()),
-        ] {
+        ];
+        let present = optional.into_iter().filter(|&(_, len)| len > 0);
+        for (name, len) in std::iter::once(("q99", self.q99.len())).chain(present) {
             if len != dim {
                 return Err(DataError::invalid(
                     path,
@@ -196,7 +204,11 @@ impl FeatureStats {
 pub struct UnnormStatistics {
     pub action: FeatureStats,
     pub proprio: FeatureStats,
+    /// Frames and episodes the statistics were computed over (0 where a file does not say:
+    /// nothing reads them).
+    #[serde(default)]
     pub num_transitions: u64,
+    #[serde(default)]
     pub num_trajectories: u64,
 }
 

@@ -354,7 +354,10 @@ pub fn decode_bench(args: DecodeBenchArgs) -> anyhow::Result<()> {
     let decoders: &[(&str, Decode)] = &[
         ("avavla (rav1d)", video::decode_frames),
         #[cfg(feature = "ffmpeg")]
-        ("FFmpeg (libaom for AV1)", video::decode_frames_through_ffmpeg),
+        (
+            "FFmpeg (libaom for AV1)",
+            video::decode_frames_through_ffmpeg,
+        ),
     ];
     println!("| file | codec | size | frames | decoder | frames/s (1 thread) |");
     println!("|---|---|---|---|---|---|");

@@ -174,6 +174,51 @@ fn dataset_statistics_layout_and_file_round_trip() {
     );
 }
 
+/// Purpose: an OpenVLA-OFT statistics file whose entries hold only what OFT's normalisation
+/// reads (`q01`, `q99`, `mask`; no `mean`, `std`, `max`, `min`, `num_transitions`) loads,
+/// normalises as the full file does, saves back without inventing the missing fields, and a
+/// present optional field of the wrong length is still named.
+#[test]
+fn quantile_only_statistics_load_and_normalise() {
+    let dir = tempfile::tempdir().unwrap();
+    let path = dir.path().join("dataset_statistics.json");
+    let minimal = r#"{"libero": {"action": {"q01": [-0.5, -0.9], "q99": [0.5, 0.9], "mask": [true, false]},
+        "proprio": {"q01": [0, 1], "q99": [2, 3]}}}"#;
+    std::fs::write(&path, minimal).unwrap();
+    let stats = DatasetStatistics::load(&path).unwrap();
+    let entry = stats.get("libero").unwrap();
+    assert!(entry.action.mean.is_empty() && entry.num_transitions == 0);
+    assert_eq!(entry.proprio.mask, vec![true, true]);
+    let full = FeatureStats {
+        mean: vec![0.0; 2],
+        std: vec![1.0; 2],
+        max: vec![1.0; 2],
+        min: vec![-1.0; 2],
+        ..entry.action.clone()
+    };
+    let (mut a, mut b) = (vec![0.25f32, 0.7], vec![0.25f32, 0.7]);
+    entry.action.normalize(&mut a).unwrap();
+    full.normalize(&mut b).unwrap();
+    assert_eq!(a, b);
+    assert!((a[0] - 0.5).abs() < 1e-6, "{a:?}");
+    assert_eq!(a[1], 0.7, "the masked gripper is left alone");
+    stats.save(&path).unwrap();
+    let v: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&path).unwrap()).unwrap();
+    assert!(v["libero"]["action"].get("mean").is_none(), "{v}");
+    assert_eq!(DatasetStatistics::load(&path).unwrap(), stats);
+    std::fs::write(
+        &path,
+        minimal.replace(r#""q01": [0, 1]"#, r#""std": [1], "q01": [0, 1]"#),
+    )
+    .unwrap();
+    let err = DatasetStatistics::load(&path).unwrap_err().to_string();
+    assert!(
+        err.contains("libero.proprio.std") && err.contains("2 entries"),
+        "{err}"
+    );
+}
+
 /// `select`: the named key, or the only one; otherwise an error naming the keys.
 #[test]
 fn selecting_the_entry_a_policy_runs_with() {
