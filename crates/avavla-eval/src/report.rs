@@ -7,6 +7,7 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use anyhow::Context;
+use avavla_train::plot::{register_font, FONT};
 use plotters::prelude::*;
 use serde::Serialize;
 
@@ -202,11 +203,12 @@ fn per_task_table(s: &mut String, r: &Report, suite: &str) {
 }
 
 fn success_bars(path: &Path, r: &Report) -> anyhow::Result<()> {
+    register_font();
     let root = BitMapBackend::new(path, (900, 500)).into_drawing_area();
     root.fill(&WHITE)?;
     let n = VARIANTS.len();
     let mut chart = ChartBuilder::on(&root)
-        .caption("closed-loop success rate", ("sans-serif", 26))
+        .caption("closed-loop success rate", (FONT, 26))
         .margin(20)
         .x_label_area_size(40)
         .y_label_area_size(50)
@@ -218,9 +220,12 @@ fn success_bars(path: &Path, r: &Report) -> anyhow::Result<()> {
         .y_desc("success %")
         .draw()?;
     // Variant names under their bar pairs (plotters' own x labels land between groups).
-    chart.draw_series(VARIANTS.iter().enumerate().map(|(i, (v, _, _))| {
-        Text::new(v.to_string(), (i as f64 + 0.35, -2.0), ("sans-serif", 18))
-    }))?;
+    chart.draw_series(
+        VARIANTS
+            .iter()
+            .enumerate()
+            .map(|(i, (v, _, _))| Text::new(v.to_string(), (i as f64 + 0.35, -2.0), (FONT, 18))),
+    )?;
     let colours = [RGBColor(70, 130, 180), RGBColor(220, 90, 60)];
     for (k, suite) in SUITES.iter().enumerate() {
         let colour = colours[k];

@@ -12,6 +12,7 @@ use std::path::Path;
 
 use anyhow::Context;
 use avavla_model::PatchGrid;
+use avavla_train::plot::{register_font, FONT};
 use image::{Rgb, RgbImage};
 use plotters::prelude::*;
 use plotters::style::text_anchor::{HPos, Pos, VPos};
@@ -30,7 +31,6 @@ const BAR_W: u32 = 256;
 const BAR_H: u32 = 14;
 /// Room right of the bar for the episode's observed omega range.
 const OBSERVED_W: u32 = 260;
-const FONT: &str = "sans-serif";
 const FONT_SIZE: u32 = 16;
 /// Opacity of the heatmap over the image.
 const HEAT_ALPHA: f32 = 0.4;
@@ -118,6 +118,7 @@ pub fn write_strip(
     cameras: &[&str],
     omega_range: Option<(f32, f32)>,
 ) -> anyhow::Result<()> {
+    register_font();
     anyhow::ensure!(!frames.is_empty(), "no frames to draw");
     anyhow::ensure!(
         frames.iter().all(|f| f.images.len() == cameras.len()),

@@ -15,7 +15,21 @@ use crate::metrics::Metrics;
 
 type PlotResult<T = ()> = Result<T, Box<dyn std::error::Error>>;
 
-const FONT: &str = "sans-serif";
+/// The font every plot of the project draws its text with: DejaVu Sans, embedded in the
+/// binary (`assets/fonts/`, its licence beside it), so that plotting needs neither
+/// fontconfig to build nor any font installed to run.
+pub const FONT: &str = "sans-serif";
+
+/// Registers [`FONT`] with plotters, once; every function that draws text calls it first.
+pub fn register_font() {
+    static ONCE: std::sync::Once = std::sync::Once::new();
+    ONCE.call_once(|| {
+        let bytes = include_bytes!("../../../assets/fonts/DejaVuSans.ttf");
+        if plotters::style::register_font(FONT, FontStyle::Normal, bytes).is_err() {
+            unreachable!("the embedded DejaVu Sans is a valid TrueType font");
+        }
+    });
+}
 
 /// One named curve of (step, value) points.
 struct Curve<'a> {
@@ -44,6 +58,7 @@ fn curve<'a>(
 /// Draws `OUT/training_curves.png` from `records` (nothing to draw is not an error: the
 /// panels are then empty).
 pub fn training_curves(records: &[Metrics], title: &str, path: &Path) -> PlotResult {
+    register_font();
     let root = BitMapBackend::new(path, (1400, 900)).into_drawing_area();
     root.fill(&WHITE)?;
     let root = root.titled(&format!("training {title}"), (FONT, 28))?;
@@ -210,4 +225,26 @@ where
         .position(SeriesLabelPosition::UpperRight)
         .draw()?;
     Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    /// Purpose: text draws with the embedded font on a machine without fonts or fontconfig
+    /// (the bare-machine build): a label inked into a white bitmap changes its pixels.
+    #[test]
+    fn the_embedded_font_draws_text() {
+        register_font();
+        let (w, h) = (120u32, 40u32);
+        let mut buffer = vec![255u8; (w * h * 3) as usize];
+        {
+            let root = BitMapBackend::with_buffer(&mut buffer, (w, h)).into_drawing_area();
+            root.draw(&Text::new("L1 0.03", (4, 8), (FONT, 20).into_font()))
+                .unwrap();
+            root.present().unwrap();
+        }
+        let inked = buffer.iter().filter(|&&v| v < 128).count();
+        assert!(inked > 50, "{inked} dark bytes");
+    }
 }
