@@ -34,7 +34,10 @@ fn section(page: &mut String, command: &[&str]) {
         .chain(command.iter().copied())
         .collect::<Vec<_>>()
         .join(" ");
-    page.push_str(&format!("## `{name}`\n\n```text\n{}\n```\n\n", text.trim_end()));
+    page.push_str(&format!(
+        "## `{name}`\n\n```text\n{}\n```\n\n",
+        text.trim_end()
+    ));
     for sub in subcommands(&text) {
         let mut path = command.to_vec();
         path.push(&sub);

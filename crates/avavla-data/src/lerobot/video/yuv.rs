@@ -69,20 +69,26 @@ fn to_u8(x: i16) -> u8 {
 /// The `width x height` RGB24 bytes (HWC) of a 4:2:0 frame.
 pub fn i420_to_rgb24(planes: &Planes, width: usize, height: usize) -> Vec<u8> {
     let c = Coefficients::limited_bt601();
-    let mut out = Vec::with_capacity(width * height * 3);
-    for row in 0..height {
+    let mut out = vec![0u8; width * height * 3];
+    for (row, dst) in out.chunks_exact_mut(width * 3).enumerate() {
         let y_row = &planes.y[row * planes.y_stride..][..width];
         let uv = (row / 2) * planes.uv_stride;
-        let (u_row, v_row) = (&planes.u[uv..], &planes.v[uv..]);
-        for (x, &luma) in y_row.iter().enumerate() {
-            // psllw 3, then psubw / psubsw of the offsets (128 << 3 for chroma).
-            let y = mul_high((i16::from(luma) << 3).wrapping_sub(c.y_offset), c.y);
-            let u = (i16::from(u_row[x / 2]) << 3).saturating_sub(128 << 3);
-            let v = (i16::from(v_row[x / 2]) << 3).saturating_sub(128 << 3);
+        let chroma = planes.u[uv..].iter().zip(&planes.v[uv..]);
+        // Two pixels share one chroma sample: its three terms are computed once for both.
+        for ((pair, lumas), (&u, &v)) in dst.chunks_mut(6).zip(y_row.chunks(2)).zip(chroma) {
+            // psllw 3, then psubsw of the chroma offset (128 << 3).
+            let u = (i16::from(u) << 3).saturating_sub(128 << 3);
+            let v = (i16::from(v) << 3).saturating_sub(128 << 3);
+            let r = mul_high(v, c.v_to_r);
             let g = mul_high(u, c.u_to_g).saturating_add(mul_high(v, c.v_to_g));
-            out.push(to_u8(y.saturating_add(mul_high(v, c.v_to_r))));
-            out.push(to_u8(y.saturating_add(g)));
-            out.push(to_u8(y.saturating_add(mul_high(u, c.u_to_b))));
+            let b = mul_high(u, c.u_to_b);
+            for (px, &luma) in pair.chunks_exact_mut(3).zip(lumas) {
+                // psllw 3, psubw of the luma offset, pmulhw by the luma coefficient.
+                let y = mul_high((i16::from(luma) << 3).wrapping_sub(c.y_offset), c.y);
+                px[0] = to_u8(y.saturating_add(r));
+                px[1] = to_u8(y.saturating_add(g));
+                px[2] = to_u8(y.saturating_add(b));
+            }
         }
     }
     out
