@@ -54,7 +54,7 @@ impl Plan {
             // from an experimental base on 700 episodes the OFT variant reached mdp 16.7 %,
             // on 4,000 31.7 %; from the committed base, 1,600 steps instead of 800 took the
             // full model's memory rate from 15 % to 65-76 %, 2,200 with the mix and no
-            // clipping to 95 % and every variant's mdp rate to 80 % or more (README).
+            // clipping to 95 % and every variant's mdp rate to 80 % or more (docs/quickstart.md).
             Plan {
                 demo_episodes: 4000,
                 demo_task_weights: &DEMO_TASK_WEIGHTS,
@@ -71,7 +71,7 @@ impl Plan {
 /// block to within 2 cm, carry it, release it over the named bowl), gets three times the
 /// episodes of each other task, so a third of the training windows. With the default
 /// plan's 2,200 steps and one episode per task it reached 0-15 % for every variant while
-/// the other mdp tasks reached 90-100 %; with this mix 55-80 % (README). The same data
+/// the other mdp tasks reached 90-100 %; with this mix 55-80 % (docs/quickstart.md). The same data
 /// for every variant.
 pub const DEMO_TASK_WEIGHTS: [(&str, usize); 1] = [("pick_place", 3)];
 
@@ -122,12 +122,12 @@ pub fn train_config(
 /// departure from the paper. Trained by the action loss alone, omega settled on a fixed
 /// position prior (the same patches in every scene) and pruning by it collapsed the
 /// full model's success (memory 47.5 / 27.5 % at 50 / 70 % pruned); with it, 90.0 / 85.0 %
-/// (README, "Active Visual Attention").
+/// (docs/training.md, "Active Visual Attention").
 pub const OMEGA_FOLLOW: f64 = 1.0;
 
 /// c, the target mean of omega: 1 (the score range's middle, so the modulation is neutral
 /// on average) instead of the paper's LIBERO 0.6, a departure; with 0.6 and L_follow the
-/// full model's memory rate was 73.8 %, with 1.0 85.0 % (one run each, README).
+/// full model's memory rate was 73.8 %, with 1.0 85.0 % (one run each, docs/research-log.md).
 pub const OMEGA_TARGET: f64 = 1.0;
 
 /// The grounding loss over the simulator's named colours (see

@@ -1,4 +1,4 @@
-//! The quickstart's output files: `report.json` (schema in the README), `report.md` (the
+//! The quickstart's output files: `report.json` (schema in docs/quickstart.md), `report.md` (the
 //! ablation table, per-task rates with intervals and chance, the prune sweep) and
 //! `success_rates.png` (grouped bars per variant and suite), and the [`Report`] they show.
 

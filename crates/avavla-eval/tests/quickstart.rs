@@ -1,5 +1,5 @@
 //! `quickstart --quick` end to end: every file is written and report.json holds every
-//! field of the schema documented in the README, with values that fit together (rates in
+//! field of the schema documented in docs/quickstart.md, with values that fit together (rates in
 //! [0, 1] that are successes / episodes, intervals that contain their rate, the plan's
 //! episode counts in the results, the trained steps in the training rows).
 

@@ -196,7 +196,7 @@ pub enum OptimizerKind {
 }
 
 /// Muon's default peak learning rate: the best of those measured with the probe (2e-3 vs
-/// 5e-3 and 2e-2, PyTorch replica, README).
+/// 5e-3 and 2e-2, PyTorch replica, docs/training.md).
 pub const DEFAULT_MUON_LR: f64 = 2e-3;
 
 impl OptimizerKind {

@@ -27,7 +27,7 @@
 //! from the visual tokens through the LLM and the action head: attention has to find the
 //! one relevant token among all of them, and the deep path has to learn to carry what it
 //! finds. Measured here: with AdamW alone the policy read-out stays at the constant guess
-//! (final/constant ~1.0 after 10,000 steps); with Muon it learns (see the README).
+//! (final/constant ~1.0 after 10,000 steps); with Muon it learns (see docs/training.md).
 
 use std::collections::BTreeMap;
 use std::time::Instant;

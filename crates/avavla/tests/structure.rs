@@ -1,4 +1,4 @@
-//! The workspace's structure rules (see the README's "Layout"): no import cycle between
+//! The workspace's structure rules (see the README's "Architecture"): no import cycle between
 //! the modules of a crate, and no function over 80 lines outside tests (one that must be
 //! longer says why in a comment above it containing "longer than 80 lines"). The sources
 //! are read as text: comments, strings and character literals are blanked first, and a
