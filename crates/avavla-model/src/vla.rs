@@ -217,28 +217,36 @@ impl Vla {
             let gather = |x: &Tensor| gather_tokens(x, &kept_tokens);
             (gather(&visual)?, omega.as_ref().map(gather).transpose()?)
         };
+        let layout = SequenceLayout {
+            visual_tokens: keep,
+            prompt_tokens: ls,
+            action_tokens: l_a,
+        };
+        let unpruned = SequenceLayout {
+            visual_tokens: l_i,
+            ..layout
+        };
         let x = self.sequence(&visual, &inputs.proprio, &prompt, r_prev)?;
-        let seq_len = x.dim(1)?;
-        let first_placeholder = 2 + keep + ls;
-        let positions = positions(&kept_tokens, &inputs.prompt_lens, ls, l_i, l_a, dev)?;
+        let seq_len = layout.len();
+        debug_assert_eq!(x.dim(1)?, seq_len);
+        let positions = positions(&kept_tokens, &inputs.prompt_lens, &unpruned, dev)?;
         let lens = &inputs.prompt_lens;
-        let bias = attention_bias(kept_omega.as_ref(), lens, ls, keep, seq_len, dev)?;
-        // The action head and B read the positions one to the left of each placeholder.
-        // The visual tokens' outputs (rows 1..=keep) are most of the sequence: with them
-        // the last layer computes every row.
-        let action_rows = first_placeholder - 1;
+        let bias = attention_bias(kept_omega.as_ref(), lens, &layout, dev)?;
+        // The action head and B read the action rows. The visual tokens' outputs are most of
+        // the sequence: with them the last layer computes every row.
+        let action_rows = layout.action_rows();
         let read = if opts.visual_hidden {
             0..seq_len
         } else {
-            action_rows..action_rows + l_a
+            action_rows.clone()
         };
         let first_read = read.start;
         // Where the action read-out attends, without AVA's modulation: the padding mask only.
         let probe = opts
             .visual_attention
             .then(|| -> Result<AttentionProbe> {
-                let bias = attention_bias(None, lens, ls, keep, seq_len, dev)?;
-                let rows = action_rows..action_rows + l_a;
+                let bias = attention_bias(None, lens, &layout, dev)?;
+                let rows = action_rows.clone();
                 Ok(AttentionProbe { rows, bias })
             })
             .transpose()?;
@@ -253,15 +261,15 @@ impl Vla {
         let visual_attention = out
             .attention
             .as_ref()
-            .map(|a| normalised(&a.narrow(1, 1, keep)?))
+            .map(|a| normalised(&a.narrow(1, layout.visual().start, keep)?))
             .transpose()?;
-        let read = |h: &Tensor| h.narrow(1, action_rows - first_read, l_a);
+        let read = |h: &Tensor| h.narrow(1, action_rows.start - first_read, l_a);
         let actions = self.action_head.forward(&read(&out.last)?)?;
         let r = self.recurrent_state_mlp.as_ref();
         let r = r.map(|mlp| mlp.forward(&read(&out.tapped)?)).transpose()?;
         let visual_hidden = opts
             .visual_hidden
-            .then(|| out.last.narrow(1, 1, keep))
+            .then(|| out.last.narrow(1, layout.visual().start, keep))
             .transpose()?;
         Ok(StepForward {
             visual_hidden,
@@ -498,33 +506,90 @@ fn top_tokens(scores: &Tensor, keep: usize) -> Result<Vec<Vec<usize>>> {
         .collect()
 }
 
-/// RoPE positions (B, L): what each token would have in the unpadded, unpruned sequence.
+/// Where each part of the LLM sequence lies, computed once per step and used by sequence
+/// assembly, positions, the attention bias and the read-out:
+/// `[BOS | visual (kept) | proprio | prompt (left-padded to the batch's longest) |
+/// action placeholders | EOS]`.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct SequenceLayout {
+    /// Visual tokens in the sequence (after pruning).
+    pub visual_tokens: usize,
+    /// Prompt slots, padding included.
+    pub prompt_tokens: usize,
+    pub action_tokens: usize,
+}
+
+impl SequenceLayout {
+    pub fn visual(&self) -> std::ops::Range<usize> {
+        1..1 + self.visual_tokens
+    }
+
+    pub fn proprio(&self) -> usize {
+        self.visual().end
+    }
+
+    pub fn prompt(&self) -> std::ops::Range<usize> {
+        let start = self.proprio() + 1;
+        start..start + self.prompt_tokens
+    }
+
+    /// The padding of an item whose prompt has `prompt_len` tokens (left-padded).
+    pub fn padding(&self, prompt_len: usize) -> std::ops::Range<usize> {
+        let start = self.prompt().start;
+        start..start + self.prompt_tokens.saturating_sub(prompt_len)
+    }
+
+    pub fn placeholders(&self) -> std::ops::Range<usize> {
+        let start = self.prompt().end;
+        start..start + self.action_tokens
+    }
+
+    pub fn eos(&self) -> usize {
+        self.placeholders().end
+    }
+
+    pub fn len(&self) -> usize {
+        self.eos() + 1
+    }
+
+    /// Never: a sequence always holds BOS, proprio and EOS.
+    pub fn is_empty(&self) -> bool {
+        false
+    }
+
+    /// The rows the action head and B read: one to the left of each placeholder
+    /// (OpenVLA-OFT's read-out).
+    pub fn action_rows(&self) -> std::ops::Range<usize> {
+        let p = self.placeholders();
+        p.start - 1..p.end - 1
+    }
+}
+
+/// RoPE positions (B, L): what each token would have in the unpadded, unpruned sequence
+/// (`unpruned`: the layout with every visual token).
 fn positions(
     kept: &[Vec<usize>],
     prompt_lens: &[usize],
-    ls: usize,
-    visual_tokens: usize,
-    action_tokens: usize,
+    unpruned: &SequenceLayout,
     dev: &Device,
 ) -> Result<Tensor> {
     let mut data = Vec::new();
     for (kept, &n) in kept.iter().zip(prompt_lens) {
         data.push(0u32);
-        data.extend(kept.iter().map(|&j| 1 + j as u32));
-        let proprio = 1 + visual_tokens as u32;
+        data.extend(kept.iter().map(|&j| (unpruned.visual().start + j) as u32));
+        let proprio = unpruned.proprio() as u32;
         data.push(proprio);
-        data.extend(std::iter::repeat_n(0u32, ls - n));
+        data.extend(std::iter::repeat_n(0u32, unpruned.padding(n).len()));
         // Prompt, placeholders and EOS follow the proprio token contiguously.
         let start = proprio + 1;
-        data.extend(start..start + (n + action_tokens + 1) as u32);
+        data.extend(start..start + (n + unpruned.action_tokens + 1) as u32);
     }
     let len = data.len() / kept.len();
     Tensor::from_vec(data, (kept.len(), len), dev)
 }
 
-/// The additive score bias (B, 1, L, L) shared by all LLM layers for the sequence layout
-/// above (visual keys at 1..1+keep, the prompt region after the proprio token), or `None` when there is
-/// nothing to add (no AVA, no padding).
+/// The additive score bias (B, 1, L, L) shared by all LLM layers for `layout`, or `None`
+/// when there is nothing to add (no AVA, no padding).
 ///
 /// bias_ij = log U_ij + mask_j with U_ij = omega_j for a visual key j != i and 1 otherwise
 /// (the paper's diagonal rule: a token's weight on itself is never modulated), and
@@ -532,13 +597,11 @@ fn positions(
 pub fn attention_bias(
     kept_omega: Option<&Tensor>,
     prompt_lens: &[usize],
-    ls: usize,
-    keep: usize,
-    seq_len: usize,
+    layout: &SequenceLayout,
     dev: &Device,
 ) -> Result<Option<Tensor>> {
-    let b = prompt_lens.len();
-    let padded = prompt_lens.iter().any(|&n| n < ls);
+    let (b, seq_len) = (prompt_lens.len(), layout.len());
+    let padded = prompt_lens.iter().any(|&n| n < layout.prompt_tokens);
     if kept_omega.is_none() && !padded {
         return Ok(None);
     }
@@ -548,9 +611,9 @@ pub fn attention_bias(
         let log_w = omega.clamp(1e-12f32, f32::MAX)?.log()?;
         let cols = Tensor::cat(
             &[
-                &Tensor::zeros((b, 1), DType::F32, dev)?,
+                &Tensor::zeros((b, layout.visual().start), DType::F32, dev)?,
                 &log_w,
-                &Tensor::zeros((b, seq_len - 1 - keep), DType::F32, dev)?,
+                &Tensor::zeros((b, seq_len - layout.visual().end), DType::F32, dev)?,
             ],
             1,
         )?;
@@ -563,14 +626,8 @@ pub fn attention_bias(
         let mask: Vec<f32> = prompt_lens
             .iter()
             .flat_map(|&n| {
-                (0..seq_len).map(move |j| {
-                    let in_pad = j >= 2 + keep && j < 2 + keep + (ls - n);
-                    if in_pad {
-                        MASKED
-                    } else {
-                        0.0
-                    }
-                })
+                let pad = layout.padding(n);
+                (0..seq_len).map(move |j| if pad.contains(&j) { MASKED } else { 0.0 })
             })
             .collect();
         let mask = Tensor::from_vec(mask, (b, 1, seq_len), dev)?;

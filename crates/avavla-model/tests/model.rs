@@ -8,7 +8,9 @@ use avavla_model::ava::{sincos_2d, SinCos};
 use avavla_model::checkpoint::{
     frozen_model, init_model, parameter_shapes, save_checkpoint, varmap_tensors,
 };
-use avavla_model::vla::{attention_bias, kept_count, ForwardOptions, PruneRule, StepInputs};
+use avavla_model::vla::{
+    attention_bias, kept_count, ForwardOptions, PruneRule, SequenceLayout, StepInputs,
+};
 use avavla_model::{ops, EpisodeState, ModelError, Policy, StepOptions, VlaConfig, VlaModel};
 use candle_core::{Device, Tensor, Var};
 use candle_nn::VarMap;
@@ -74,6 +76,35 @@ fn first_head(t: &Tensor) -> Vec<Vec<f32>> {
     t.squeeze(0).unwrap().squeeze(0).unwrap().to_vec2().unwrap()
 }
 
+/// The layout of a sequence of `l` tokens with `keep` visual tokens and `ls` prompt slots:
+/// [BOS][keep visual][proprio][ls prompt][placeholders][EOS].
+fn layout(keep: usize, ls: usize, l: usize) -> SequenceLayout {
+    let layout = SequenceLayout {
+        visual_tokens: keep,
+        prompt_tokens: ls,
+        action_tokens: l - keep - ls - 3,
+    };
+    assert_eq!(layout.len(), l);
+    layout
+}
+
+/// Purpose: the layout's ranges are the sequence the model assembles, written out by hand
+/// for 3 visual tokens, 4 prompt slots and 2 placeholders: BOS 0, visual 1-3, proprio 4,
+/// prompt 5-8 (a 1-token prompt is padded at 5-7), placeholders 9-10, EOS 11, and the
+/// action head reads rows 8-9.
+#[test]
+fn sequence_layout_ranges() {
+    let l = layout(3, 4, 12);
+    assert_eq!(l.visual(), 1..4);
+    assert_eq!(l.proprio(), 4);
+    assert_eq!(l.prompt(), 5..9);
+    assert_eq!(l.padding(1), 5..8);
+    assert_eq!(l.padding(4), 5..5);
+    assert_eq!(l.placeholders(), 9..11);
+    assert_eq!(l.eos(), 11);
+    assert_eq!(l.action_rows(), 8..10);
+}
+
 /// Layout used below: [BOS][keep visual][proprio][ls prompt][rest]; prompt of `n` real
 /// tokens left-padded to `ls`.
 fn check_modulated_attention(keep: usize, ls: usize, n: usize, rest: usize, seed: u64) {
@@ -92,7 +123,7 @@ fn check_modulated_attention(keep: usize, ls: usize, n: usize, rest: usize, seed
         &Device::Cpu,
     )
     .unwrap();
-    let bias = attention_bias(Some(&omega_t), &[n], ls, keep, l, &Device::Cpu)
+    let bias = attention_bias(Some(&omega_t), &[n], &layout(keep, ls, l), &Device::Cpu)
         .unwrap()
         .unwrap();
     let got = first_head(
@@ -148,7 +179,7 @@ fn diagonal_rule_matters() {
         &Device::Cpu,
     )
     .unwrap();
-    let bias = attention_bias(Some(&omega), &[3], 3, keep, l, &Device::Cpu)
+    let bias = attention_bias(Some(&omega), &[3], &layout(keep, 3, l), &Device::Cpu)
         .unwrap()
         .unwrap();
     let bias = first_head(&bias);
@@ -168,7 +199,7 @@ fn omega_one_everywhere_is_plain_attention() {
     let k = to_tensor(&random_matrix(&mut rng, l, 16));
     let v = to_tensor(&random_matrix(&mut rng, l, 16));
     let ones = Tensor::ones((1, keep), candle_core::DType::F32, &Device::Cpu).unwrap();
-    let bias = attention_bias(Some(&ones), &[ls], ls, keep, l, &Device::Cpu)
+    let bias = attention_bias(Some(&ones), &[ls], &layout(keep, ls, l), &Device::Cpu)
         .unwrap()
         .unwrap();
     let modulated = ops::attention(&q, &k, &v, Some(&bias)).unwrap();
