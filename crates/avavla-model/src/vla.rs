@@ -217,15 +217,8 @@ impl Vla {
             let gather = |x: &Tensor| gather_tokens(x, &kept_tokens);
             (gather(&visual)?, omega.as_ref().map(gather).transpose()?)
         };
-        let layout = SequenceLayout {
-            visual_tokens: keep,
-            prompt_tokens: ls,
-            action_tokens: l_a,
-        };
-        let unpruned = SequenceLayout {
-            visual_tokens: l_i,
-            ..layout
-        };
+        let unpruned = SequenceLayout::new(l_i, ls, l_a);
+        let layout = SequenceLayout::new(keep, ls, l_a);
         let x = self.sequence(&visual, &inputs.proprio, &prompt, r_prev)?;
         let seq_len = layout.len();
         debug_assert_eq!(x.dim(1)?, seq_len);
@@ -241,14 +234,9 @@ impl Vla {
             action_rows.clone()
         };
         let first_read = read.start;
-        // Where the action read-out attends, without AVA's modulation: the padding mask only.
         let probe = opts
             .visual_attention
-            .then(|| -> Result<AttentionProbe> {
-                let bias = attention_bias(None, lens, &layout, dev)?;
-                let rows = action_rows.clone();
-                Ok(AttentionProbe { rows, bias })
-            })
+            .then(|| attention_probe(lens, &layout, dev))
             .transpose()?;
         let out = self.llm.forward(
             &x,
@@ -520,6 +508,14 @@ pub struct SequenceLayout {
 }
 
 impl SequenceLayout {
+    pub fn new(visual_tokens: usize, prompt_tokens: usize, action_tokens: usize) -> Self {
+        SequenceLayout {
+            visual_tokens,
+            prompt_tokens,
+            action_tokens,
+        }
+    }
+
     pub fn visual(&self) -> std::ops::Range<usize> {
         1..1 + self.visual_tokens
     }
@@ -563,6 +559,19 @@ impl SequenceLayout {
         let p = self.placeholders();
         p.start - 1..p.end - 1
     }
+}
+
+/// Where the action read-out rows attend, without AVA's modulation: the padding mask only.
+fn attention_probe(
+    prompt_lens: &[usize],
+    layout: &SequenceLayout,
+    dev: &Device,
+) -> Result<AttentionProbe> {
+    let bias = attention_bias(None, prompt_lens, layout, dev)?;
+    Ok(AttentionProbe {
+        rows: layout.action_rows(),
+        bias,
+    })
 }
 
 /// RoPE positions (B, L): what each token would have in the unpadded, unpruned sequence

@@ -79,11 +79,7 @@ fn first_head(t: &Tensor) -> Vec<Vec<f32>> {
 /// The layout of a sequence of `l` tokens with `keep` visual tokens and `ls` prompt slots:
 /// [BOS][keep visual][proprio][ls prompt][placeholders][EOS].
 fn layout(keep: usize, ls: usize, l: usize) -> SequenceLayout {
-    let layout = SequenceLayout {
-        visual_tokens: keep,
-        prompt_tokens: ls,
-        action_tokens: l - keep - ls - 3,
-    };
+    let layout = SequenceLayout::new(keep, ls, l - keep - ls - 3);
     assert_eq!(layout.len(), l);
     layout
 }
