@@ -220,7 +220,7 @@ impl Vla {
         let unpruned = SequenceLayout::new(l_i, ls, l_a);
         let layout = SequenceLayout::new(keep, ls, l_a);
         let x = self.sequence(&visual, &inputs.proprio, &prompt, r_prev)?;
-        let seq_len = layout.len();
+        let seq_len = layout.seq_len();
         debug_assert_eq!(x.dim(1)?, seq_len);
         let positions = positions(&kept_tokens, &inputs.prompt_lens, &unpruned, dev)?;
         let lens = &inputs.prompt_lens;
@@ -544,13 +544,9 @@ impl SequenceLayout {
         self.placeholders().end
     }
 
-    pub fn len(&self) -> usize {
+    /// Tokens in the whole sequence.
+    pub fn seq_len(&self) -> usize {
         self.eos() + 1
-    }
-
-    /// Never: a sequence always holds BOS, proprio and EOS.
-    pub fn is_empty(&self) -> bool {
-        false
     }
 
     /// The rows the action head and B read: one to the left of each placeholder
@@ -609,7 +605,7 @@ pub fn attention_bias(
     layout: &SequenceLayout,
     dev: &Device,
 ) -> Result<Option<Tensor>> {
-    let (b, seq_len) = (prompt_lens.len(), layout.len());
+    let (b, seq_len) = (prompt_lens.len(), layout.seq_len());
     let padded = prompt_lens.iter().any(|&n| n < layout.prompt_tokens);
     if kept_omega.is_none() && !padded {
         return Ok(None);

@@ -80,7 +80,7 @@ fn first_head(t: &Tensor) -> Vec<Vec<f32>> {
 /// [BOS][keep visual][proprio][ls prompt][placeholders][EOS].
 fn layout(keep: usize, ls: usize, l: usize) -> SequenceLayout {
     let layout = SequenceLayout::new(keep, ls, l - keep - ls - 3);
-    assert_eq!(layout.len(), l);
+    assert_eq!(layout.seq_len(), l);
     layout
 }
 

@@ -351,12 +351,14 @@ pub fn decode_bench(args: DecodeBenchArgs) -> anyhow::Result<()> {
     use avavla_data::lerobot::video;
     type Decode =
         fn(&std::path::Path, &[f64], f64) -> Result<Vec<avavla_data::RgbImage>, video::FrameError>;
-    let decoders: &[(&str, Decode)] = &[
-        ("avavla (rav1d)", video::decode_frames),
+    // (name, decode, whether it decodes AV1 only)
+    let decoders: &[(&str, Decode, bool)] = &[
+        ("avavla (rav1d)", video::decode_frames, true),
         #[cfg(feature = "ffmpeg")]
         (
             "FFmpeg (libaom for AV1)",
             video::decode_frames_through_ffmpeg,
+            false,
         ),
     ];
     println!("| file | codec | size | frames | decoder | frames/s (1 thread) |");
@@ -366,8 +368,8 @@ pub fn decode_bench(args: DecodeBenchArgs) -> anyhow::Result<()> {
             .map_err(|e| anyhow::anyhow!("{}: {}", file.display(), e.message))?;
         let frames = (info.duration_s * info.fps).round() as usize;
         let times: Vec<f64> = (0..frames).map(|k| k as f64 / info.fps).collect();
-        for (name, decode) in decoders {
-            if info.codec != "av1" && name.starts_with("avavla") {
+        for &(name, decode, av1_only) in decoders {
+            if av1_only && info.codec != "av1" {
                 continue;
             }
             let started = std::time::Instant::now();

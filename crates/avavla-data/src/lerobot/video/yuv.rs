@@ -6,7 +6,7 @@
 //! converter (`yuv2rgb_fn` in `libswscale/x86/yuv_2_rgb.asm`, used on every x86-64 CPU).
 //!
 //! Written here rather than taken from a crate because the point is to reproduce swscale's
-//! integer rounding exactly (`yuv`/`dcv-color-primitives` round differently); the frames
+//! integer rounding exactly, which general-purpose converters do not promise; the frames
 //! lerobot returned for the committed fixtures are the test (`tests/it/video.rs`).
 
 /// The planes of one decoded frame.
