@@ -1,11 +1,11 @@
 #!/usr/bin/env bash
-# Streaming benchmark (README "Streaming"): trains benches/streaming.toml on a LeRobot
-# video dataset twice with the same binary, once with every frame decoded up front (the
-# default 4 GB cache holds them) and once streamed through a small cache, and prints each
-# run's wall time, peak RSS, and the frame store's decode rate against the rate the steps
-# consumed frames; then the decode rate of the dataset's first video files on one thread
-# with each decoder the binary has (`avavla data decode-bench`; a binary built with
-# `--features ffmpeg` adds FFmpeg's row beside rav1d's).
+# Streaming benchmark (docs/performance.md, "Streaming outpaces training"): trains
+# benches/streaming.toml on a LeRobot video dataset twice with the same binary, once with
+# every frame decoded up front (the default 4 GB cache holds them) and once streamed
+# through a small cache, and prints each run's wall time, peak RSS, and the frame store's
+# decode rate against the rate the steps consumed frames; then the decode rate of the
+# dataset's first video files on one thread with each decoder the binary has (`avavla data
+# decode-bench`; a binary built with `--features ffmpeg` adds FFmpeg's row beside rav1d's).
 #   benches/streaming.sh DATASET [CACHE_MB (default 16)] [AVAVLA (default target/release/avavla)]
 # A 1,000-episode video dataset: `avavla sim demos --episodes 1000 --out png` then
 # `python benches/video_dataset.py png av1` (the real lerobot re-encodes it as AV1).

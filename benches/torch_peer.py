@@ -48,7 +48,7 @@ import torch
 import torch.nn as nn
 import torch.nn.functional as F
 
-CONFIGS = Path(__file__).resolve().parent.parent / "configs"
+CONFIGS = Path(__file__).resolve().parent.parent / "configs" / "models"
 # The instruction of `bench::random_observation`, in OpenVLA's prompt (tokenizer.rs).
 PROMPT = "In: What action should the robot take to put the red block in the blue bowl?\nOut:"
 PRUNE_RATIOS = (0.0, 0.5, 0.7, 0.9)
@@ -647,7 +647,7 @@ def train_row(preset, window, batch, detach_after, iters):
 
 def main():
     p = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    p.add_argument("--preset", default="quickstart", help="configs/PRESET.toml")
+    p.add_argument("--preset", default="quickstart", help="configs/models/PRESET.toml")
     p.add_argument("--iters", type=int, default=10, help="timed steps per row (median)")
     p.add_argument("--threads", type=int, default=1, help="torch.set_num_threads")
     p.add_argument("--json", action="store_true", help="print one JSON object")

@@ -32,6 +32,35 @@ impl RgbImage {
         })
     }
 
+    /// The image whose three channel planes of `height * width` bytes each are `chw`
+    /// (the inverse of [`Self::push_chw`]); `None` when `chw` has another length.
+    pub fn from_chw(height: usize, width: usize, chw: &[u8]) -> Option<RgbImage> {
+        let plane = height * width;
+        if chw.len() != 3 * plane {
+            return None;
+        }
+        let mut data = vec![0u8; 3 * plane];
+        for c in 0..3 {
+            for (i, &p) in chw[c * plane..(c + 1) * plane].iter().enumerate() {
+                data[i * 3 + c] = p;
+            }
+        }
+        Some(RgbImage {
+            height,
+            width,
+            data,
+        })
+    }
+
+    /// Appends this image to `buf` as CHW (channel planes, each row-major): the layout of
+    /// the model's pixel tensors and of the training frame store.
+    pub fn push_chw(&self, buf: &mut Vec<u8>) {
+        let hw = self.height * self.width;
+        for c in 0..3 {
+            buf.extend(self.data[c..].iter().step_by(3).take(hw));
+        }
+    }
+
     /// The centred square of `area` of this (square) image, resized back to its size: the
     /// inference counterpart of training's random crop, as OpenVLA-OFT center-crops the
     /// models trained with it. `None` when `data` has the wrong length.

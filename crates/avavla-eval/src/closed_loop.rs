@@ -12,7 +12,7 @@ use anyhow::Context;
 use avavla_data::UnnormStatistics;
 use avavla_model::vla::PruneRule;
 use avavla_model::PolicyProcessor;
-use avavla_model::{CameraImage, EpisodeState, Observation, PatchGrid, StepOptions, VlaModel};
+use avavla_model::{EpisodeState, Observation, PatchGrid, RgbImage, StepOptions, VlaModel};
 use avavla_sim::{Env, SimConfig, Suite, TaskSpec, CAMERA_NAMES};
 use indicatif::ProgressBar;
 use serde::Serialize;
@@ -163,14 +163,13 @@ pub fn wilson95(k: usize, n: usize) -> [f64; 2] {
 }
 
 /// The simulator's camera images as the model's.
-pub(crate) fn camera_images(obs: &avavla_sim::Observation) -> Vec<CameraImage> {
+pub fn camera_images(obs: &avavla_sim::Observation) -> Vec<RgbImage> {
     obs.images
         .iter()
-        .map(|px| CameraImage {
+        .map(|px| RgbImage {
             width: obs.image_size,
             height: obs.image_size,
-            channels: 3,
-            pixels: px.clone(),
+            data: px.clone(),
         })
         .collect()
 }

@@ -3,19 +3,12 @@
 //! [`demos`] writes scripted-expert demonstrations as a LeRobot v3.0 dataset;
 //! [`closed_loop`] runs a checkpoint (through `VlaModel::step_batch`), or any other
 //! [`closed_loop::ChunkPolicy`], in the simulator and scores it per task with 95 %
-//! intervals; [`strip`] renders labelled omega heatmaps over the camera images;
-//! [`ablation`] says what the quickstart compares and with which recipe, [`quickstart`]
-//! runs it and [`report`] writes its files;
-//! [`probe_scene`] gives `avavla probe` the simulator's scenes and [`pretrain`] makes the
-//! quickstart's pretrained base from them.
+//! intervals; [`strip`] renders labelled omega heatmaps over the camera images. The
+//! research jobs built on them (the quickstart's ablation, the probe, pretraining) live in
+//! `avavla-lab`.
 
-pub mod ablation;
 pub mod closed_loop;
 pub mod demos;
-pub mod pretrain;
-pub mod probe_scene;
-pub mod quickstart;
-pub mod report;
 pub mod strip;
 
 use std::path::Path;

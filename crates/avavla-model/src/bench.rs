@@ -20,8 +20,9 @@ use crate::checkpoint::parameter_shapes;
 use crate::config::VlaConfig;
 use crate::error::Result;
 use crate::ops;
-use crate::policy::{CameraImage, EpisodeState, Observation, StepOptions, VlaModel};
+use crate::policy::{EpisodeState, Observation, StepOptions, VlaModel};
 use crate::tokenizer::PromptTokenizer;
+use avavla_data::RgbImage;
 
 pub const PRUNE_RATIOS: [f64; 4] = [0.0, 0.5, 0.7, 0.9];
 
@@ -73,11 +74,10 @@ pub fn random_observation(cfg: &VlaConfig, seed: u64) -> Observation {
         images: cfg
             .cameras
             .iter()
-            .map(|_| CameraImage {
+            .map(|_| RgbImage {
                 width: s,
                 height: s,
-                channels: 3,
-                pixels: (0..s * s * 3).map(|_| rng.random()).collect(),
+                data: (0..s * s * 3).map(|_| rng.random()).collect(),
             })
             .collect(),
         proprio: (0..cfg.proprio_dim)

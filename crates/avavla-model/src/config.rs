@@ -1,7 +1,7 @@
 //! `VlaConfig`: every shape and switch of an AVA-VLA / OpenVLA-OFT model, read from TOML.
 //!
 //! One struct per component (vision branches, LLM, AVA module, action head) so that each
-//! module takes exactly the part it needs. Presets live in `configs/*.toml` at the repository
+//! module takes exactly the part it needs. Presets live in `configs/models/*.toml` at the repository
 //! root and are embedded into the binary, so `--preset NAME` works from any directory.
 //! Unknown keys are rejected everywhere (`deny_unknown_fields`): a typo in a config is an
 //! error, not a silently ignored setting.
@@ -200,19 +200,19 @@ pub struct VlaConfig {
 }
 
 pub const PRESETS: &[(&str, &str)] = &[
-    ("tiny", include_str!("../../../configs/tiny.toml")),
-    ("small", include_str!("../../../configs/small.toml")),
+    ("tiny", include_str!("../../../configs/models/tiny.toml")),
+    ("small", include_str!("../../../configs/models/small.toml")),
     (
         "quickstart",
-        include_str!("../../../configs/quickstart.toml"),
+        include_str!("../../../configs/models/quickstart.toml"),
     ),
     (
         "qwen2.5-0.5b",
-        include_str!("../../../configs/qwen2.5-0.5b.toml"),
+        include_str!("../../../configs/models/qwen2.5-0.5b.toml"),
     ),
     (
         "openvla-oft-7b",
-        include_str!("../../../configs/openvla-oft-7b.toml"),
+        include_str!("../../../configs/models/openvla-oft-7b.toml"),
     ),
 ];
 

@@ -25,10 +25,9 @@ pub mod tokenizer;
 pub mod vit;
 pub mod vla;
 
+pub use avavla_data::RgbImage;
 pub use config::VlaConfig;
 pub use error::{ModelError, Result};
-pub use policy::{
-    CameraImage, EpisodeState, Observation, PatchGrid, Policy, StepOptions, StepOutput, VlaModel,
-};
+pub use policy::{EpisodeState, Observation, PatchGrid, Policy, StepOptions, StepOutput, VlaModel};
 pub use processor::PolicyProcessor;
 pub use tokenizer::PromptTokenizer;

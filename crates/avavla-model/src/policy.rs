@@ -18,39 +18,16 @@ use crate::config::VlaConfig;
 use crate::error::{ModelError, Result};
 use crate::hf::{self, preprocess::ImagePipeline, HfCheckpoint, HfOptions};
 use crate::ops;
+use crate::processor::{self, ItemInputs};
 use crate::tokenizer::PromptTokenizer;
 use crate::vla::{check_prune_ratio, ForwardOptions, PruneRule, StepInputs, Vla};
-
-/// One camera image, HWC, 8-bit.
-#[derive(Debug, Clone, PartialEq)]
-pub struct CameraImage {
-    pub width: usize,
-    pub height: usize,
-    pub channels: usize,
-    pub pixels: Vec<u8>,
-}
-
-/// `img` (validated: `image_size` square, RGB) center-cropped to `area` and resized back
-/// ([`VlaConfig::center_crop_area`]).
-fn center_cropped(img: &CameraImage, area: f64) -> Result<Vec<u8>> {
-    let rgb = avavla_data::RgbImage {
-        height: img.height,
-        width: img.width,
-        data: img.pixels.clone(),
-    };
-    rgb.center_cropped(area).map(|c| c.data).ok_or_else(|| {
-        ModelError::Observation(format!(
-            "center crop of a {}x{} image failed",
-            img.height, img.width
-        ))
-    })
-}
+use avavla_data::RgbImage;
 
 /// What the policy sees at one control step.
 #[derive(Debug, Clone, PartialEq)]
 pub struct Observation {
     /// One image per configured camera, in the config's camera order.
-    pub images: Vec<CameraImage>,
+    pub images: Vec<RgbImage>,
     /// Proprioception, already normalised with the dataset statistics.
     pub proprio: Vec<f32>,
     pub instruction: String,
@@ -129,7 +106,7 @@ pub struct VlaModel {
     device: Device,
     /// The checkpoint's own frame pre-processing (OpenVLA-OFT's); without one, frames must
     /// come at the model's image size.
-    images: Option<ImagePipeline>,
+    image_pipeline: Option<ImagePipeline>,
 }
 
 impl VlaModel {
@@ -139,7 +116,7 @@ impl VlaModel {
             vla,
             tokenizer,
             device,
-            images: None,
+            image_pipeline: None,
         }
     }
 
@@ -173,7 +150,7 @@ impl VlaModel {
         tracing::info!(dir = %dir.display(), step = %ckpt.step, "OpenVLA-OFT checkpoint");
         let vla = ops::with_packed_weights(|| ckpt.model(device))?;
         Ok(Self {
-            images: Some(images),
+            image_pipeline: Some(images),
             ..Self::new(cfg, vla, tokenizer, device.clone())
         })
     }
@@ -185,7 +162,7 @@ impl VlaModel {
     /// Whether frames of any size are taken and pre-processed the checkpoint's own way
     /// (OpenVLA-OFT's: [`crate::hf::preprocess`]), rather than expected at `image_size`.
     pub fn preprocesses_images(&self) -> bool {
-        self.images.is_some()
+        self.image_pipeline.is_some()
     }
 
     pub fn tokenizer(&self) -> &PromptTokenizer {
@@ -213,16 +190,10 @@ impl VlaModel {
             ));
         }
         for (img, name) in obs.images.iter().zip(&cfg.cameras) {
-            if img.channels != 3 {
-                return bad(format!(
-                    "camera {name:?}: expected 3 channels (RGB), found {}",
-                    img.channels
-                ));
-            }
             if img.width == 0 || img.height == 0 {
                 return bad(format!("camera {name:?}: the image is empty"));
             }
-            if self.images.is_none()
+            if self.image_pipeline.is_none()
                 && (img.width != cfg.image_size || img.height != cfg.image_size)
             {
                 return bad(format!(
@@ -232,14 +203,13 @@ impl VlaModel {
                     s = cfg.image_size
                 ));
             }
-            let want = img.width * img.height * img.channels;
-            if img.pixels.len() != want {
+            let want = img.width * img.height * 3;
+            if img.data.len() != want {
                 return bad(format!(
-                    "camera {name:?}: {}x{}x{} image needs {want} bytes, found {}",
+                    "camera {name:?}: {}x{}x3 image needs {want} bytes, found {}",
                     img.height,
                     img.width,
-                    img.channels,
-                    img.pixels.len()
+                    img.data.len()
                 ));
             }
         }
@@ -259,45 +229,60 @@ impl VlaModel {
         Ok(())
     }
 
-    /// Validates and converts observations into the batch tensors of one step.
+    /// Validates and converts observations into the batch tensors of one step: each
+    /// camera image through the checkpoint's own pre-processing or the model's center
+    /// crop, then [`processor::step_inputs`] (the one builder of model inputs, which
+    /// training uses too).
     pub fn inputs(&self, obs: &[Observation]) -> Result<StepInputs> {
-        let cfg = &self.cfg;
-        let (s, cams) = (cfg.image_size, cfg.cameras.len());
-        let mut pixels = Vec::with_capacity(obs.len() * cams * 3 * s * s);
-        let mut proprio = Vec::with_capacity(obs.len() * cfg.proprio_dim);
+        let mut frames = Vec::with_capacity(obs.len());
         let mut prompts = Vec::with_capacity(obs.len());
         for o in obs {
             self.validate(o)?;
+            let mut chw = Vec::new();
             for img in &o.images {
-                let hwc = match (&self.images, cfg.center_crop_area) {
-                    (Some(p), _) => std::borrow::Cow::Owned(
-                        p.apply(&img.pixels, img.width, img.height)
-                            .map_err(ModelError::Observation)?,
-                    ),
-                    (None, Some(area)) => std::borrow::Cow::Owned(center_cropped(img, area)?),
-                    (None, None) => std::borrow::Cow::Borrowed(&img.pixels),
-                };
-                // HWC u8 -> CHW f32 in [0, 1].
-                for c in 0..3 {
-                    pixels.extend(hwc[c..].iter().step_by(3).map(|&p| p as f32 / 255.0));
-                }
+                self.camera_frame(img)?.push_chw(&mut chw);
             }
-            proprio.extend_from_slice(&o.proprio);
+            frames.push(chw);
             prompts.push(self.tokenizer.encode_instruction(&o.instruction)?);
         }
-        let b = obs.len();
-        let ls = prompts.iter().map(Vec::len).max().unwrap_or(0);
-        let mut ids = Vec::with_capacity(b * ls);
-        for p in &prompts {
-            ids.extend(std::iter::repeat_n(self.tokenizer.pad, ls - p.len()));
-            ids.extend_from_slice(p);
-        }
-        let dev = &self.device;
-        Ok(StepInputs {
-            pixels: Tensor::from_vec(pixels, (b, cams, 3, s, s), dev)?,
-            proprio: Tensor::from_vec(proprio, (b, cfg.proprio_dim), dev)?,
-            prompt_ids: Tensor::from_vec(ids, (b, ls), dev)?,
-            prompt_lens: prompts.iter().map(Vec::len).collect(),
+        let items: Vec<ItemInputs> = obs
+            .iter()
+            .zip(&frames)
+            .zip(&prompts)
+            .map(|((o, chw), prompt)| ItemInputs {
+                frames: chw,
+                proprio: &o.proprio,
+                prompt,
+            })
+            .collect();
+        processor::step_inputs(&self.cfg, self.tokenizer.pad, &items, &self.device)
+    }
+
+    /// One validated camera image as the model takes it: `image_size` square, through the
+    /// checkpoint's own pre-processing or the model's center crop when it has one.
+    fn camera_frame<'a>(&self, img: &'a RgbImage) -> Result<std::borrow::Cow<'a, RgbImage>> {
+        use std::borrow::Cow;
+        let failed = |what: &str| {
+            ModelError::Observation(format!(
+                "{what} of a {}x{} image failed",
+                img.height, img.width
+            ))
+        };
+        let s = self.cfg.image_size;
+        Ok(match (&self.image_pipeline, self.cfg.center_crop_area) {
+            (Some(p), _) => Cow::Owned(RgbImage {
+                height: s,
+                width: s,
+                data: p
+                    .apply(&img.data, img.width, img.height)
+                    .map_err(ModelError::Observation)?,
+            }),
+            (None, Some(area)) => Cow::Owned(
+                img.clone()
+                    .center_cropped(area)
+                    .ok_or_else(|| failed("center crop"))?,
+            ),
+            (None, None) => Cow::Borrowed(img),
         })
     }
 

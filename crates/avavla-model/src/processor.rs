@@ -1,16 +1,76 @@
-//! A policy's pre- and post-processing of its proprio state and actions, beside the model
-//! as LeRobot keeps a policy's processors: the q01/q99 normalisation of the state going in
-//! and the un-normalisation of the action chunks coming out, with the statistics the
-//! checkpoint was trained with, checked against the model's widths. The one place of these
-//! steps for `train` (states and chunk targets), `eval` (the simulator's observations and
-//! actions) and `serve` (requests and replies). Images are the model's own business
-//! ([`crate::VlaModel::inputs`]: resized before, cropped inside for models trained with
-//! random crops).
+//! A policy's pre- and post-processing, beside the model as LeRobot keeps a policy's
+//! processors, and the one place of each step for `train`, `eval`, `serve` and `bench`:
+//! - [`step_inputs`]: the model's input tensors of one policy step from per-item frames
+//!   (CHW bytes at the model's image size), normalised proprio and prompt token ids: the
+//!   pixel scaling to [0, 1] and the prompts' left padding. The trainer's batches
+//!   (`avavla_train::batch`) and the policy step ([`crate::VlaModel::inputs`], which
+//!   crops or runs the checkpoint's own image pipeline first) both build their inputs here.
+//! - [`PolicyProcessor`]: the q01/q99 normalisation of the state going in and the
+//!   un-normalisation of the action chunks coming out, with the statistics the checkpoint
+//!   was trained with, checked against the model's widths.
+//!
+//! Frames of another size are resized before, by the one resize of the project
+//! ([`avavla_data::RgbImage::resized`]): in the data pipeline for training, in the
+//! server's observation mapping for requests.
 
 use avavla_data::UnnormStatistics;
+use candle_core::{Device, Tensor};
 
 use crate::config::VlaConfig;
 use crate::error::{ModelError, Result};
+use crate::vla::StepInputs;
+
+/// One item of a policy step before batching.
+#[derive(Debug, Clone, Copy)]
+pub struct ItemInputs<'a> {
+    /// Every camera's frame in the config's camera order, each CHW `u8` at the model's
+    /// image size, concatenated.
+    pub frames: &'a [u8],
+    /// The proprio state, normalised ([`PolicyProcessor::state`]).
+    pub proprio: &'a [f32],
+    /// The instruction's token ids ([`crate::PromptTokenizer::encode_instruction`]).
+    pub prompt: &'a [u32],
+}
+
+/// The model's inputs of one policy step: pixels scaled to [0, 1], prompts left-padded
+/// with `pad` to the longest. Errors name the item whose frames or proprio have the wrong
+/// length for `cfg`.
+pub fn step_inputs(
+    cfg: &VlaConfig,
+    pad: u32,
+    items: &[ItemInputs],
+    dev: &Device,
+) -> Result<StepInputs> {
+    let (b, s, cams) = (items.len(), cfg.image_size, cfg.cameras.len());
+    let per_item = cams * 3 * s * s;
+    let mut pixels = Vec::with_capacity(b * per_item);
+    let mut proprio = Vec::with_capacity(b * cfg.proprio_dim);
+    for (i, item) in items.iter().enumerate() {
+        let sizes = [
+            ("frame bytes", item.frames.len(), per_item),
+            ("proprio values", item.proprio.len(), cfg.proprio_dim),
+        ];
+        if let Some((what, found, want)) = sizes.into_iter().find(|(_, f, w)| f != w) {
+            return Err(ModelError::Observation(format!(
+                "batch item {i}: expected {want} {what}, found {found}"
+            )));
+        }
+        pixels.extend(item.frames.iter().map(|&p| p as f32 / 255.0));
+        proprio.extend_from_slice(item.proprio);
+    }
+    let ls = items.iter().map(|it| it.prompt.len()).max().unwrap_or(0);
+    let mut ids = Vec::with_capacity(b * ls);
+    for it in items {
+        ids.extend(std::iter::repeat_n(pad, ls - it.prompt.len()));
+        ids.extend_from_slice(it.prompt);
+    }
+    Ok(StepInputs {
+        pixels: Tensor::from_vec(pixels, (b, cams, 3, s, s), dev)?,
+        proprio: Tensor::from_vec(proprio, (b, cfg.proprio_dim), dev)?,
+        prompt_ids: Tensor::from_vec(ids, (b, ls), dev)?,
+        prompt_lens: items.iter().map(|it| it.prompt.len()).collect(),
+    })
+}
 
 /// See the module docs. Without statistics, the state passes as it is and actions stay in
 /// the model's normalised space.

@@ -528,19 +528,13 @@ fn bad_observations_get_named_errors() {
         &|o| {
             o.images[1].width = 16;
             o.images[1].height = 16;
-            o.images[1].pixels.truncate(16 * 16 * 3)
+            o.images[1].data.truncate(16 * 16 * 3)
         },
         "camera \"wrist_image\": expected a 32x32 image, found 16x16",
     );
     check(
         &|o| {
-            o.images[0].channels = 4;
-        },
-        "camera \"image\": expected 3 channels (RGB), found 4",
-    );
-    check(
-        &|o| {
-            o.images[0].pixels.pop();
+            o.images[0].data.pop();
         },
         "needs 3072 bytes, found 3071",
     );

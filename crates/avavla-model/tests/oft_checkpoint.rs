@@ -18,9 +18,7 @@ use avavla_model::hf::preprocess::{center_crop, ImagePipeline, CROP_AREA, CROP_O
 use avavla_model::hf::weights::Step;
 use avavla_model::hf::{HfCheckpoint, HfOptions};
 use avavla_model::vit::pixel_mean_std;
-use avavla_model::{
-    CameraImage, EpisodeState, Observation, PolicyProcessor, StepOptions, VlaModel,
-};
+use avavla_model::{EpisodeState, Observation, PolicyProcessor, RgbImage, StepOptions, VlaModel};
 use candle_core::{Device, Tensor};
 use oft_fixture::{copy_fixture, fixture, png};
 use serde::Deserialize;
@@ -144,17 +142,17 @@ fn oft_checkpoint_reproduces_the_reference_actions() {
         };
         let raw = observation(i, Vec::new(), "").images;
         let cropped = if o.center_crop {
-            center_crop(&raw[0].pixels, 224, 224, CROP_AREA, CROP_OUTPUT)
+            center_crop(&raw[0].data, 224, 224, CROP_AREA, CROP_OUTPUT)
         } else {
-            raw[0].pixels.clone()
+            raw[0].data.clone()
         };
         assert!(
-            cropped == png(&format!("obs{i}_image_processed.png")).pixels,
+            cropped == png(&format!("obs{i}_image_processed.png")).data,
             "obs {i}: the center crop differs from TensorFlow's"
         );
         let frames: Vec<Vec<u8>> = raw
             .iter()
-            .map(|f| pipeline.apply(&f.pixels, f.width, f.height).unwrap())
+            .map(|f| pipeline.apply(&f.data, f.width, f.height).unwrap())
             .collect();
         let pixels = normalised_pixels(model, &frames);
         let want = reference_pixels[&format!("obs{i}.pixel_values")]
@@ -241,11 +239,10 @@ fn the_config_comes_from_config_json_and_the_tensors() {
 fn frames_of_any_size_are_taken_and_empty_ones_refused() {
     let model = load(true, None);
     let step = |w: usize, h: usize| {
-        let frame = CameraImage {
+        let frame = RgbImage {
             width: w,
             height: h,
-            channels: 3,
-            pixels: vec![90; w * h * 3],
+            data: vec![90; w * h * 3],
         };
         let obs = Observation {
             images: vec![frame.clone(), frame],

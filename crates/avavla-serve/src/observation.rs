@@ -11,7 +11,7 @@
 use std::path::Path;
 
 use avavla_data::{RgbImage, UnnormStatistics};
-use avavla_model::{CameraImage, Observation, PolicyProcessor, VlaConfig};
+use avavla_model::{Observation, PolicyProcessor, VlaConfig};
 use serde::{Deserialize, Serialize};
 
 use crate::error::{RequestError, ServeError};
@@ -94,7 +94,7 @@ pub struct Request {
 
 /// Turns decoded requests into model observations and model actions into robot actions.
 #[derive(Debug, Clone)]
-pub struct Preprocessor {
+pub struct RequestAdapter {
     mapping: ObservationMapping,
     cameras: Vec<String>,
     /// The size images are resized to; `None` passes them on at their own size (a model
@@ -104,7 +104,7 @@ pub struct Preprocessor {
     processor: PolicyProcessor,
 }
 
-impl Preprocessor {
+impl RequestAdapter {
     /// Checks the mapping and the statistics against the model config.
     pub fn new(
         cfg: &VlaConfig,
@@ -191,7 +191,7 @@ impl Preprocessor {
     fn request(
         &self,
         doc: &Value,
-        images: Vec<CameraImage>,
+        images: Vec<RgbImage>,
         state_key: &str,
         prompt_key: &str,
     ) -> Result<Request, RequestError> {
@@ -214,7 +214,7 @@ impl Preprocessor {
         let _ = self.processor.actions(actions);
     }
 
-    fn image(&self, key: &str, v: &Value) -> Result<CameraImage, RequestError> {
+    fn image(&self, key: &str, v: &Value) -> Result<RgbImage, RequestError> {
         let arr = v.to_ndarray().map_err(|e| obs_err(key, e.0))?;
         prepare_image(key, &arr, self.image_size, self.mapping.rotate_180)
     }
@@ -324,11 +324,13 @@ pub fn prepare_image(
     arr: &NdArray,
     size: Option<usize>,
     rotate_180: bool,
-) -> Result<CameraImage, RequestError> {
+) -> Result<RgbImage, RequestError> {
     let (chw, h, w) = image_layout(key, arr)?;
     let bytes = to_u8(key, arr)?;
     let mut hwc = if chw {
-        chw_to_hwc(&bytes, h * w)
+        RgbImage::from_chw(h, w, &bytes)
+            .ok_or_else(|| bad_image_shape(key, arr))?
+            .data
     } else {
         bytes
     };
@@ -340,11 +342,10 @@ pub fn prepare_image(
     if rotate_180 {
         rotate_half_turn(&mut hwc);
     }
-    Ok(CameraImage {
+    Ok(RgbImage {
         width: w,
         height: h,
-        channels: 3,
-        pixels: hwc,
+        data: hwc,
     })
 }
 
@@ -386,17 +387,6 @@ fn image_layout(key: &str, arr: &NdArray) -> Result<(bool, usize, usize), Reques
         ));
     }
     Ok((chw, h, w))
-}
-
-/// Interleaves three channel planes of `plane` pixels each into RGB triples.
-fn chw_to_hwc(bytes: &[u8], plane: usize) -> Vec<u8> {
-    let mut out = vec![0u8; plane * 3];
-    for c in 0..3 {
-        for (i, &p) in bytes[c * plane..(c + 1) * plane].iter().enumerate() {
-            out[i * 3 + c] = p;
-        }
-    }
-    out
 }
 
 /// Resizes a `w` x `h` HWC image to `size` x `size` ([`RgbImage::resized`]).
@@ -504,10 +494,10 @@ mod tests {
         let a = arr_u8(vec![224, 224, 3], [10u8, 20, 30].repeat(224 * 224));
         let img = prepare_image("img", &a, Some(32), false).unwrap();
         assert_eq!(
-            (img.width, img.height, img.pixels.len()),
+            (img.width, img.height, img.data.len()),
             (32, 32, 32 * 32 * 3)
         );
-        assert!(img.pixels.chunks(3).all(|p| p == [10, 20, 30]));
+        assert!(img.data.chunks(3).all(|p| p == [10, 20, 30]));
     }
 
     #[test]
@@ -515,9 +505,9 @@ mod tests {
         // 2x2 image, pixels numbered 0..4 in the red channel.
         let hwc: Vec<u8> = (0..4u8).flat_map(|i| [i, 100 + i, 200 + i]).collect();
         let img = prepare_image("img", &arr_u8(vec![2, 2, 3], hwc.clone()), Some(2), true).unwrap();
-        let red: Vec<u8> = img.pixels.chunks(3).map(|p| p[0]).collect();
+        let red: Vec<u8> = img.data.chunks(3).map(|p| p[0]).collect();
         assert_eq!(red, vec![3, 2, 1, 0]);
-        assert_eq!(&img.pixels[..3], &[3, 103, 203]);
+        assert_eq!(&img.data[..3], &[3, 103, 203]);
         let mut chw = vec![0u8; 12];
         for i in 0..4 {
             for c in 0..3 {
@@ -525,14 +515,14 @@ mod tests {
             }
         }
         let img = prepare_image("img", &arr_u8(vec![3, 2, 2], chw), Some(2), false).unwrap();
-        assert_eq!(img.pixels, hwc);
+        assert_eq!(img.data, hwc);
     }
 
     #[test]
     fn float_images() {
         let a = NdArray::from_f32(vec![1, 1, 3], &[0.0, 0.5, 1.0]);
         assert_eq!(
-            prepare_image("img", &a, Some(1), false).unwrap().pixels,
+            prepare_image("img", &a, Some(1), false).unwrap().data,
             vec![0, 128, 255]
         );
         let a = NdArray::from_f32(vec![1, 1, 3], &[0.0, 128.0, 255.0]);

@@ -37,7 +37,7 @@ use crate::batcher::Batcher;
 use crate::episodes::{ActEpisodes, ConnectionEpisode};
 use crate::error::{RequestError, ServeError};
 use crate::metrics::Metrics;
-use crate::observation::{Preprocessor, EPISODE_ID_KEY, RESET_KEY};
+use crate::observation::{RequestAdapter, EPISODE_ID_KEY, RESET_KEY};
 use crate::options::ServerConfig;
 use crate::protocol::{json_numpy, msgpack_numpy, NdArray};
 
@@ -51,7 +51,7 @@ const SHUTDOWN_GRACE: Duration = Duration::from_secs(30);
 
 struct AppState {
     model: Arc<VlaModel>,
-    pre: Preprocessor,
+    pre: RequestAdapter,
     batcher: Batcher,
     metrics: Arc<Metrics>,
     sessions: Arc<Semaphore>,
@@ -107,7 +107,7 @@ impl Server {
                 "--prune needs a model with Active Visual Attention (use_ava = true)".into(),
             ));
         }
-        let mut pre = Preprocessor::new(cfg, config.mapping.clone(), stats)?;
+        let mut pre = RequestAdapter::new(cfg, config.mapping.clone(), stats)?;
         if model.preprocesses_images() {
             pre = pre.keeping_image_size();
         }
@@ -204,7 +204,7 @@ impl Server {
     }
 }
 
-fn metadata(model: &VlaModel, pre: &Preprocessor, config: &ServerConfig) -> serde_json::Value {
+fn metadata(model: &VlaModel, pre: &RequestAdapter, config: &ServerConfig) -> serde_json::Value {
     let cfg = model.config();
     let m = pre.mapping();
     serde_json::json!({

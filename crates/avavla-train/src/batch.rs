@@ -23,6 +23,7 @@
 use avavla_data::{
     Dataset, RgbImage, UnnormStatistics, Window, WindowConfig, WindowRef, WindowSampler,
 };
+use avavla_model::processor::{self, ItemInputs};
 use avavla_model::vla::StepInputs;
 use avavla_model::{PolicyProcessor, PromptTokenizer, VlaConfig};
 use candle_core::{Device, Tensor};
@@ -31,7 +32,7 @@ use rand_chacha::ChaCha8Rng;
 
 use crate::config::DataConfig;
 use crate::error::{Result, TrainError};
-use crate::frames::{push_chw, without_cameras, Frame, FrameStats, FrameStore};
+use crate::frames::{without_cameras, Frame, FrameStats, FrameStore};
 use crate::grounding::{self, GroundingConfig, GroundingTargets, PatchLabeller};
 
 /// One policy step of a batch of windows, as model inputs and loss targets.
@@ -74,6 +75,8 @@ pub struct PreparedData {
     processor: PolicyProcessor,
     /// The grounding loss's labeller and the colours each task's instruction names.
     grounding: Option<(PatchLabeller, Vec<Vec<usize>>)>,
+    /// The model's config (what [`processor::step_inputs`] builds inputs for).
+    model: VlaConfig,
     pad: u32,
     cameras: usize,
     image_size: usize,
@@ -117,6 +120,7 @@ impl PreparedData {
             prompts,
             processor: PolicyProcessor::new(model, Some(stats))?,
             grounding,
+            model: model.clone(),
             pad: tokenizer.pad,
             cameras: model.cameras.len(),
             image_size: model.image_size,
@@ -290,17 +294,14 @@ impl Batcher<'_> {
         let per_frame = cams * 3 * s * s;
         let mut steps = Vec::with_capacity(t_steps);
         for t in 0..t_steps {
-            let mut pixels = Vec::with_capacity(b * per_frame);
-            let mut proprio = Vec::new();
+            let mut states = Vec::with_capacity(b);
             let mut target = Vec::with_capacity(b * lc * dim);
             let mut mask = Vec::with_capacity(b * lc);
             let mut valid = Vec::with_capacity(b);
-            let mut prompts = Vec::with_capacity(b);
             let mut labels = Vec::new();
             let mut named = Vec::with_capacity(b);
             for (w, got) in windows.iter().zip(&frames) {
                 let (step, frame) = (&w.steps[t], &got[t][..per_frame]);
-                pixels.extend(frame.iter().map(|&p| p as f32 / 255.0));
                 if let Some((labeller, per_task)) = &d.grounding {
                     let n = &per_task[step.task_index];
                     labels.extend(labeller.labels(frame, s, d.patch, n));
@@ -308,24 +309,27 @@ impl Batcher<'_> {
                 }
                 let mut state = step.state.clone();
                 d.processor.state(&mut state)?;
-                proprio.extend(state);
+                states.push(state);
                 let mut actions = step.actions.clone();
                 d.processor.normalize_actions(&mut actions)?;
                 target.extend(actions);
                 mask.extend(step.mask.iter().map(|&m| if m { 1f32 } else { 0.0 }));
                 valid.push(if step.valid { 1f32 } else { 0.0 });
-                prompts.push(&d.prompts[step.task_index]);
             }
-            let ls = prompts.iter().map(|p| p.len()).max().unwrap_or(0);
-            let mut ids = Vec::with_capacity(b * ls);
-            for p in &prompts {
-                ids.extend(std::iter::repeat_n(d.pad, ls - p.len()));
-                ids.extend_from_slice(p);
-            }
+            let items: Vec<ItemInputs> = windows
+                .iter()
+                .zip(&frames)
+                .zip(&states)
+                .map(|((w, got), state)| ItemInputs {
+                    frames: &got[t][..per_frame],
+                    proprio: state,
+                    prompt: &d.prompts[w.steps[t].task_index],
+                })
+                .collect();
+            let inputs = processor::step_inputs(&d.model, d.pad, &items, &d.device)?;
             let mask_count = mask.iter().filter(|&&m| m > 0.0).count();
             let valid_count = valid.iter().filter(|&&v| v > 0.0).count();
             let dev = &d.device;
-            let proprio_dim = proprio.len() / b;
             let grounding = match d.grounding {
                 Some(_) => {
                     let tokens = labels.len() / (b * grounding::CHANNELS);
@@ -339,12 +343,7 @@ impl Batcher<'_> {
             };
             steps.push(StepBatch {
                 grounding,
-                inputs: StepInputs {
-                    pixels: Tensor::from_vec(pixels, (b, cams, 3, s, s), dev)?,
-                    proprio: Tensor::from_vec(proprio, (b, proprio_dim), dev)?,
-                    prompt_ids: Tensor::from_vec(ids, (b, ls), dev)?,
-                    prompt_lens: prompts.iter().map(|p| p.len()).collect(),
-                },
+                inputs,
                 target: Tensor::from_vec(target, (b, lc, dim), dev)?,
                 mask: Tensor::from_vec(mask, (b, lc), dev)?,
                 valid: Tensor::from_vec(valid, b, dev)?,
@@ -426,17 +425,12 @@ impl PreparedData {
         let hw = s * s;
         let mut out = Vec::with_capacity(frame.len());
         for (chw, b) in frame.chunks(3 * hw).zip(boxes) {
-            let mut data = vec![0u8; 3 * hw];
-            for c in 0..3 {
-                for (k, &v) in chw[c * hw..(c + 1) * hw].iter().enumerate() {
-                    data[k * 3 + c] = v;
-                }
-            }
-            let img = RgbImage {
-                height: s,
-                width: s,
-                data,
-            };
+            let img = RgbImage::from_chw(s, s, chw).ok_or_else(|| {
+                TrainError::mismatch(
+                    format!("frame of episode position {} (window {})", at.0, at.1),
+                    format!("{} bytes is not a {s}x{s} RGB image", chw.len()),
+                )
+            })?;
             let cropped = img
                 .cropped(b.top, b.left, b.side)
                 .and_then(|c| c.resized(s))
@@ -446,7 +440,7 @@ impl PreparedData {
                         format!("{b:?} does not fit a {s}x{s} image"),
                     )
                 })?;
-            push_chw(&mut out, &cropped);
+            cropped.push_chw(&mut out);
         }
         Ok(out)
     }

@@ -52,6 +52,11 @@ pub struct ModelSource {
     /// fails, naming the mismatched tensors.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub image_size: Option<usize>,
+    /// Overrides the AVA score head's `[s_pos, s_neg, bias]` (omega = bias + rho_0 s_pos +
+    /// rho_1 s_neg; the AVA-VLA release's `score_config`: LIBERO `[1.9, 0.1, 0]`, omega in
+    /// [0.1, 1.9]; CALVIN `[1, -1, 1]`, omega in [0, 2]).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ava_score_config: Option<[f64; 3]>,
 }
 
 impl ModelSource {
@@ -66,6 +71,9 @@ impl ModelSource {
         }
         if let Some(v) = self.film {
             cfg.film = v;
+        }
+        if let Some([s_pos, s_neg, bias]) = self.ava_score_config {
+            (cfg.ava.s_pos, cfg.ava.s_neg, cfg.ava.bias) = (s_pos, s_neg, bias);
         }
         if let Some(v) = self.image_size {
             if v == 0 || !v.is_multiple_of(cfg.patch_size) {
@@ -184,14 +192,15 @@ pub enum TauSchedule {
     Exponential,
 }
 
-/// Which optimiser updates the hidden weight matrices.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+/// Which optimiser updates the hidden weight matrices ([`crate::optim::muon_owns`] says
+/// which parameters those are).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize, clap::ValueEnum)]
 #[serde(rename_all = "lowercase")]
 pub enum OptimizerKind {
     /// AdamW for every parameter (OpenVLA-OFT's recipe for fine-tuning a pretrained VLA).
     Adamw,
-    /// Muon for the hidden weight matrices, AdamW for the rest (see [`crate::optim::muon_owns`]): the
-    /// recipe under which the from-scratch presets learn to use their images.
+    /// Muon for the hidden weight matrices, AdamW for the rest: the recipe under which the
+    /// from-scratch presets learn to use their images.
     Muon,
 }
 
@@ -200,8 +209,6 @@ pub enum OptimizerKind {
 pub const DEFAULT_MUON_LR: f64 = 2e-3;
 
 impl OptimizerKind {
-    pub const ALL: [OptimizerKind; 2] = [OptimizerKind::Adamw, OptimizerKind::Muon];
-
     pub fn name(&self) -> &'static str {
         match self {
             OptimizerKind::Adamw => "adamw",
@@ -326,6 +333,11 @@ pub struct TrainConfig {
     /// (default): never. AVA only.
     #[serde(default, skip_serializing_if = "Vec::is_empty")]
     pub train_prune_ratios: Vec<f64>,
+    /// The share of the steps, in [0, 1], after which [`Self::train_prune_ratios`] apply
+    /// (before it every step is unpruned): pruned steps only once omega's ranking has
+    /// been learned and its temperature annealed. 0 (default): from the first step.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub train_prune_from: f64,
     #[serde(default)]
     pub lora: LoraConfig,
     /// The colour-word grounding loss (a departure from the paper, see
@@ -497,6 +509,12 @@ impl TrainConfig {
         {
             problems.push(format!("train_prune_ratios must be in [0, 1), found {r}"));
         }
+        if !(0.0..=1.0).contains(&self.train_prune_from) {
+            problems.push(format!(
+                "train_prune_from must be in [0, 1], found {}",
+                self.train_prune_from
+            ));
+        }
         if self.adam_betas.iter().any(|b| !(0.0..1.0).contains(b)) {
             problems.push(format!(
                 "adam_betas must be in [0, 1), found {:?}",
@@ -538,10 +556,12 @@ impl TrainConfig {
     }
 
     /// The share of visual tokens pruned at (0-based) optimiser step `step`
-    /// ([`Self::train_prune_ratios`]).
+    /// ([`Self::train_prune_ratios`], from [`Self::train_prune_from`] of the steps on).
     pub fn prune_ratio_at(&self, step: usize) -> f64 {
+        let from = (self.train_prune_from * self.steps as f64).ceil() as usize;
         match self.train_prune_ratios.len() {
             0 => 0.0,
+            _ if step < from => 0.0,
             n => self.train_prune_ratios[step % n],
         }
     }

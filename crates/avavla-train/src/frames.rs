@@ -395,7 +395,7 @@ pub(crate) fn decode_frames(
                     format!("frame {f}: {found}"),
                 )
             })?;
-            push_chw(&mut buf, &img);
+            img.push_chw(&mut buf);
         }
         out.push(buf);
     }
@@ -407,12 +407,4 @@ fn resized(img: RgbImage, size: usize) -> std::result::Result<RgbImage, String> 
     let (h, w, n) = (img.height, img.width, img.data.len());
     img.resized(size)
         .ok_or_else(|| format!("{h}x{w} image of {n} bytes"))
-}
-
-/// Appends an HWC image to `buf` as CHW.
-pub(crate) fn push_chw(buf: &mut Vec<u8>, img: &RgbImage) {
-    let hw = img.height * img.width;
-    for c in 0..3 {
-        buf.extend(img.data[c..].iter().step_by(3).take(hw));
-    }
 }

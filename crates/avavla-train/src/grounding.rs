@@ -5,11 +5,10 @@
 //! Why: in a scene with several objects the instruction's colour word is the only thing
 //! that says which one is the target, so the action depends on a conjunction of the
 //! language and the image. Learned from the action loss alone, that conjunction stays on
-//! a plateau: with the quickstart preset, 1,000 Muon steps at batch 16 on fresh
-//! simulator scenes left the "where is the named object" read-out of the policy path at
-//! final/constant 0.90 (0.74 after 3,000 steps), while the same path learned a lone
-//! object (no distractors) to 0.19. With this loss beside it (weight 1) the same run
-//! reached 0.13.
+//! a plateau: among distractors the policy path's "where is the named object" read-out
+//! stays near the constant guess where a lone object is learned, and with this loss
+//! beside it (weight 1) it is learned too (`avavla probe --scene sim`, docs/training.md,
+//! "Seeing the named object").
 //!
 //! The loss: a linear head (`grounding_head`, [`CHANNELS`] outputs) reads the LLM's final
 //! outputs at the visual tokens; its target for channel k at a patch is the fraction of

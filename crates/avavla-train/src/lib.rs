@@ -28,7 +28,6 @@ pub mod metrics;
 pub mod optim;
 pub mod params;
 pub mod plot;
-pub mod probe;
 pub mod trainer;
 
 pub use checkpoint::merge;

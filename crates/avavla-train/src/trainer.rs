@@ -114,7 +114,7 @@ pub fn train_dataset(
     let device = &opts.device;
     let resume_from = prepare_out_dir(out_dir, opts.resume)?;
     let unnorm_key = unnorm_key(cfg, dataset);
-    let mut run = begin(
+    let mut run = start_run(
         cfg,
         dataset,
         out_dir,
@@ -184,7 +184,7 @@ pub fn train_dataset(
 }
 
 /// What the steps of one invocation leave behind.
-struct Steps {
+struct StepsRun {
     /// The metrics of the last step run.
     last: Option<Metrics>,
     log: MetricsLog,
@@ -195,12 +195,12 @@ struct Steps {
 /// Runs the optimiser steps `run.start..end` with metrics, progress and checkpoints.
 fn run_steps(
     record: &RunRecord,
-    run: &mut Begin,
+    run: &mut RunStart,
     batcher: &mut Batcher,
     end: usize,
     quiet: bool,
     mut on_step: Option<&mut dyn FnMut(&Metrics)>,
-) -> Result<Steps> {
+) -> Result<StepsRun> {
     let cfg = record.cfg;
     let start = run.start;
     let mut log = MetricsLog::open(record.out_dir, start)?;
@@ -247,7 +247,7 @@ fn run_steps(
         }
     }
     bar.finish_and_clear();
-    Ok(Steps {
+    Ok(StepsRun {
         last,
         log,
         checkpoint,
@@ -418,7 +418,7 @@ fn print_summary(name: &str, summary: &TrainSummary) {
 }
 
 /// Where a run starts: fresh parameters and statistics, or a checkpoint's.
-struct Begin {
+struct RunStart {
     store: ParamStore,
     stats: DatasetStatistics,
     optimizer: Optimizer,
@@ -467,14 +467,14 @@ fn grounding_head(
     Ok(Some(head))
 }
 
-fn begin(
+fn start_run(
     cfg: &TrainConfig,
     dataset: &Dataset,
     out_dir: &Path,
     resume_from: Option<&Path>,
     unnorm_key: &str,
     device: &Device,
-) -> Result<Begin> {
+) -> Result<RunStart> {
     let mut optimizer = Optimizer::new(cfg);
     if let Some(dir) = resume_from {
         let restored = checkpoint::restore(dir, device)?;
@@ -491,7 +491,7 @@ fn begin(
                 &trained_vars(&restored.store, grounding.as_ref()),
             )
             .map_err(|m| TrainError::checkpoint(dir.join(checkpoint::OPTIMIZER_FILE), m))?;
-        return Ok(Begin {
+        return Ok(RunStart {
             store: restored.store,
             stats: restored.stats,
             optimizer,
@@ -509,7 +509,7 @@ fn begin(
     let stats = DatasetStatistics::from_dataset(dataset, unnorm_key, cfg.data.action_mask.clone())?;
     let copy = out_dir.join(CONFIG_COPY_FILE);
     std::fs::write(&copy, cfg.to_toml()).map_err(|e| TrainError::io(&copy, e))?;
-    Ok(Begin {
+    Ok(RunStart {
         store,
         stats,
         optimizer,

@@ -335,6 +335,25 @@ fn follow_loss_and_pruned_steps_train_and_the_final_tau_is_kept() {
     );
 }
 
+/// `train_prune_from` holds the pruned steps back until its share of the run.
+#[test]
+fn pruned_steps_start_where_train_prune_from_says() {
+    let mut cfg = tiny_config(10, 1);
+    cfg.train_prune_ratios = vec![0.0, 0.5];
+    let all: Vec<f64> = (0..10).map(|s| cfg.prune_ratio_at(s)).collect();
+    assert_eq!(all, [0.0, 0.5, 0.0, 0.5, 0.0, 0.5, 0.0, 0.5, 0.0, 0.5]);
+    cfg.train_prune_from = 0.75;
+    let late: Vec<f64> = (0..10).map(|s| cfg.prune_ratio_at(s)).collect();
+    assert_eq!(late, [0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.0, 0.5]);
+    let bad = TrainConfig::from_toml(
+        "steps = 1\nbatch_size = 1\ntrain_prune_from = 1.5\n[model]\npreset = \"tiny\"\n",
+        "t.toml",
+    )
+    .unwrap_err()
+    .to_string();
+    assert!(bad.contains("train_prune_from"), "{bad}");
+}
+
 fn file_bytes(p: &Path) -> Vec<u8> {
     std::fs::read(p).unwrap_or_else(|e| panic!("{}: {e}", p.display()))
 }
@@ -607,7 +626,7 @@ fn config_errors_name_the_file_and_the_key() {
     assert!(err.contains("bad.toml") && err.contains("steps"), "{err}");
     // The example configs parse, and a config survives its own TOML round trip (the
     // copy a run writes next to its outputs).
-    let configs = Path::new(env!("CARGO_MANIFEST_DIR")).join("configs");
+    let configs = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../configs/train");
     for entry in std::fs::read_dir(configs).unwrap() {
         let p = entry.unwrap().path();
         let cfg = TrainConfig::load(&p).unwrap_or_else(|e| panic!("{e}"));
@@ -1205,15 +1224,7 @@ fn a_model_trained_with_random_crops_is_run_center_cropped() {
     let ds = open(&ds_dir);
     let frames = ds.episodes[0].images_at(5).unwrap();
     let obs = avavla_model::Observation {
-        images: frames
-            .iter()
-            .map(|f| avavla_model::CameraImage {
-                width: 32,
-                height: 32,
-                channels: 3,
-                pixels: f.data.clone(),
-            })
-            .collect(),
+        images: frames.to_vec(),
         proprio: vec![0.0; model.config().proprio_dim],
         instruction: ds.tasks[0].clone(),
     };

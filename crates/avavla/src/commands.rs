@@ -5,10 +5,14 @@ use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use anyhow::Context;
+use avavla_lab::ablation::Variant;
+use avavla_lab::probe::Readout;
+use avavla_lab::probe_scene::ProbeScene;
 use avavla_model::bench::{self, BenchOptions, BenchRow};
 use avavla_model::checkpoint::{init_model, parameter_shapes, save_checkpoint, varmap_tensors};
 use avavla_model::vla::{AVA_PREFIX, STATE_MLP_PREFIX};
 use avavla_model::{PromptTokenizer, VlaConfig};
+use avavla_train::config::OptimizerKind;
 use candle_core::Device;
 use clap::Args;
 
@@ -527,9 +531,9 @@ pub struct QuickstartArgs {
 }
 
 pub fn quickstart(args: QuickstartArgs) -> anyhow::Result<()> {
-    let report = avavla_eval::quickstart::run(&args.out, args.quick, args.seed, &device())?;
-    println!("{}", avavla_eval::report::markdown(&report));
-    for path in avavla_eval::quickstart::outputs(&args.out) {
+    let report = avavla_lab::quickstart::run(&args.out, args.quick, args.seed, &device())?;
+    println!("{}", avavla_lab::report::markdown(&report));
+    for path in avavla_lab::quickstart::outputs(&args.out) {
         println!("wrote {}", path.display());
     }
     Ok(())
@@ -583,9 +587,9 @@ pub struct PretrainArgs {
     /// Output model checkpoint directory (the committed base is assets/quickstart-base).
     #[arg(long)]
     out: PathBuf,
-    #[arg(long, default_value_t = avavla_eval::pretrain::STEPS)]
+    #[arg(long, default_value_t = avavla_lab::pretrain::STEPS)]
     steps: usize,
-    #[arg(long, default_value_t = avavla_eval::pretrain::BATCH)]
+    #[arg(long, default_value_t = avavla_lab::pretrain::BATCH)]
     batch: usize,
     /// Seed of the init and of the scenes.
     #[arg(long, default_value_t = 0)]
@@ -593,7 +597,7 @@ pub struct PretrainArgs {
 }
 
 pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
-    let row = avavla_eval::pretrain::pretrain(
+    let row = avavla_lab::pretrain::pretrain(
         &args.out,
         args.steps,
         args.batch,
@@ -619,19 +623,19 @@ pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
 #[derive(Args)]
 pub struct ProbeArgs {
     /// Model preset to probe.
-    #[arg(long, default_value = avavla_eval::ablation::PRESET)]
+    #[arg(long, default_value = avavla_lab::ablation::PRESET)]
     preset: String,
-    /// Ablation variant of the preset (the quickstart's names: oft, state_init, ava, full).
-    #[arg(long, default_value = "oft")]
-    variant: String,
+    /// Ablation variant of the preset (the quickstart's).
+    #[arg(long, value_enum, default_value_t = Variant::Oft)]
+    variant: Variant,
     /// Optimiser steps per read-out, each on a fresh synthetic batch.
     #[arg(long, default_value_t = 1000)]
     steps: usize,
     #[arg(long, default_value_t = 16)]
     batch: usize,
-    /// `muon` (Muon for the hidden weight matrices, AdamW for the rest) or `adamw`.
-    #[arg(long, default_value = "muon")]
-    optimizer: String,
+    /// Muon for the hidden weight matrices and AdamW for the rest, or AdamW for all.
+    #[arg(long, value_enum, default_value_t = OptimizerKind::Muon)]
+    optimizer: OptimizerKind,
     /// AdamW's learning rate.
     #[arg(long, default_value_t = 1e-3)]
     lr: f64,
@@ -641,12 +645,9 @@ pub struct ProbeArgs {
     /// Seed of the model init and of the images.
     #[arg(long, default_value_t = 0)]
     seed: u64,
-    /// What the images show: `squares` (one coloured square on grey; the target is its
-    /// centre), `sim` (the first frame of a fully observable simulator task; the target
-    /// is the named object's offset from the fingertip), `sim-target-only` (the same
-    /// without the distractors) or `reach` (the reaching scenes of the pretraining).
-    #[arg(long, default_value = "squares")]
-    scene: String,
+    /// What the images show.
+    #[arg(long, value_enum, default_value_t = ProbeScene::Squares)]
+    scene: ProbeScene,
     /// Side of the coloured square in pixels (`--scene squares`).
     #[arg(long, default_value_t = 6)]
     square: usize,
@@ -656,34 +657,26 @@ pub struct ProbeArgs {
     grounding: Option<f64>,
     /// Write the policy read-out's trained model here as a checkpoint.
     #[arg(long)]
-    save: Option<PathBuf>,
-    /// Read-outs to train, comma-separated (policy, square_token, all_tokens).
+    out: Option<PathBuf>,
+    /// Read-outs to train, comma-separated.
     #[arg(
         long,
+        value_enum,
         value_delimiter = ',',
         default_value = "policy,square_token,all_tokens"
     )]
-    readouts: Vec<String>,
+    readouts: Vec<Readout>,
     /// Print one JSON object per read-out instead of a table.
     #[arg(long)]
     json: bool,
 }
 
 pub fn probe(args: ProbeArgs) -> anyhow::Result<()> {
-    use avavla_train::probe::{self, ProbeOptions};
+    use avavla_lab::probe::{self, ProbeOptions};
     let mut cfg = VlaConfig::preset(&args.preset)?;
-    (cfg.use_ava, cfg.state_init) = variant_flags(&args.variant)?;
-    let readouts = parse_readouts(&args.readouts)?;
-    let optimizer = avavla_train::config::OptimizerKind::ALL
-        .into_iter()
-        .find(|k| k.name() == args.optimizer)
-        .with_context(|| {
-            format!(
-                "unknown --optimizer {:?} (expected muon or adamw)",
-                args.optimizer
-            )
-        })?;
-    let mut scene = probe_scene(&args.scene, &cfg, args.square)?;
+    (cfg.use_ava, cfg.state_init) = (args.variant.use_ava(), args.variant.state_init());
+    let optimizer = args.optimizer;
+    let mut scene = args.scene.build(&cfg, args.square)?;
     let opts = ProbeOptions {
         steps: args.steps,
         batch: args.batch,
@@ -692,7 +685,7 @@ pub fn probe(args: ProbeArgs) -> anyhow::Result<()> {
         optimizer,
         seed: args.seed,
         grounding: args.grounding,
-        save: args.save.clone(),
+        save: args.out.clone(),
         quiet: args.json,
         device: device(),
     };
@@ -700,7 +693,7 @@ pub fn probe(args: ProbeArgs) -> anyhow::Result<()> {
         println!(
             "preset {} variant {}, scene {}{}: {} visual tokens, {} steps x batch {}, {} (lr {}, muon lr {})",
             cfg.name,
-            args.variant,
+            args.variant.name(),
             scene.name(),
             opts.grounding.map_or(String::new(), |w| format!(", grounding loss x {w}")),
             cfg.visual_tokens(),
@@ -715,7 +708,7 @@ pub fn probe(args: ProbeArgs) -> anyhow::Result<()> {
             "readout", "first L1", "final L1", "constant L1", "final/constant", "s"
         );
     }
-    for readout in readouts {
+    for &readout in &args.readouts {
         let row = probe::run(&cfg, readout, &opts, scene.as_mut())?;
         if args.json {
             println!("{}", serde_json::to_string(&row)?);
@@ -732,51 +725,4 @@ pub fn probe(args: ProbeArgs) -> anyhow::Result<()> {
         }
     }
     Ok(())
-}
-
-/// (use_ava, state_init) of an ablation variant's name.
-fn variant_flags(variant: &str) -> anyhow::Result<(bool, bool)> {
-    match avavla_eval::ablation::VARIANTS
-        .iter()
-        .find(|(name, _, _)| *name == variant)
-    {
-        Some(&(_, use_ava, state_init)) => Ok((use_ava, state_init)),
-        None => {
-            anyhow::bail!("unknown --variant {variant:?} (expected oft, state_init, ava or full)")
-        }
-    }
-}
-
-fn parse_readouts(names: &[String]) -> anyhow::Result<Vec<avavla_train::probe::Readout>> {
-    use avavla_train::probe::Readout;
-    names
-        .iter()
-        .map(|r| {
-            Readout::ALL
-                .into_iter()
-                .find(|k| k.name() == r.trim())
-                .with_context(|| {
-                    format!("unknown read-out {r:?} (expected policy, square_token or all_tokens)")
-                })
-        })
-        .collect()
-}
-
-/// The probe's scene of a `--scene` name.
-fn probe_scene(
-    name: &str,
-    cfg: &VlaConfig,
-    square: usize,
-) -> anyhow::Result<Box<dyn avavla_train::probe::Scene>> {
-    use avavla_eval::probe_scene::SimScenes;
-    use avavla_train::probe::{Scene, Squares};
-    if name == "squares" {
-        return Ok(Box::new(Squares::new(cfg, square)?));
-    }
-    match SimScenes::ALL.into_iter().find(|s| Scene::name(s) == name) {
-        Some(s) => Ok(Box::new(s)),
-        None => anyhow::bail!(
-            "unknown --scene {name:?} (expected squares, sim, sim-target-only or reach)"
-        ),
-    }
 }

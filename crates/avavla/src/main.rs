@@ -66,9 +66,9 @@ enum DataCommand {
 /// Keeps the memory of freed tensors in the process for the next ones, instead of glibc's
 /// default of returning large blocks to the system (blocks above its mmap threshold, and
 /// the heap's free top past its trim threshold), which the next step's tensors of the same
-/// sizes then fault back in page by page. Perf of the `small` preset's batched policy step:
-/// 607 k page faults became 42 k and the run's CPU time fell about a tenth. The process
-/// then holds its peak working set until it exits.
+/// sizes then fault back in page by page: in perf of the `small` preset's batched policy
+/// step those faults cost about a tenth of its CPU time (docs/research-log.md, "Page
+/// faults"). The process then holds its peak working set until it exits.
 /// Tensors larger than 32 MiB (glibc's cap on the threshold) are still mapped and unmapped.
 #[cfg(all(target_os = "linux", target_env = "gnu"))]
 fn keep_freed_memory() {

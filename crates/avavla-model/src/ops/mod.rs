@@ -38,10 +38,11 @@ pub fn flops_so_far() -> u64 {
 /// GEMM then split over. Called from outside any pool, each such loop hands its work to
 /// a worker of rayon's global pool and puts the caller to sleep until it is done: two
 /// context switches per op, about 3 % of the `small` preset's batched step in perf
-/// (futex wake-ups), more with one thread. Inside a worker the same loops run in place (or
-/// are shared by work stealing). The pool is per calling thread, with candle's thread
-/// count, so that callers stepping side by side (the quickstart trains a variant per
-/// core) do not queue on one global pool. Wrap whole steps, not single ops.
+/// (futex wake-ups; docs/research-log.md, "Cross-thread wake-ups"), more with one thread.
+/// Inside a worker the same loops run in place (or are shared by work stealing). The pool
+/// is per calling thread, with candle's thread count, so that callers stepping side by
+/// side (the quickstart trains a variant per core) do not queue on one global pool. Wrap
+/// whole steps, not single ops.
 pub fn on_kernel_pool<T: Send>(f: impl FnOnce() -> T + Send) -> T {
     thread_local! {
         static POOL: Option<rayon::ThreadPool> = rayon::ThreadPoolBuilder::new()
@@ -54,7 +55,7 @@ pub fn on_kernel_pool<T: Send>(f: impl FnOnce() -> T + Send) -> T {
     }
     POOL.with(|pool| match pool {
         Some(pool) => pool.install(f),
-        // No pool could be started (no threads left): run here, as before.
+        // No pool could be started (no threads left): run on the calling thread.
         None => f(),
     })
 }

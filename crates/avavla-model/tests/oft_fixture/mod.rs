@@ -5,7 +5,7 @@
 
 use std::path::{Path, PathBuf};
 
-use avavla_model::CameraImage;
+use avavla_model::RgbImage;
 
 /// The fixture's checkpoint directory.
 pub fn fixture() -> PathBuf {
@@ -13,15 +13,14 @@ pub fn fixture() -> PathBuf {
 }
 
 /// One of the fixture's observation frames (`observations/NAME`) as a camera image.
-pub fn png(name: &str) -> CameraImage {
+pub fn png(name: &str) -> RgbImage {
     let img = image::open(fixture().join("observations").join(name))
         .unwrap()
         .to_rgb8();
-    CameraImage {
+    RgbImage {
         width: img.width() as usize,
         height: img.height() as usize,
-        channels: 3,
-        pixels: img.into_raw(),
+        data: img.into_raw(),
     }
 }
 

@@ -10,7 +10,7 @@ use std::time::Duration;
 
 use avavla_data::stats::default_action_mask;
 use avavla_data::{FeatureStats, UnnormStatistics};
-use avavla_model::{CameraImage, Observation, Policy, PromptTokenizer, VlaConfig, VlaModel};
+use avavla_model::{Observation, Policy, PromptTokenizer, RgbImage, VlaConfig, VlaModel};
 use avavla_serve::{Server, ServerConfig, ShutdownHandle};
 use futures_util::{SinkExt, StreamExt};
 use rand::{Rng, SeedableRng};
@@ -330,11 +330,10 @@ pub fn reference(
                 images: o
                     .images
                     .iter()
-                    .map(|p| CameraImage {
+                    .map(|p| RgbImage {
                         width: o.size,
                         height: o.size,
-                        channels: 3,
-                        pixels: p.clone(),
+                        data: p.clone(),
                     })
                     .collect(),
                 proprio,

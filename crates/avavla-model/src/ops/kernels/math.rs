@@ -3,9 +3,9 @@
 //!
 //! Why by hand: `f32::exp` / `tanh` and `libm::erff` are scalar library calls that a loop
 //! cannot vectorise. In perf of the `small` preset's policy step they and candle's
-//! activations (which call them) were 14 % of the step (4 % with these), where PyTorch runs
-//! vectorised versions (Sleef). Written in plain f32 arithmetic, the compiler vectorises
-//! the loops that call them, with no SIMD types in the model code. Each is a textbook
+//! activations (which call them) took 14 % of the step, where PyTorch runs vectorised
+//! versions (Sleef). Written in plain f32 arithmetic, the compiler vectorises the loops
+//! that call them, with no SIMD types in the model code. Each is a textbook
 //! approximation without branches: `exp` within 4 units in the last place of the f64
 //! value, `erf` and `tanh` within 2e-7 of it (tests below, over dense grids).
 
@@ -27,9 +27,8 @@ pub fn exp(x: f32) -> f32 {
     let y = (p * r).mul_add(r, r) + 1.0;
     // 2^n by the exponent bits, in two halves so that n = 128 (x near 88.7) stays finite.
     // The integer m (|m| <= 64) is read from the low mantissa bits of m + 1.5 * 2^23, not
-    // by `m as i32`: Rust's saturating float-to-int cast does not vectorise (timed over
-    // 2.5 M elements, that scalar cast made SiLU 3-4x slower: 4.0-5.9 against 1.3-1.4 ns
-    // per element).
+    // by `m as i32`: Rust's saturating float-to-int cast does not vectorise (that scalar
+    // cast makes SiLU 3-4x slower; docs/research-log.md, "`exp` did not vectorise").
     let half = (n * 0.5).floor();
     let pow2 = |m: f32| {
         let biased = (m + 12_582_912.0).to_bits().wrapping_sub(0x4B40_0000 - 127);

@@ -3,12 +3,13 @@
 //!
 //! Why by hand: `gemm::gemm` packs its left operand (our weight: it computes y^T = W x^T,
 //! candle's row-major y being its column-major y^T) into panels on every call; in perf
-//! of the qwen2.5-0.5b policy step that packing was 5.7 % of the step's time. gemm has no
-//! entry point for an operand packed in advance, so the loop nest around its microkernel
-//! is written here: gemm's own blocking (`kernel_params`) and its AVX2 + FMA microkernels,
-//! with the same depth blocks and the same order of additions within and across them.
+//! of the qwen2.5-0.5b policy step on gemm's product, that packing is 5.7 % of the step's
+//! time (docs/research-log.md, "Weights packed once"). gemm has no entry point for an
+//! operand packed in advance, so the loop nest around its microkernel is written here:
+//! gemm's own blocking (`kernel_params`) and its AVX2 + FMA microkernels, with the same
+//! depth blocks and the same order of additions within and across them.
 //! Everywhere else (AVX-512 hosts, where gemm runs kernels of its own for that width,
-//! and every product of the backward passes) gemm runs as before.
+//! and every product of the backward passes) gemm's own product runs.
 
 use std::sync::{Arc, OnceLock};
 

@@ -21,16 +21,16 @@ use avavla_train::{train_dataset, TrainOptions};
 use candle_core::Device;
 use indicatif::{ProgressBar, ProgressStyle};
 
-use crate::ablation::{train_config, Plan, PRESET, PRUNE_RATIOS, VARIANTS};
-use crate::closed_loop::{evaluate, EvalOptions, SuiteResult, EVAL_SEED_BASE};
-use crate::demos::{task_cycle, write_demos};
+use crate::ablation::{train_config, Plan, Variant, PRESET, PRUNE_RATIOS};
 use crate::report::{self, PruneRow, Report, TrainingRow};
+use avavla_eval::closed_loop::{evaluate, EvalOptions, SuiteResult, EVAL_SEED_BASE};
+use avavla_eval::demos::{task_cycle, write_demos};
 
 /// How many variants train (and evaluate) side by side: one per core, at most four.
 fn workers() -> usize {
     std::thread::available_parallelism()
         .map_or(1, |n| n.get())
-        .min(VARIANTS.len())
+        .min(Variant::ALL.len())
 }
 
 /// Runs `job` over `items` on `workers` scoped threads pulling from a shared index;
@@ -98,9 +98,9 @@ pub fn run(out: &Path, quick: bool, seed: u64, device: &Device) -> anyhow::Resul
 
     let mut training = BTreeMap::new();
     let mut variants = BTreeMap::new();
-    for (((name, _, _), (row, _)), (rates, _, _)) in VARIANTS.iter().zip(trained).zip(evaluated) {
-        training.insert(name.to_string(), row);
-        variants.insert(name.to_string(), rates);
+    for ((v, (row, _)), (rates, _, _)) in Variant::ALL.iter().zip(trained).zip(evaluated) {
+        training.insert(v.name().to_string(), row);
+        variants.insert(v.name().to_string(), rates);
     }
     let report = Report {
         wall_seconds: started.elapsed().as_secs_f64(),
@@ -122,8 +122,8 @@ fn progress_bar(plan: &Plan) -> ProgressBar {
         (Suite::ALL.iter().map(|s| s.tasks().len()).sum::<usize>() * episodes) as u64
     };
     let total = plan.demo_episodes as u64
-        + (VARIANTS.len() * plan.train_steps) as u64
-        + VARIANTS.len() as u64 * eval_units(plan.eval_episodes_per_task)
+        + (Variant::ALL.len() * plan.train_steps) as u64
+        + Variant::ALL.len() as u64 * eval_units(plan.eval_episodes_per_task)
         + (PRUNE_RATIOS.len() - 1) as u64 * eval_units(plan.prune_episodes_per_task);
     ProgressBar::new(total).with_style(
         ProgressStyle::with_template(
@@ -176,11 +176,12 @@ impl Job<'_> {
     ) -> anyhow::Result<Vec<TrainedVariant>> {
         self.bar.set_message(format!(
             "training {} variants, {} at a time",
-            VARIANTS.len(),
+            Variant::ALL.len(),
             self.workers
         ));
-        parallel_map(&VARIANTS, self.workers, |&(name, use_ava, state_init)| {
-            let mut cfg = train_config(&self.plan, base, use_ava, state_init)?;
+        parallel_map(&Variant::ALL, self.workers, |&variant| {
+            let name = variant.name();
+            let mut cfg = train_config(&self.plan, base, variant)?;
             cfg.seed = self.seed;
             let run_dir = self.out.join("train").join(name);
             if run_dir.exists() {
@@ -220,10 +221,11 @@ impl Job<'_> {
         trained: &[TrainedVariant],
     ) -> anyhow::Result<Vec<EvaluatedVariant>> {
         self.bar.set_message("evaluating");
-        parallel_map(&VARIANTS, self.workers, |&(name, _, _)| {
+        parallel_map(&Variant::ALL, self.workers, |&variant| {
+            let name = variant.name();
             let dir = &trained[variant_index(name)].1;
             let model = VlaModel::load(dir, self.device)?;
-            let stats = crate::checkpoint_statistics(dir)?;
+            let stats = avavla_eval::checkpoint_statistics(dir)?;
             let strips = ["ava", "full"]
                 .contains(&name)
                 .then(|| self.out.join("omega_strips").join(name));
@@ -300,9 +302,9 @@ impl Job<'_> {
 const SMALL_PRESET: &str = "small";
 
 fn variant_index(name: &str) -> usize {
-    VARIANTS
+    Variant::ALL
         .iter()
-        .position(|v| v.0 == name)
+        .position(|v| v.name() == name)
         .expect("a known variant")
 }
 

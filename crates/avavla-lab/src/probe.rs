@@ -7,7 +7,7 @@
 //! the target a position in about [-1, 1]. [`Squares`] (one coloured square on grey in
 //! the first camera, the others grey; the target is the square's centre, and the best
 //! prediction that ignores the image has an L1 of about 0.4) isolates it from the
-//! simulator too; the simulator's own scenes (`avavla_eval::probe_scene`) add the
+//! simulator too; the simulator's own scenes (`crate::probe_scene`) add the
 //! conjunction the tasks need: which of several objects the instruction names. The same
 //! seeded model is trained (the trainer's optimiser,
 //! `adamw` or `muon`, at a constant lr, no weight decay, no clipping) with three
@@ -19,7 +19,7 @@
 //! - [`Readout::AllTokens`]: a linear map of all projector outputs concatenated.
 //!
 //! The policy read-out can be trained with the colour-word grounding loss beside it
-//! ([`ProbeOptions::grounding`], see [`crate::grounding`]), and its trained model saved
+//! ([`ProbeOptions::grounding`], see [`avavla_train::grounding`]), and its trained model saved
 //! as a checkpoint ([`ProbeOptions::save`]): that is how the quickstart's base is
 //! pretrained.
 //!
@@ -36,7 +36,7 @@ use avavla_model::checkpoint::{init_model, save_checkpoint, varmap_tensors};
 use avavla_model::projector::VisionProjector;
 use avavla_model::vit::VisionBackbone;
 use avavla_model::vla::{ForwardOptions, PruneRule};
-use avavla_model::{CameraImage, Observation, PromptTokenizer, VlaConfig, VlaModel};
+use avavla_model::{Observation, PromptTokenizer, RgbImage, VlaConfig, VlaModel};
 use candle_core::{DType, Device, Module, Tensor, Var};
 use candle_nn::{Linear, VarBuilder};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -44,11 +44,13 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::config::OptimizerKind;
-use crate::config::TrainConfig;
-use crate::error::{Result, TrainError};
-use crate::grounding::{self, GroundingConfig, GroundingHead, GroundingTargets, PatchLabeller};
-use crate::optim::Optimizer;
+use avavla_train::config::OptimizerKind;
+use avavla_train::config::TrainConfig;
+use avavla_train::error::{Result, TrainError};
+use avavla_train::grounding::{
+    self, GroundingConfig, GroundingHead, GroundingTargets, PatchLabeller,
+};
+use avavla_train::optim::Optimizer;
 
 const COLOURS: [(&str, [u8; 3]); 3] = [
     ("red", [219, 26, 20]),
@@ -57,17 +59,20 @@ const COLOURS: [(&str, [u8; 3]); 3] = [
 ];
 const BACKGROUND: u8 = 128;
 
-#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize)]
+/// Which hidden states the probe's head reads.
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Serialize, clap::ValueEnum)]
 #[serde(rename_all = "snake_case")]
+#[value(rename_all = "snake_case")]
 pub enum Readout {
+    /// The policy's own path: the action head over the action placeholders' outputs.
     Policy,
+    /// A linear head on the output of the visual token under the square's centre.
     SquareToken,
+    /// A linear head on the outputs of every visual token, side by side.
     AllTokens,
 }
 
 impl Readout {
-    pub const ALL: [Readout; 3] = [Readout::Policy, Readout::SquareToken, Readout::AllTokens];
-
     pub fn name(&self) -> &'static str {
         match self {
             Readout::Policy => "policy",
@@ -89,7 +94,7 @@ pub struct ProbeOptions {
     /// Seed of the model init and of the images.
     pub seed: u64,
     /// Weight of the colour-word grounding loss next to the policy read-out's L1 (see
-    /// [`crate::grounding`]; over the scene's colours); `None`: off.
+    /// [`avavla_train::grounding`]; over the scene's colours); `None`: off.
     pub grounding: Option<f64>,
     /// Write the trained model here as a checkpoint (policy read-out only).
     pub save: Option<std::path::PathBuf>,
@@ -186,11 +191,10 @@ impl Scene for Squares {
 fn draw_squares(rng: &mut ChaCha8Rng, cfg: &VlaConfig, batch: usize, square: usize) -> ProbeBatch {
     let s = cfg.image_size;
     let grid = s / cfg.patch_size;
-    let blank = CameraImage {
+    let blank = RgbImage {
         width: s,
         height: s,
-        channels: 3,
-        pixels: vec![BACKGROUND; s * s * 3],
+        data: vec![BACKGROUND; s * s * 3],
     };
     let mut observations = Vec::with_capacity(batch);
     let mut targets = Vec::with_capacity(batch);
@@ -202,7 +206,7 @@ fn draw_squares(rng: &mut ChaCha8Rng, cfg: &VlaConfig, batch: usize, square: usi
         let mut first = blank.clone();
         for y in y0..y0 + square {
             for x in x0..x0 + square {
-                first.pixels[(y * s + x) * 3..][..3].copy_from_slice(&rgb);
+                first.data[(y * s + x) * 3..][..3].copy_from_slice(&rgb);
             }
         }
         let centre = |p0: usize| (p0 as f32 + square as f32 / 2.0) / s as f32 * 2.0 - 1.0;
@@ -337,7 +341,7 @@ impl ProbeGrounding {
         let (mut labels, mut named) = (Vec::new(), Vec::new());
         for o in obs {
             let n = self.labeller.named(&o.instruction);
-            let images: Vec<&[u8]> = o.images.iter().map(|i| i.pixels.as_slice()).collect();
+            let images: Vec<&[u8]> = o.images.iter().map(|i| i.data.as_slice()).collect();
             labels.extend(
                 self.labeller
                     .labels_hwc(&images, cfg.image_size, cfg.patch_size, &n),
@@ -596,7 +600,7 @@ mod tests {
         let targets = &b.targets;
         for (i, obs) in b.observations.iter().enumerate() {
             let lit: Vec<usize> = (0..s * s)
-                .filter(|&j| obs.images[0].pixels[j * 3..][..3] != [BACKGROUND; 3])
+                .filter(|&j| obs.images[0].data[j * 3..][..3] != [BACKGROUND; 3])
                 .collect();
             assert_eq!(lit.len(), 36, "a 6x6 square");
             let (x0, y0) = (lit[0] % s, lit[0] / s);
@@ -605,7 +609,7 @@ mod tests {
             assert!((targets[i][1] - expect(y0)).abs() < 1e-6);
             let centre = ((y0 + 3) / cfg.patch_size) * grid + (x0 + 3) / cfg.patch_size;
             assert_eq!(b.target_token.as_ref().unwrap()[i], centre);
-            assert!(obs.images[1].pixels.iter().all(|&v| v == BACKGROUND));
+            assert!(obs.images[1].data.iter().all(|&v| v == BACKGROUND));
         }
     }
 

@@ -17,11 +17,11 @@ use std::cell::Cell;
 use std::sync::OnceLock;
 
 use avavla_data::{Dataset, DatasetStatistics, FeatureMap, UnnormStatistics};
-use avavla_eval::ablation::{Plan, PRESET};
 use avavla_eval::closed_loop::{
     evaluate_policy, wilson95, Chunk, ChunkPolicy, EvalOptions, SuiteResult, EVAL_SEED_BASE,
 };
 use avavla_eval::demos::{task_cycle, write_demos};
+use avavla_lab::ablation::{Plan, PRESET};
 use avavla_model::vla::PruneRule;
 use avavla_model::{Observation, PolicyProcessor, VlaConfig};
 use avavla_sim::{
@@ -140,7 +140,7 @@ impl Script {
             && obs
                 .images
                 .iter()
-                .map(|i| &i.pixels)
+                .map(|i| &i.data)
                 .eq(self.first_images.iter())
     }
 }

@@ -144,7 +144,7 @@ fn check_suite(s: &Value, episodes_per_task: u64, ava: bool, what: &str) {
 fn quick_quickstart_writes_the_report_files_with_the_documented_schema() {
     let dir = tempfile::tempdir().unwrap();
     let out = dir.path().join("qs");
-    avavla_eval::quickstart::run(&out, true, 0, &candle_core::Device::Cpu).unwrap();
+    avavla_lab::quickstart::run(&out, true, 0, &candle_core::Device::Cpu).unwrap();
     for f in ["report.md", "report.json", "success_rates.png"]
         .into_iter()
         .map(String::from)
@@ -204,13 +204,13 @@ fn quick_quickstart_writes_the_report_files_with_the_documented_schema() {
     }
     assert_eq!(
         plan,
-        &serde_json::to_value(avavla_eval::ablation::Plan::new(true)).unwrap(),
+        &serde_json::to_value(avavla_lab::ablation::Plan::new(true)).unwrap(),
         "plan: the --quick plan"
     );
 
     assert_eq!(
         report["preset"].as_str(),
-        Some(avavla_eval::ablation::PRESET),
+        Some(avavla_lab::ablation::PRESET),
         "preset"
     );
 
@@ -288,4 +288,41 @@ fn quick_quickstart_writes_the_report_files_with_the_documented_schema() {
     }
 
     assert!(uint(&report["kernel_threads"], "kernel_threads") >= 1);
+}
+
+/// The committed recipe (`configs/train/quickstart.toml`) parses, its grounding loss
+/// names exactly the simulator's colours, and each variant's config differs from it only
+/// in the base, the variant's switches and the plan's sizes.
+#[test]
+fn the_committed_recipe_names_the_simulator_colours_and_trains_every_variant() {
+    use avavla_lab::ablation::{recipe, sim_colours, train_config, Plan, Variant};
+    let recipe = recipe().unwrap();
+    let colours: Vec<(String, [u8; 3])> = recipe
+        .grounding
+        .as_ref()
+        .expect("the recipe has the grounding loss")
+        .colours
+        .clone()
+        .into_iter()
+        .collect();
+    let mut sim: Vec<(String, [u8; 3])> = sim_colours()
+        .into_iter()
+        .map(|(w, c)| (w.to_string(), c))
+        .collect();
+    sim.sort();
+    assert_eq!(colours, sim);
+    let plan = Plan::new(false);
+    assert_eq!(
+        (plan.train_steps, plan.batch_size),
+        (recipe.steps, recipe.batch_size)
+    );
+    let base = std::path::Path::new("base");
+    for v in Variant::ALL {
+        let mut cfg = train_config(&plan, base, v).unwrap();
+        assert_eq!(cfg.model.use_ava, Some(v.use_ava()), "{}", v.name());
+        assert_eq!(cfg.model.state_init, Some(v.state_init()), "{}", v.name());
+        assert_eq!(cfg.model.init_checkpoint.as_deref(), Some(base));
+        cfg.model = recipe.model.clone();
+        assert_eq!(cfg, recipe, "{}", v.name());
+    }
 }

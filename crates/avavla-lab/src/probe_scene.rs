@@ -1,5 +1,5 @@
 //! The simulator's own scenes for `avavla probe --scene sim` (see
-//! `avavla_train::probe`): each item is the first frame of a fresh episode of a fully
+//! `crate::probe`): each item is the first frame of a fresh episode of a fully
 //! observable task (both cameras at the preset's size, the real proprio and instruction)
 //! and the target is where the instruction's object (the block to pick, the button, the
 //! cup) lies from the fingertip, (dx, dy) in the table plane over 0.3 m. The first
@@ -11,18 +11,48 @@
 //! cup"), which are not an evaluation task: the quickstart's pretrained base learns on
 //! those.
 
+use crate::probe::{ProbeBatch, Scene};
 use avavla_model::{Observation, VlaConfig};
 use avavla_sim::reach::reach_scene;
 use avavla_sim::world::World;
 use avavla_sim::{observe_world, Env, Goal, SimConfig, Suite};
-use avavla_train::probe::{ProbeBatch, Scene};
 
-use crate::closed_loop::camera_images;
+use avavla_eval::closed_loop::camera_images;
 use rand::Rng;
 use rand_chacha::ChaCha8Rng;
 
 /// Half the table's width: the offsets' scale.
 const SCALE: f32 = 0.3;
+
+/// What the probe's images show (`avavla probe --scene`).
+#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+pub enum ProbeScene {
+    /// One coloured square on grey; the target is its centre.
+    Squares,
+    /// The first frame of a fully observable simulator task; the target is the named
+    /// object's offset from the fingertip.
+    Sim,
+    /// The same without the distractors.
+    SimTargetOnly,
+    /// The reaching scenes of the pretraining.
+    Reach,
+}
+
+impl ProbeScene {
+    /// The scene for a model of config `cfg`; `square` is the side of `Squares`' square.
+    pub fn build(
+        self,
+        cfg: &VlaConfig,
+        square: usize,
+    ) -> avavla_train::Result<Box<dyn crate::probe::Scene>> {
+        Ok(match self {
+            ProbeScene::Squares => Box::new(crate::probe::Squares::new(cfg, square)?),
+            ProbeScene::Sim => Box::new(SimScenes::Mdp),
+            ProbeScene::SimTargetOnly => Box::new(SimScenes::MdpTargetOnly),
+            ProbeScene::Reach => Box::new(SimScenes::Reach),
+        })
+    }
+}
 
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
 pub enum SimScenes {
@@ -35,8 +65,6 @@ pub enum SimScenes {
 }
 
 impl SimScenes {
-    pub const ALL: [SimScenes; 3] = [SimScenes::Mdp, SimScenes::MdpTargetOnly, SimScenes::Reach];
-
     /// One scene's world, instruction and the index of the object it names.
     fn sample(&self, rng: &mut ChaCha8Rng, sim: &SimConfig) -> (World, String, usize) {
         if *self == SimScenes::Reach {

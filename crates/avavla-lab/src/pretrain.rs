@@ -8,7 +8,7 @@
 //! the no-information level whatever the data size or the steps); the same from-scratch
 //! path learned it on fresh scenes given some 16,000 of them (see `avavla probe --scene
 //! sim`), several times what the quickstart's budget can train. The pretraining is
-//! [`avavla_train::probe`]'s policy read-out on [`SimScenes::Reach`]: the first two
+//! [`crate::probe`]'s policy read-out on [`SimScenes::Reach`]: the first two
 //! action dimensions of every chunk step predict where the named object lies from the
 //! fingertip, with the colour-word grounding loss beside it. The whole model path is
 //! trained (vision, projector, LLM, action head); the fine-tune then relearns what the
@@ -19,13 +19,13 @@
 
 use std::path::{Path, PathBuf};
 
+use crate::probe::{self, ProbeOptions, ProbeRow, Readout};
 use anyhow::Context;
 use avavla_model::VlaConfig;
 use avavla_train::config::{OptimizerKind, DEFAULT_MUON_LR};
-use avavla_train::probe::{self, ProbeOptions, ProbeRow, Readout};
 use candle_core::Device;
 
-use crate::ablation::{GROUNDING_WEIGHT, PRESET};
+use crate::ablation::{recipe, PRESET};
 use crate::probe_scene::SimScenes;
 
 /// The committed base's recipe: `avavla pretrain`'s defaults.
@@ -67,6 +67,7 @@ pub fn pretrain(
     device: &Device,
 ) -> anyhow::Result<ProbeRow> {
     let cfg = base_config()?;
+    let grounding = recipe()?.grounding.map(|g| g.weight);
     let opts = ProbeOptions {
         steps,
         batch,
@@ -74,7 +75,7 @@ pub fn pretrain(
         muon_lr: DEFAULT_MUON_LR,
         optimizer: OptimizerKind::Muon,
         seed,
-        grounding: Some(GROUNDING_WEIGHT),
+        grounding,
         save: Some(out.to_path_buf()),
         quiet,
         device: device.clone(),

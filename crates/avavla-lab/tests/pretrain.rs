@@ -1,11 +1,11 @@
 //! The quickstart's pretrained base: the committed one fits the preset and the simulator's
 //! words, and `avavla pretrain` writes a checkpoint a fine-tune can start from.
 
-use avavla_eval::pretrain::{base_config, pretrain, write_base};
-use avavla_eval::probe_scene::SimScenes;
+use avavla_lab::pretrain::{base_config, pretrain, write_base};
+use avavla_lab::probe::Scene;
+use avavla_lab::probe_scene::SimScenes;
 use avavla_model::checkpoint::read_config_and_tokenizer;
 use avavla_model::VlaModel;
-use avavla_train::probe::Scene;
 use candle_core::Device;
 use rand::SeedableRng;
 

@@ -11,8 +11,8 @@ use avavla_train::plot::{register_font, FONT};
 use plotters::prelude::*;
 use serde::Serialize;
 
-use crate::ablation::{Plan, VARIANTS};
-use crate::closed_loop::{Localisation, SuiteResult};
+use crate::ablation::{Plan, Variant};
+use avavla_eval::closed_loop::{Localisation, SuiteResult};
 
 #[derive(Debug, Clone, Serialize)]
 pub struct PruneRow {
@@ -101,7 +101,8 @@ pub fn markdown(r: &Report) -> String {
         "| variant | use_ava | state_init | mdp | memory | final L1 | train s |"
     );
     let _ = writeln!(s, "|---|---|---|---|---|---|---|");
-    for (name, ava, init) in VARIANTS {
+    for variant in Variant::ALL {
+        let (name, ava, init) = (variant.name(), variant.use_ava(), variant.state_init());
         let v = &r.variants[name];
         let t = &r.training[name];
         let _ = writeln!(
@@ -157,7 +158,7 @@ fn localisation_table(s: &mut String, r: &Report) {
             format!("{} [{}]", pct(l.top), pct(l.random))
         })
     };
-    for (name, _, _) in VARIANTS {
+    for name in Variant::ALL.map(Variant::name) {
         for suite in SUITES {
             let v = &r.variants[name][suite];
             let _ = writeln!(
@@ -180,15 +181,15 @@ fn per_task_table(s: &mut String, r: &Report, suite: &str) {
     let _ = writeln!(
         s,
         "| task | chance | {} |",
-        VARIANTS.map(|v| v.0).join(" | ")
+        Variant::ALL.map(Variant::name).join(" | ")
     );
-    let _ = writeln!(s, "|---|---|{}", "---|".repeat(VARIANTS.len()));
+    let _ = writeln!(s, "|---|---|{}", "---|".repeat(Variant::ALL.len()));
     for task in tasks {
         let chance = r.variants["full"][suite].tasks[task].chance;
-        let cells: Vec<String> = VARIANTS
+        let cells: Vec<String> = Variant::ALL
             .iter()
-            .map(|(v, _, _)| {
-                let t = &r.variants[*v][suite].tasks[task];
+            .map(|v| {
+                let t = &r.variants[v.name()][suite].tasks[task];
                 format!(
                     "{} [{}, {}] w{}",
                     pct(t.rate),
@@ -206,7 +207,7 @@ fn success_bars(path: &Path, r: &Report) -> anyhow::Result<()> {
     register_font();
     let root = BitMapBackend::new(path, (900, 500)).into_drawing_area();
     root.fill(&WHITE)?;
-    let n = VARIANTS.len();
+    let n = Variant::ALL.len();
     let mut chart = ChartBuilder::on(&root)
         .caption("closed-loop success rate", (FONT, 26))
         .margin(20)
@@ -221,17 +222,17 @@ fn success_bars(path: &Path, r: &Report) -> anyhow::Result<()> {
         .draw()?;
     // Variant names under their bar pairs (plotters' own x labels land between groups).
     chart.draw_series(
-        VARIANTS
+        Variant::ALL
             .iter()
             .enumerate()
-            .map(|(i, (v, _, _))| Text::new(v.to_string(), (i as f64 + 0.35, -2.0), (FONT, 18))),
+            .map(|(i, v)| Text::new(v.name(), (i as f64 + 0.35, -2.0), (FONT, 18))),
     )?;
     let colours = [RGBColor(70, 130, 180), RGBColor(220, 90, 60)];
     for (k, suite) in SUITES.iter().enumerate() {
         let colour = colours[k];
         chart
-            .draw_series(VARIANTS.iter().enumerate().map(|(i, (v, _, _))| {
-                let rate = 100.0 * r.variants[*v][*suite].rate;
+            .draw_series(Variant::ALL.iter().enumerate().map(|(i, v)| {
+                let rate = 100.0 * r.variants[v.name()][*suite].rate;
                 let x0 = i as f64 + 0.15 + 0.35 * k as f64;
                 Rectangle::new([(x0, 0.0), (x0 + 0.33, rate)], colour.filled())
             }))?
