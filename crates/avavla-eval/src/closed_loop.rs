@@ -10,7 +10,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use avavla_data::UnnormStatistics;
-use avavla_model::vla::PruneRule;
+use avavla_model::vla::Pruning;
 use avavla_model::PolicyProcessor;
 use avavla_model::{EpisodeState, Observation, PatchGrid, RgbImage, StepOptions, VlaModel};
 use avavla_sim::{Env, SimConfig, Suite, TaskSpec, CAMERA_NAMES};
@@ -29,10 +29,8 @@ const MAX_BATCH: usize = 32;
 pub struct EvalOptions {
     pub episodes_per_task: usize,
     pub seed_base: u64,
-    /// Fraction of the model's visual tokens pruned ([`evaluate`]; other policies ignore it).
-    pub prune_ratio: f64,
-    /// Which tokens pruning takes.
-    pub prune_rule: PruneRule,
+    /// Token pruning of the model's visual tokens ([`evaluate`]; other policies ignore it).
+    pub pruning: Pruning,
     /// Where to write one omega strip per task (first episode), if anywhere.
     pub strip_dir: Option<PathBuf>,
     /// Fully observable tasks without their distractors ([`SimConfig::target_only`]): a
@@ -237,7 +235,7 @@ impl<'a> ModelPolicy<'a> {
     /// unpruned policy also reads where the LLM attends ([`Chunk::visual_attention`]).
     pub fn new(model: &'a VlaModel, options: StepOptions) -> anyhow::Result<Self> {
         let options = StepOptions {
-            visual_attention: options.prune_ratio == 0.0,
+            visual_attention: !options.pruning.is_on(),
             ..options
         };
         let cameras = &model.config().cameras;
@@ -474,7 +472,7 @@ fn execute_chunk(
     Ok(())
 }
 
-/// Evaluates `model` on every task of `suite` (pruning `opts.prune_ratio` of its visual
+/// Evaluates `model` on every task of `suite` (pruning `opts.pruning` of its visual
 /// tokens): [`evaluate_policy`] with the model's [`ModelPolicy`] and its
 /// [`PolicyProcessor`] over `stats` (checked against the model's widths).
 pub fn evaluate(
@@ -485,8 +483,7 @@ pub fn evaluate(
     bar: &ProgressBar,
 ) -> anyhow::Result<SuiteResult> {
     let step = StepOptions {
-        prune_ratio: opts.prune_ratio,
-        prune_rule: opts.prune_rule,
+        pruning: opts.pruning,
         ..StepOptions::default()
     };
     let processor = PolicyProcessor::new(model.config(), Some(stats.clone()))?;
@@ -499,7 +496,7 @@ pub fn evaluate(
     )
 }
 
-/// Evaluates `policy` on every task of `suite` (`opts.prune_ratio` is the model's
+/// Evaluates `policy` on every task of `suite` (`opts.pruning` is the model's
 /// business, see [`evaluate`]).
 pub fn evaluate_policy<P: ChunkPolicy>(
     policy: &P,

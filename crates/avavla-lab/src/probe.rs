@@ -35,7 +35,7 @@ use std::time::Instant;
 use avavla_model::checkpoint::{init_model, save_checkpoint, varmap_tensors};
 use avavla_model::projector::VisionProjector;
 use avavla_model::vit::VisionBackbone;
-use avavla_model::vla::{ForwardOptions, PruneRule};
+use avavla_model::vla::{ForwardOptions, Pruning};
 use avavla_model::{Observation, PromptTokenizer, RgbImage, VlaConfig, VlaModel};
 use candle_core::{DType, Device, Module, Tensor, Var};
 use candle_nn::{Linear, VarBuilder};
@@ -410,8 +410,7 @@ impl ProbeModel {
         )?;
         let forward_opts = ForwardOptions {
             tau: cfg.ava.tau,
-            prune_ratio: 0.0,
-            prune_rule: PruneRule::Avavla,
+            pruning: Pruning::NONE,
             visual_hidden: grounding.is_some(),
             visual_attention: false,
         };

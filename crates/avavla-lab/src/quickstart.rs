@@ -14,7 +14,7 @@ use std::time::Instant;
 use anyhow::Context;
 use avavla_data::{Dataset, FeatureMap, UnnormStatistics};
 use avavla_model::bench::{measure_step, random_observation};
-use avavla_model::vla::PruneRule;
+use avavla_model::vla::{PruneRule, Pruning};
 use avavla_model::VlaModel;
 use avavla_sim::{SimConfig, Suite};
 use avavla_train::{train_dataset, TrainOptions};
@@ -234,8 +234,7 @@ impl Job<'_> {
                 let opts = EvalOptions {
                     episodes_per_task: self.plan.eval_episodes_per_task,
                     seed_base: EVAL_SEED_BASE,
-                    prune_ratio: 0.0,
-                    prune_rule: PruneRule::Avavla,
+                    pruning: Pruning::NONE,
                     strip_dir: strips.clone().filter(|_| suite == Suite::Memory),
                     target_only: false,
                     open_loop_steps: None,
@@ -259,8 +258,7 @@ impl Job<'_> {
             let opts = EvalOptions {
                 episodes_per_task: self.plan.prune_episodes_per_task,
                 seed_base: EVAL_SEED_BASE,
-                prune_ratio: ratio,
-                prune_rule: PruneRule::Avavla,
+                pruning: Pruning::new(ratio, PruneRule::Avavla)?,
                 strip_dir: None,
                 target_only: false,
                 open_loop_steps: None,

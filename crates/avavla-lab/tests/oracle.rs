@@ -22,7 +22,7 @@ use avavla_eval::closed_loop::{
 };
 use avavla_eval::demos::{task_cycle, write_demos};
 use avavla_lab::ablation::{Plan, PRESET};
-use avavla_model::vla::PruneRule;
+use avavla_model::vla::Pruning;
 use avavla_model::{Observation, PolicyProcessor, VlaConfig};
 use avavla_sim::{
     record_expert_episode, record_expert_episode_with_answer, Env, Episode, SimConfig, Suite,
@@ -83,8 +83,7 @@ fn evaluate_open_loop(
     let opts = EvalOptions {
         episodes_per_task: EPISODES,
         seed_base: EVAL_SEED_BASE,
-        prune_ratio: 0.0,
-        prune_rule: PruneRule::Avavla,
+        pruning: Pruning::NONE,
         strip_dir: None,
         target_only: false,
         open_loop_steps,

@@ -22,6 +22,7 @@ use crate::error::Result;
 use crate::ops;
 use crate::policy::{EpisodeState, Observation, StepOptions, VlaModel};
 use crate::tokenizer::PromptTokenizer;
+use crate::vla::{PruneRule, Pruning};
 use avavla_data::RgbImage;
 
 pub const PRUNE_RATIOS: [f64; 4] = [0.0, 0.5, 0.7, 0.9];
@@ -117,7 +118,7 @@ impl<'a> StepTimer<'a> {
     /// After one warm-up step, which also moves the state off zero as in a running episode.
     fn new(model: &'a VlaModel, obs: &'a [Observation], ratio: f64) -> Result<Self> {
         let opts = StepOptions {
-            prune_ratio: ratio,
+            pruning: Pruning::new(ratio, PruneRule::Avavla)?,
             ..StepOptions::default()
         };
         let mut state = vec![EpisodeState::default(); obs.len()];
@@ -152,7 +153,7 @@ impl<'a> StepTimer<'a> {
         BenchRow {
             batch: self.obs.len(),
             ava: self.model.config().use_ava,
-            prune_ratio: self.opts.prune_ratio,
+            prune_ratio: self.opts.pruning.ratio(),
             seq_len: self.seq_len,
             gflops_per_step: gflops,
             step_ms_median: ms,

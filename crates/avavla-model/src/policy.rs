@@ -20,7 +20,7 @@ use crate::hf::{self, preprocess::ImagePipeline, HfCheckpoint, HfOptions};
 use crate::ops;
 use crate::processor::{self, ItemInputs};
 use crate::tokenizer::PromptTokenizer;
-use crate::vla::{check_prune_ratio, ForwardOptions, PruneRule, StepInputs, Vla};
+use crate::vla::{ForwardOptions, Pruning, StepInputs, Vla};
 use avavla_data::RgbImage;
 
 /// What the policy sees at one control step.
@@ -79,10 +79,8 @@ impl EpisodeState {
 
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct StepOptions {
-    /// Fraction of visual tokens pruned by omega, in [0, 1).
-    pub prune_ratio: f64,
-    /// Which tokens pruning takes, and how.
-    pub prune_rule: PruneRule,
+    /// Token pruning by omega.
+    pub pruning: Pruning,
     /// Return [`StepOutput::visual_attention`] (needs every visual token: no pruning).
     pub visual_attention: bool,
 }
@@ -90,8 +88,7 @@ pub struct StepOptions {
 impl Default for StepOptions {
     fn default() -> Self {
         Self {
-            prune_ratio: 0.0,
-            prune_rule: PruneRule::Avavla,
+            pruning: Pruning::NONE,
             visual_attention: false,
         }
     }
@@ -313,8 +310,7 @@ impl VlaModel {
         if obs.is_empty() {
             return Ok(Vec::new());
         }
-        check_prune_ratio(opts.prune_ratio, self.cfg.use_ava)?;
-        if opts.visual_attention && opts.prune_ratio > 0.0 {
+        if opts.visual_attention && opts.pruning.is_on() {
             return Err(ModelError::Unsupported(
                 "the LLM's attention over the visual tokens is read without pruning".into(),
             ));
@@ -332,8 +328,7 @@ impl VlaModel {
             &r_prev,
             &ForwardOptions {
                 tau: self.cfg.ava.tau,
-                prune_ratio: opts.prune_ratio,
-                prune_rule: opts.prune_rule,
+                pruning: opts.pruning,
                 visual_hidden: false,
                 visual_attention: opts.visual_attention,
             },

@@ -58,16 +58,54 @@ pub struct StepInputs {
 pub struct ForwardOptions {
     /// Softmax temperature of the AVA score head.
     pub tau: f64,
-    /// Fraction of visual tokens pruned by omega, in [0, 1).
-    pub prune_ratio: f64,
-    /// Which tokens pruning takes, and how.
-    pub prune_rule: PruneRule,
+    /// Token pruning by omega.
+    pub pruning: Pruning,
     /// Return [`StepForward::visual_hidden`] (a training loss on the visual tokens reads
     /// it): the LLM's last layer then computes every row. Without it, that layer computes
     /// only the rows the action head and B read (the same values).
     pub visual_hidden: bool,
     /// Return [`StepForward::visual_attention`].
     pub visual_attention: bool,
+}
+
+/// Token pruning by omega: the share of the visual tokens pruned and the rule that takes
+/// them. Made by [`Pruning::new`], so its ratio is always in [0, 1); whether the model can
+/// prune (it needs omega) is checked where it runs ([`check_pruning`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize)]
+pub struct Pruning {
+    ratio: f64,
+    rule: PruneRule,
+}
+
+impl Pruning {
+    /// No pruning.
+    pub const NONE: Pruning = Pruning {
+        ratio: 0.0,
+        rule: PruneRule::Avavla,
+    };
+
+    /// `ratio` of the visual tokens pruned by `rule`; the ratio must lie in [0, 1).
+    pub fn new(ratio: f64, rule: PruneRule) -> std::result::Result<Self, ModelError> {
+        if !(0.0..1.0).contains(&ratio) {
+            return Err(ModelError::Observation(format!(
+                "prune ratio must be in [0, 1), found {ratio}"
+            )));
+        }
+        Ok(Self { ratio, rule })
+    }
+
+    /// The share of the visual tokens pruned, in [0, 1).
+    pub fn ratio(&self) -> f64 {
+        self.ratio
+    }
+
+    pub fn rule(&self) -> PruneRule {
+        self.rule
+    }
+
+    pub fn is_on(&self) -> bool {
+        self.ratio > 0.0
+    }
 }
 
 /// How visual tokens are pruned by omega.
@@ -282,7 +320,7 @@ impl Vla {
         r_prev: &Tensor,
         opts: &ForwardOptions,
     ) -> Result<(Option<Tensor>, Option<Tensor>, Vec<Vec<usize>>)> {
-        check_prune_ratio(opts.prune_ratio, self.ava.is_some())
+        check_pruning(&opts.pruning, self.ava.is_some())
             .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         let Some(ava) = &self.ava else {
             let (b, l_i) = (visual.dim(0)?, self.cfg.visual_tokens());
@@ -413,15 +451,9 @@ fn prompt_mask(lens: &[usize], ls: usize, dev: &Device) -> Result<Tensor> {
     Tensor::from_vec(data, (lens.len(), ls), dev)
 }
 
-/// A prune ratio must lie in [0, 1), and a positive one needs AVA: pruning ranks the
-/// visual tokens by omega.
-pub fn check_prune_ratio(prune_ratio: f64, use_ava: bool) -> std::result::Result<(), ModelError> {
-    if !(0.0..1.0).contains(&prune_ratio) {
-        return Err(ModelError::Observation(format!(
-            "prune ratio must be in [0, 1), found {prune_ratio}"
-        )));
-    }
-    if prune_ratio > 0.0 && !use_ava {
+/// Pruning needs AVA: it ranks the visual tokens by omega.
+pub fn check_pruning(pruning: &Pruning, use_ava: bool) -> std::result::Result<(), ModelError> {
+    if pruning.is_on() && !use_ava {
         return Err(ModelError::Unsupported(
             "token pruning ranks visual tokens by omega: this model has use_ava = false"
                 .to_string(),
@@ -444,7 +476,7 @@ pub fn released_pruned_count(visual_tokens: usize, prune_ratio: f64) -> usize {
 }
 
 /// omega as the LLM uses it and the visual tokens that stay in the sequence, per item, at
-/// `opts`' prune ratio and rule.
+/// `opts`' pruning.
 fn prune(
     ava: &AvaModule,
     out: &crate::ava::AvaOutput,
@@ -452,16 +484,17 @@ fn prune(
 ) -> Result<(Tensor, Vec<Vec<usize>>)> {
     let (b, l_i) = out.omega.dims2()?;
     let all = vec![(0..l_i).collect::<Vec<_>>(); b];
-    if opts.prune_ratio == 0.0 {
+    let pruning = opts.pruning;
+    if !pruning.is_on() {
         return Ok((out.omega.clone(), all));
     }
-    match opts.prune_rule {
+    match pruning.rule() {
         PruneRule::Avavla => {
-            let keep = kept_count(l_i, opts.prune_ratio);
+            let keep = kept_count(l_i, pruning.ratio());
             Ok((out.omega.clone(), top_tokens(&out.omega, keep)?))
         }
         PruneRule::Released => {
-            let keep = l_i - released_pruned_count(l_i, opts.prune_ratio);
+            let keep = l_i - released_pruned_count(l_i, pruning.ratio());
             let survive: Vec<f32> = top_tokens(&out.unclamped, keep)?
                 .iter()
                 .flat_map(|kept| {

@@ -9,7 +9,7 @@ use avavla_model::checkpoint::{
     frozen_model, init_model, parameter_shapes, save_checkpoint, varmap_tensors,
 };
 use avavla_model::vla::{
-    attention_bias, kept_count, ForwardOptions, PruneRule, SequenceLayout, StepInputs,
+    attention_bias, kept_count, ForwardOptions, PruneRule, Pruning, SequenceLayout, StepInputs,
 };
 use avavla_model::{ops, EpisodeState, ModelError, Policy, StepOptions, VlaConfig, VlaModel};
 use candle_core::{Device, Tensor, Var};
@@ -276,8 +276,7 @@ fn prune_ratio_zero_changes_nothing_and_pruning_keeps_the_top_k() {
                 &zero,
                 &ForwardOptions {
                     tau: cfg.ava.tau,
-                    prune_ratio: ratio,
-                    prune_rule: PruneRule::Avavla,
+                    pruning: Pruning::new(ratio, PruneRule::Avavla).unwrap(),
                     visual_hidden: false,
                     visual_attention: false,
                 },
@@ -374,7 +373,7 @@ fn batched_step_equals_per_episode_steps() {
         .collect();
     for ratio in [0.0, 0.5] {
         let opts = StepOptions {
-            prune_ratio: ratio,
+            pruning: Pruning::new(ratio, PruneRule::Avavla).unwrap(),
             ..StepOptions::default()
         };
         let mut single: Vec<Vec<Vec<Vec<f32>>>> = Vec::new();
@@ -564,8 +563,7 @@ fn bad_observations_get_named_errors() {
     );
     // The policy still works after rejecting inputs.
     assert!(policy.step(&good).is_ok());
-    policy.options.prune_ratio = 1.0;
-    assert!(policy.step(&good).is_err());
+    assert!(Pruning::new(1.0, PruneRule::Avavla).is_err());
 }
 
 /// FiLM (OFT+): zero projections leave the vision backbone exactly as without FiLM (the
@@ -661,8 +659,7 @@ fn every_trainable_parameter_gets_a_gradient() {
                 &state,
                 &ForwardOptions {
                     tau: 1.0,
-                    prune_ratio: 0.0,
-                    prune_rule: PruneRule::Avavla,
+                    pruning: Pruning::NONE,
                     visual_hidden: false,
                     visual_attention: false,
                 },
@@ -697,8 +694,7 @@ fn training_forms_equal_the_inference_kernels_on_the_whole_model() {
     let frozen = frozen_model(model.config(), &varmap, model.tokenizer(), &Device::Cpu).unwrap();
     let opts = ForwardOptions {
         tau: 0.5,
-        prune_ratio: 0.0,
-        prune_rule: PruneRule::Avavla,
+        pruning: Pruning::NONE,
         visual_hidden: false,
         visual_attention: false,
     };
@@ -750,8 +746,7 @@ fn the_last_layer_computing_only_the_rows_read_changes_no_output() {
             let run = |visual_hidden| {
                 let opts = ForwardOptions {
                     tau: 0.5,
-                    prune_ratio: 0.5,
-                    prune_rule: PruneRule::Avavla,
+                    pruning: Pruning::new(0.5, PruneRule::Avavla).unwrap(),
                     visual_hidden,
                     visual_attention: false,
                 };
@@ -800,8 +795,7 @@ fn pruned_step_equals_omega_zero_for_the_removed_tokens() {
     let run = |prune_ratio, prune_rule| {
         let opts = ForwardOptions {
             tau: 0.5,
-            prune_ratio,
-            prune_rule,
+            pruning: Pruning::new(prune_ratio, prune_rule).unwrap(),
             visual_hidden: true,
             visual_attention: false,
         };
@@ -869,8 +863,7 @@ fn released_pruning_zeroes_the_lowest_before_the_sink_clamp() {
     let run = |prune_ratio| {
         let opts = ForwardOptions {
             tau: 0.5,
-            prune_ratio,
-            prune_rule: PruneRule::Released,
+            pruning: Pruning::new(prune_ratio, PruneRule::Released).unwrap(),
             visual_hidden: false,
             visual_attention: false,
         };

@@ -9,6 +9,7 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use avavla_model::hf::{AvaOptions, HfOptions};
+use avavla_model::vla::Pruning;
 use avavla_model::StepOptions;
 use clap::Parser;
 
@@ -186,12 +187,7 @@ impl Default for ServerConfig {
 impl ServerConfig {
     pub fn validate(&self) -> Result<(), ServeError> {
         let bad = |m: String| Err(ServeError::Config(m));
-        if !(0.0..1.0).contains(&self.prune_ratio) {
-            return bad(format!(
-                "--prune must be in [0, 1), found {}",
-                self.prune_ratio
-            ));
-        }
+        self.pruning()?;
         if self.max_sessions == 0 || self.max_sessions > u32::MAX as usize >> 4 {
             return bad(format!(
                 "--max-sessions must be in 1..={}, found {}",
@@ -222,18 +218,23 @@ impl ServerConfig {
         Ok(())
     }
 
-    pub fn batcher(&self) -> BatcherConfig {
-        BatcherConfig {
+    /// `--prune` and `--prune-rule`; the error names the flag.
+    pub fn pruning(&self) -> Result<Pruning, ServeError> {
+        Pruning::new(self.prune_ratio, self.prune_rule)
+            .map_err(|e| ServeError::Config(format!("--prune: {e}")))
+    }
+
+    pub fn batcher(&self) -> Result<BatcherConfig, ServeError> {
+        Ok(BatcherConfig {
             window: Duration::from_secs_f64(self.batch_window_ms / 1e3),
             max_batch: self.max_batch,
             queue_capacity: self.queue_capacity,
             enqueue_timeout: Duration::from_millis(self.queue_timeout_ms),
             step: StepOptions {
-                prune_ratio: self.prune_ratio,
-                prune_rule: self.prune_rule,
+                pruning: self.pruning()?,
                 ..StepOptions::default()
             },
-        }
+        })
     }
 }
 

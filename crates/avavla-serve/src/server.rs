@@ -18,6 +18,7 @@ use std::sync::Arc;
 use std::time::{Duration, Instant};
 
 use avavla_data::UnnormStatistics;
+use avavla_model::vla::check_pruning;
 use avavla_model::{EpisodeState, VlaModel};
 use axum::body::Bytes;
 use axum::extract::rejection::BytesRejection;
@@ -102,11 +103,8 @@ impl Server {
     {
         config.validate()?;
         let cfg = model.config();
-        if config.prune_ratio > 0.0 && !cfg.use_ava {
-            return Err(ServeError::Config(
-                "--prune needs a model with Active Visual Attention (use_ava = true)".into(),
-            ));
-        }
+        check_pruning(&config.pruning()?, cfg.use_ava)
+            .map_err(|e| ServeError::Config(format!("--prune: {e}")))?;
         let mut pre = RequestAdapter::new(cfg, config.mapping.clone(), stats)?;
         if model.preprocesses_images() {
             pre = pre.keeping_image_size();
@@ -121,7 +119,7 @@ impl Server {
                 addr: format!("{addr:?}"),
                 source,
             })?;
-        let batcher = Batcher::start(model.clone(), config.batcher(), metrics.clone())?;
+        let batcher = Batcher::start(model.clone(), config.batcher()?, metrics.clone())?;
         let (tx, rx) = watch::channel(false);
         let state = Arc::new(AppState {
             model,

@@ -16,7 +16,7 @@
 //! makes omega rank the tokens the way the policy's LLM reads them, where the action
 //! loss alone let omega settle on a fixed position prior; L_omega still sets how many of
 //! them are enhanced. A window may also run with a share of its visual tokens pruned by
-//! omega ([`LossOptions::prune_ratio`]), so the action loss sees what pruning does.
+//! omega ([`LossOptions::pruning`]), so the action loss sees what pruning does.
 //!
 //! The paper sums over the N sequences of the batch; we take the batch mean instead, so
 //! the learning rate does not depend on the batch size (a constant factor otherwise).
@@ -28,7 +28,7 @@
 //! back-propagated (and its graph freed) as soon as the segment ends; [`run_window`] hands
 //! every finished segment to a callback for that, which halves the activation memory.
 
-use avavla_model::vla::{gather_tokens, ForwardOptions, PruneRule, StepForward, Vla};
+use avavla_model::vla::{gather_tokens, ForwardOptions, Pruning, StepForward, Vla};
 use candle_core::{DType, Tensor};
 
 use crate::batch::{StepBatch, WindowBatch};
@@ -50,8 +50,8 @@ pub struct LossOptions {
     pub grounding_weight: f64,
     /// beta, the weight of L_follow (AVA only; 0: off, as in the paper).
     pub omega_follow: f64,
-    /// Share of the visual tokens pruned by omega in this window's steps (AVA only).
-    pub prune_ratio: f64,
+    /// Token pruning by omega in this window's steps (AVA only).
+    pub pruning: Pruning,
 }
 
 /// Whether the recurrent state entering (0-based) step `t` is detached.
@@ -221,8 +221,7 @@ pub fn run_window(
     let ava = cfg.use_ava;
     let fwd_opts = ForwardOptions {
         tau: opts.tau,
-        prune_ratio: if ava { opts.prune_ratio } else { 0.0 },
-        prune_rule: PruneRule::Avavla,
+        pruning: if ava { opts.pruning } else { Pruning::NONE },
         visual_hidden: grounding.is_some(),
         visual_attention: ava && opts.omega_follow > 0.0,
     };

@@ -21,6 +21,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use avavla_data::{Dataset, DatasetStatistics};
+use avavla_model::vla::{PruneRule, Pruning};
 use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor, Var};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -537,7 +538,7 @@ fn optimiser_step(
         omega_target: cfg.omega_target,
         grounding_weight: cfg.grounding.as_ref().map_or(0.0, |g| g.weight),
         omega_follow: cfg.omega_follow,
-        prune_ratio: cfg.prune_ratio_at(step),
+        pruning: Pruning::new(cfg.prune_ratio_at(step), PruneRule::Avavla)?,
     };
     let vla = model.store.build_vla()?;
     let mut grads = BTreeMap::new();

@@ -4,16 +4,14 @@
 
 mod common;
 
-use avavla_data::DatasetStatistics;
 use avavla_model::vla::StepInputs;
 use avavla_model::VlaModel;
 use avavla_serve::observation::{ObservationMapping, RequestAdapter};
 use avavla_serve::protocol::{DType, NdArray, Value};
 use avavla_train::batch::PreparedData;
-use avavla_train::params::initial_parameters;
 use avavla_train::DataConfig;
 use candle_core::{Device, Tensor};
-use common::{open, sim_dataset, tiny_config};
+use common::{open, sim_dataset, tiny_parts};
 
 fn bits(t: &Tensor) -> Vec<u32> {
     let t = t.flatten_all().unwrap();
@@ -45,12 +43,10 @@ fn training_and_serving_build_the_same_model_inputs() {
     let tmp = tempfile::tempdir().unwrap();
     // Recorded at 48 px for the 32 px `tiny` model: both paths resize the frames.
     let ds = open(&sim_dataset(&tmp.path().join("ds"), 2, 9, 48));
-    let cfg = tiny_config(1, 2);
     let dev = Device::Cpu;
-    let (model_cfg, tok, _) = initial_parameters(&cfg, &ds.tasks, &dev).unwrap();
+    let parts = tiny_parts(&ds, 2);
+    let (model_cfg, tok, stats) = (&parts.model, &parts.tokenizer, parts.stats.clone());
     assert_eq!(model_cfg.image_size, 32);
-    let stats = DatasetStatistics::from_dataset(&ds, "ds", None).unwrap();
-    let stats = stats.get("ds").unwrap().clone();
 
     // Training: windows of one step from frame 0 of each episode.
     let data = DataConfig {
@@ -58,16 +54,16 @@ fn training_and_serving_build_the_same_model_inputs() {
         ..Default::default()
     };
     let prepared =
-        PreparedData::new(&ds, &model_cfg, &tok, stats.clone(), None, &data, &dev).unwrap();
+        PreparedData::new(&ds, model_cfg, tok, stats.clone(), None, &data, &dev).unwrap();
     let mut batcher = prepared.batcher(1, &data, 0).unwrap();
     let refs = batcher.micro_batch(0, 2);
     let batch = batcher.load(0, &refs).unwrap();
     let trained = &batch.steps[0].inputs;
 
     // Serving: the same frames, raw state and task as openpi requests.
-    let model = VlaModel::random(&model_cfg, tok.clone(), 0, &dev).unwrap();
+    let model = VlaModel::random(model_cfg, tok.clone(), 0, &dev).unwrap();
     let adapter =
-        RequestAdapter::new(&model_cfg, ObservationMapping::default(), Some(stats)).unwrap();
+        RequestAdapter::new(model_cfg, ObservationMapping::default(), Some(stats)).unwrap();
     let mapping = ObservationMapping::default();
     let observations: Vec<_> = refs
         .iter()

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use avavla_data::DatasetStatistics;
 use avavla_model::checkpoint::{init_model, save_checkpoint, varmap_tensors};
-use avavla_model::vla::{ForwardOptions, PruneRule, StepInputs};
+use avavla_model::vla::{ForwardOptions, Pruning, StepInputs};
 use avavla_model::{PromptTokenizer, VlaConfig, VlaModel};
 use avavla_train::batch::PreparedData;
 use avavla_train::checkpoint::{step_dir, FINAL_DIR, LATEST_FILE};
@@ -16,7 +16,7 @@ use avavla_train::loss::{run_window, step_loss, LossOptions, StepLoss};
 use avavla_train::params::{initial_parameters, ParamStore};
 use avavla_train::{merge, train, train_dataset, DataConfig, TrainConfig, TrainOptions};
 use candle_core::{DType, Device, Tensor, Var};
-use common::{open, sim_dataset, tiny_config};
+use common::{open, sim_dataset, tiny_config, tiny_parts};
 
 fn quiet() -> TrainOptions {
     TrainOptions {
@@ -122,7 +122,7 @@ fn detach_stops_the_gradient_between_segments_and_the_state_carries_it_within() 
             omega_target: 0.6,
             grounding_weight: 0.0,
             omega_follow: 0.0,
-            prune_ratio: 0.0,
+            pruning: Pruning::NONE,
         };
         let mut losses = Vec::new();
         run_window(&vla, &batch, &opts, None, |seg| {
@@ -192,7 +192,7 @@ fn detach_stops_the_gradient_between_segments_and_the_state_carries_it_within() 
         omega_target: 0.6,
         grounding_weight: 0.0,
         omega_follow: 0.0,
-        prune_ratio: 0.0,
+        pruning: Pruning::NONE,
     };
     run_window(&vla, &batch, &opts, None, |seg| {
         losses.extend_from_slice(seg);
@@ -224,7 +224,7 @@ fn steps_past_every_window_end_are_skipped_because_their_loss_is_exactly_zero() 
         omega_target: 0.6,
         grounding_weight: 0.0,
         omega_follow: 0.0,
-        prune_ratio: 0.0,
+        pruning: Pruning::NONE,
     };
     // The premise: a padding step's loss (L1 and L_omega) is exactly 0 whatever the state.
     let state = Tensor::ones(
@@ -235,8 +235,7 @@ fn steps_past_every_window_end_are_skipped_because_their_loss_is_exactly_zero() 
     .unwrap();
     let fwd = ForwardOptions {
         tau: 1.0,
-        prune_ratio: 0.0,
-        prune_rule: PruneRule::Avavla,
+        pruning: Pruning::NONE,
         visual_hidden: false,
         visual_attention: false,
     };
@@ -333,6 +332,24 @@ fn follow_loss_and_pruned_steps_train_and_the_final_tau_is_kept() {
         bad.contains("train_prune_ratios") && bad.contains("t.toml"),
         "{bad}"
     );
+}
+
+/// `model.ava_score_config` sets the score head's `[s_pos, s_neg, bias]` of the model a
+/// run trains.
+#[test]
+fn the_ava_score_config_override_reaches_the_model() {
+    let cfg = TrainConfig::from_toml(
+        "steps = 1\nbatch_size = 1\n[model]\npreset = \"tiny\"\nava_score_config = [1.0, -1.0, 1.0]\n",
+        "t.toml",
+    )
+    .unwrap();
+    let (model, _, _) =
+        initial_parameters(&cfg, &["pick up the red cup".to_string()], &Device::Cpu).unwrap();
+    assert_eq!(
+        (model.ava.s_pos, model.ava.s_neg, model.ava.bias),
+        (1.0, -1.0, 1.0)
+    );
+    assert_ne!(VlaConfig::preset("tiny").unwrap().ava.s_neg, -1.0);
 }
 
 /// `train_prune_from` holds the pruned steps back until its share of the run.
@@ -565,8 +582,7 @@ fn lora_trains_only_adapters_and_full_groups_and_merge_reproduces_it() {
     };
     let opts = ForwardOptions {
         tau: 0.1,
-        prune_ratio: 0.0,
-        prune_rule: PruneRule::Avavla,
+        pruning: Pruning::NONE,
         visual_hidden: false,
         visual_attention: false,
     };
@@ -923,21 +939,17 @@ fn init_checkpoint_step_picks_the_oft_components_of_that_step() {
 fn grounding_targets_mark_the_named_colour_in_sim_frames() {
     let tmp = tempfile::tempdir().unwrap();
     let ds = open(&sim_dataset(&tmp.path().join("ds"), 3, 9, 32));
-    let cfg = tiny_config(1, 3);
     let dev = Device::Cpu;
-    let (model_cfg, tok, params) = initial_parameters(&cfg, &ds.tasks, &dev).unwrap();
-    let stats = DatasetStatistics::from_dataset(&ds, "ds", None).unwrap();
+    let common::TinyParts {
+        cfg,
+        model: model_cfg,
+        tokenizer: tok,
+        params,
+        stats,
+    } = tiny_parts(&ds, 3);
     let g = colour_grounding();
-    let prepared = PreparedData::new(
-        &ds,
-        &model_cfg,
-        &tok,
-        stats.get("ds").unwrap().clone(),
-        Some(&g),
-        &cfg.data,
-        &dev,
-    )
-    .unwrap();
+    let prepared =
+        PreparedData::new(&ds, &model_cfg, &tok, stats, Some(&g), &cfg.data, &dev).unwrap();
     let mut batcher = prepared.batcher(1, &stride(usize::MAX, true), 0).unwrap();
     let refs = batcher.micro_batch(0, 3);
     let batch = batcher.load(0, &refs).unwrap();
@@ -974,12 +986,11 @@ fn grounding_targets_mark_the_named_colour_in_sim_frames() {
         omega_target: 0.6,
         grounding_weight: 1.0,
         omega_follow: 0.0,
-        prune_ratio: 0.0,
+        pruning: Pruning::NONE,
     };
     let fwd = ForwardOptions {
         tau: 1.0,
-        prune_ratio: 0.0,
-        prune_rule: PruneRule::Avavla,
+        pruning: Pruning::NONE,
         visual_hidden: true,
         visual_attention: false,
     };

@@ -474,8 +474,7 @@ pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let opts = avavla_eval::closed_loop::EvalOptions {
         episodes_per_task: args.episodes,
         seed_base: avavla_eval::closed_loop::EVAL_SEED_BASE,
-        prune_ratio: args.prune,
-        prune_rule: args.prune_rule,
+        pruning: avavla_model::vla::Pruning::new(args.prune, args.prune_rule).context("--prune")?,
         strip_dir: args.strips.clone(),
         target_only: args.target_only,
         open_loop_steps: args.open_loop_steps,

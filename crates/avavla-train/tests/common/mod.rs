@@ -5,10 +5,15 @@
 
 use std::path::{Path, PathBuf};
 
-use avavla_data::{Dataset, FeatureMap};
+use std::collections::HashMap;
+
+use avavla_data::{Dataset, DatasetStatistics, FeatureMap, UnnormStatistics};
+use avavla_model::{PromptTokenizer, VlaConfig};
 use avavla_sim::dataset::{add_episode, dataset_writer};
 use avavla_sim::{record_expert_episode, SimConfig, Suite};
+use avavla_train::params::initial_parameters;
 use avavla_train::TrainConfig;
+use candle_core::{Device, Tensor};
 
 /// Runs candle single-threaded in the tests. libtest already runs one test per core, and
 /// candle's CPU worker pool spin-waits for its workers: with both competing for 2 cores,
@@ -67,4 +72,29 @@ pub fn tiny_config(steps: usize, batch: usize) -> TrainConfig {
          [model]\npreset = \"tiny\"\n[data]\nstart_stride = 8\n"
     );
     TrainConfig::from_toml(&text, "test config").unwrap()
+}
+
+/// What a test needs to build `tiny`'s batches over a dataset by hand.
+pub struct TinyParts {
+    pub cfg: TrainConfig,
+    pub model: VlaConfig,
+    pub tokenizer: PromptTokenizer,
+    pub params: HashMap<String, Tensor>,
+    /// The dataset's statistics (its folder's key).
+    pub stats: UnnormStatistics,
+}
+
+/// [`tiny_config`] at batch `batch` (one step) over the dataset `ds` in the folder `ds`,
+/// with its initial parameters and statistics, on the CPU.
+pub fn tiny_parts(ds: &Dataset, batch: usize) -> TinyParts {
+    let cfg = tiny_config(1, batch);
+    let (model, tokenizer, params) = initial_parameters(&cfg, &ds.tasks, &Device::Cpu).unwrap();
+    let stats = DatasetStatistics::from_dataset(ds, "ds", None).unwrap();
+    TinyParts {
+        cfg,
+        model,
+        tokenizer,
+        params,
+        stats: stats.get("ds").unwrap().clone(),
+    }
 }
