@@ -91,8 +91,11 @@ impl Plan {
                 demo_task_weights: &DEMO_TASK_WEIGHTS,
                 train_steps: recipe.steps,
                 batch_size: recipe.batch_size,
-                eval_episodes_per_task: 20,
-                prune_episodes_per_task: 10,
+                // 40 a task at every ratio: with 10 or 20 the rates' standard error (5-7
+                // points) was as large as the differences the ablation asks about, and
+                // evaluation costs seconds beside training's minutes.
+                eval_episodes_per_task: 40,
+                prune_episodes_per_task: 40,
             }
         }
     }
