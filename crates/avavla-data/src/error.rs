@@ -101,10 +101,6 @@ pub enum DataError {
         available: String,
     },
 
-    /// A configuration document (feature map, window options) that does not deserialise.
-    #[error("{origin}: {message}")]
-    Config { origin: String, message: String },
-
     /// A caller passed arguments that cannot work (wrong lengths, zero sizes, bad indices).
     #[error("{context}: {message}")]
     InvalidInput { context: String, message: String },

@@ -24,10 +24,7 @@ use avavla_eval::demos::{task_cycle, write_demos};
 use avavla_lab::ablation::{Plan, PRESET};
 use avavla_model::vla::Pruning;
 use avavla_model::{Observation, PolicyProcessor, VlaConfig};
-use avavla_sim::{
-    record_expert_episode, record_expert_episode_with_answer, Env, Episode, SimConfig, Suite,
-    TaskSpec,
-};
+use avavla_sim::{record_expert_episode, Env, Episode, SimConfig, Suite, TaskSpec};
 use avavla_train::TrainConfig;
 use indicatif::ProgressBar;
 
@@ -88,7 +85,7 @@ fn evaluate_open_loop(
         target_only: false,
         open_loop_steps,
     };
-    let processor = PolicyProcessor::from_statistics(statistics().clone());
+    let processor = PolicyProcessor::new(preset(), Some(statistics().clone())).unwrap();
     let result = evaluate_policy(policy, &processor, suite, &opts, &ProgressBar::hidden())
         .unwrap_or_else(|e| panic!("{suite}: {e:#}"));
     for (name, t) in &result.tasks {
@@ -166,7 +163,7 @@ impl Replay {
                 let acting = if a == seen.answer {
                     seen.clone()
                 } else {
-                    record_expert_episode_with_answer(&task, seed, &sim, a)
+                    Env::with_answer(&task, seed, &sim, a).record_expert()
                 };
                 scripts.push(Script::new(&seen, &acting));
             }

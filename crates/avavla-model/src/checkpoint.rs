@@ -225,22 +225,6 @@ pub fn random_model(
     Ok(Vla::new(vb, cfg, special_tokens(tokenizer))?)
 }
 
-/// An inference copy of parameters held in a `VarMap`: plain tensors (sharing storage)
-/// that autodiff does not track, so the fused inference kernels are used.
-pub fn frozen_model(
-    cfg: &VlaConfig,
-    varmap: &VarMap,
-    tokenizer: &PromptTokenizer,
-    dev: &Device,
-) -> Result<Vla> {
-    let tensors = varmap_tensors(varmap)
-        .into_iter()
-        .map(|(k, t)| (k, t.detach()))
-        .collect();
-    let vb = VarBuilder::from_tensors(tensors, DType::F32, dev);
-    Ok(Vla::new(vb, cfg, special_tokens(tokenizer))?)
-}
-
 pub fn special_tokens(tokenizer: &PromptTokenizer) -> SpecialTokens {
     SpecialTokens {
         bos: tokenizer.bos,
@@ -315,8 +299,8 @@ pub fn read_config_and_tokenizer(dir: &Path) -> Result<(VlaConfig, PromptTokeniz
             message: format!("missing {TOKENIZER_FILE}"),
         });
     }
-    let tokenizer =
-        PromptTokenizer::from_file(&tok_path)?.with_prompt_suffix(cfg.prompt_suffix_token);
+    let tokenizer = PromptTokenizer::from_file(&tok_path)?
+        .with_prompt_suffix(cfg.processor.prompt_suffix_token);
     check_vocab(&cfg, &tokenizer)?;
     Ok((cfg, tokenizer))
 }

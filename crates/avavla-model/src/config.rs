@@ -9,6 +9,7 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
+use crate::processor::ProcessorConfig;
 
 /// Which ViT family a vision branch follows; decides the block layout and the
 /// parameter names (timm's).
@@ -133,6 +134,13 @@ pub struct AvaConfig {
     /// L_I image positions (the release's `key_position_ids` start at L_I + 38).
     #[serde(default = "released_key_position_offset")]
     pub key_position_offset: usize,
+    /// omega = 1 (no modulation) for the items whose r^{t-1} is the start state (all
+    /// zeros: an episode's first step, a training window's first), where the module has no
+    /// history to weigh the tokens by; pruning still ranks them by the score head. A
+    /// departure from the release, which modulates the first step by the scores of a zero
+    /// state. Off unless set.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub neutral_start: bool,
 }
 
 /// The released AVA module's gap between the image and the state rotary positions.
@@ -187,16 +195,9 @@ pub struct VlaConfig {
     /// visual features already depend on the instruction before the LLM sees them.
     #[serde(default)]
     pub film: bool,
-    /// A token id appended to every prompt unless it already ends with it. OpenVLA-OFT
-    /// appends Llama's empty piece `"▁"` (29871) after `Out:`, as its training sequences
-    /// have it before the actions.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub prompt_suffix_token: Option<u32>,
-    /// Area of the centred square every camera image is cropped to (and resized back to
-    /// `image_size` from) before the model: set by training with OpenVLA-OFT's random-crop
-    /// augmentation (`[data] random_crop`), as OFT center-crops the models trained so.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
-    pub center_crop_area: Option<f64>,
+    /// The pre-processing settings of the model's inputs (`[processor]`).
+    #[serde(default, skip_serializing_if = "ProcessorConfig::is_default")]
+    pub processor: ProcessorConfig,
 }
 
 pub const PRESETS: &[(&str, &str)] = &[
@@ -229,11 +230,15 @@ impl VlaConfig {
         Self::from_toml(text, &format!("preset {name}"))
     }
 
+    /// Parses and validates a model config. The processor's keys at the top level (where
+    /// checkpoints written before `[processor]` existed keep them) are read into it.
     pub fn from_toml(text: &str, origin: &str) -> Result<Self> {
-        parse_toml(text, Self::validate).map_err(|message| ModelError::Config {
+        let error = |message| ModelError::Config {
             origin: origin.to_string(),
             message,
-        })
+        };
+        let migrated = ProcessorConfig::lift_top_level_keys(text).map_err(error)?;
+        parse_toml(migrated.as_deref().unwrap_or(text), Self::validate).map_err(error)
     }
 
     pub fn to_toml(&self) -> String {

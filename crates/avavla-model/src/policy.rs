@@ -67,10 +67,6 @@ impl EpisodeState {
         self.r = None;
     }
 
-    pub fn is_fresh(&self) -> bool {
-        self.r.is_none()
-    }
-
     /// r^t, (L_A, d): what the next step takes as r^{t-1}; `None` at an episode start.
     pub fn recurrent_state(&self) -> Option<&Tensor> {
         self.r.as_ref()
@@ -237,7 +233,8 @@ impl VlaModel {
             self.validate(o)?;
             let mut chw = Vec::new();
             for img in &o.images {
-                self.camera_frame(img)?.push_chw(&mut chw);
+                processor::model_frame(&self.cfg, self.image_pipeline.as_ref(), img)?
+                    .push_chw(&mut chw);
             }
             frames.push(chw);
             prompts.push(self.tokenizer.encode_instruction(&o.instruction)?);
@@ -253,34 +250,6 @@ impl VlaModel {
             })
             .collect();
         processor::step_inputs(&self.cfg, self.tokenizer.pad, &items, &self.device)
-    }
-
-    /// One validated camera image as the model takes it: `image_size` square, through the
-    /// checkpoint's own pre-processing or the model's center crop when it has one.
-    fn camera_frame<'a>(&self, img: &'a RgbImage) -> Result<std::borrow::Cow<'a, RgbImage>> {
-        use std::borrow::Cow;
-        let failed = |what: &str| {
-            ModelError::Observation(format!(
-                "{what} of a {}x{} image failed",
-                img.height, img.width
-            ))
-        };
-        let s = self.cfg.image_size;
-        Ok(match (&self.image_pipeline, self.cfg.center_crop_area) {
-            (Some(p), _) => Cow::Owned(RgbImage {
-                height: s,
-                width: s,
-                data: p
-                    .apply(&img.data, img.width, img.height)
-                    .map_err(ModelError::Observation)?,
-            }),
-            (None, Some(area)) => Cow::Owned(
-                img.clone()
-                    .center_cropped(area)
-                    .ok_or_else(|| failed("center crop"))?,
-            ),
-            (None, None) => Cow::Borrowed(img),
-        })
     }
 
     /// Steps `obs.len()` episodes together, each with its own state (updated in place).

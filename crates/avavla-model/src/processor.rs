@@ -1,24 +1,110 @@
 //! A policy's pre- and post-processing, beside the model as LeRobot keeps a policy's
 //! processors, and the one place of each step for `train`, `eval`, `serve` and `bench`:
+//! - [`ProcessorConfig`]: the settings, saved as `[processor]` in a model's `config.toml`
+//!   beside its shapes.
+//! - [`model_frame`]: one camera frame as the model takes it (the checkpoint's own image
+//!   pipeline, or the center crop of a model trained with random crops).
 //! - [`step_inputs`]: the model's input tensors of one policy step from per-item frames
 //!   (CHW bytes at the model's image size), normalised proprio and prompt token ids: the
 //!   pixel scaling to [0, 1] and the prompts' left padding. The trainer's batches
-//!   (`avavla_train::batch`) and the policy step ([`crate::VlaModel::inputs`], which
-//!   crops or runs the checkpoint's own image pipeline first) both build their inputs here.
+//!   (`avavla_train::batch`) and the policy step ([`crate::VlaModel::inputs`]) both build
+//!   their inputs here.
 //! - [`PolicyProcessor`]: the q01/q99 normalisation of the state going in and the
 //!   un-normalisation of the action chunks coming out, with the statistics the checkpoint
 //!   was trained with, checked against the model's widths.
 //!
 //! Frames of another size are resized before, by the one resize of the project
 //! ([`avavla_data::RgbImage::resized`]): in the data pipeline for training, in the
-//! server's observation mapping for requests.
+//! server's observation mapping for requests. Prompts are tokenised by
+//! [`crate::PromptTokenizer::encode_instruction`], which appends the configured suffix.
 
-use avavla_data::UnnormStatistics;
+use std::borrow::Cow;
+
+use avavla_data::{RgbImage, UnnormStatistics};
 use candle_core::{Device, Tensor};
+use serde::{Deserialize, Serialize};
 
 use crate::config::VlaConfig;
 use crate::error::{ModelError, Result};
+use crate::hf::preprocess::ImagePipeline;
 use crate::vla::StepInputs;
+
+/// How observations are turned into model inputs, beyond the model's shapes.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProcessorConfig {
+    /// A token id appended to every prompt unless it already ends with it. OpenVLA-OFT
+    /// appends Llama's empty piece `"▁"` (29871) after `Out:`, as its training sequences
+    /// have it before the actions.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub prompt_suffix_token: Option<u32>,
+    /// Area of the centred square every camera image is cropped to (and resized back to
+    /// `image_size` from) before the model: set by training with OpenVLA-OFT's random-crop
+    /// augmentation (`[data] random_crop`), as OFT center-crops the models trained so.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub center_crop_area: Option<f64>,
+}
+
+impl ProcessorConfig {
+    const KEYS: [&str; 2] = ["prompt_suffix_token", "center_crop_area"];
+
+    pub fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
+
+    /// A model config's text with the processor's keys moved from the top level into
+    /// `[processor]`, or `None` when none is at the top level.
+    pub(crate) fn lift_top_level_keys(text: &str) -> std::result::Result<Option<String>, String> {
+        let mut doc: toml::Table = text.parse().map_err(|e: toml::de::Error| e.to_string())?;
+        if !Self::KEYS.iter().any(|k| doc.contains_key(*k)) {
+            return Ok(None);
+        }
+        let mut table = match doc.remove("processor") {
+            Some(toml::Value::Table(t)) => t,
+            Some(_) => return Err("processor: expected a table".to_string()),
+            None => toml::Table::new(),
+        };
+        for key in Self::KEYS {
+            if let Some(v) = doc.remove(key) {
+                if table.insert(key.to_string(), v).is_some() {
+                    return Err(format!(
+                        "{key} is set both at the top level and in [processor]"
+                    ));
+                }
+            }
+        }
+        doc.insert("processor".to_string(), toml::Value::Table(table));
+        Ok(Some(doc.to_string()))
+    }
+}
+
+/// One camera image as the model takes it, `image_size` square: through the checkpoint's
+/// own pipeline when it has one (OpenVLA-OFT's, [`crate::hf::preprocess`]), else
+/// center-cropped when the config says so, else as it is (it must be `image_size` square
+/// already: [`crate::VlaModel::validate`] checks).
+pub fn model_frame<'a>(
+    cfg: &VlaConfig,
+    pipeline: Option<&ImagePipeline>,
+    img: &'a RgbImage,
+) -> Result<Cow<'a, RgbImage>> {
+    let s = cfg.image_size;
+    Ok(match (pipeline, cfg.processor.center_crop_area) {
+        (Some(p), _) => Cow::Owned(RgbImage {
+            height: s,
+            width: s,
+            data: p
+                .apply(&img.data, img.width, img.height)
+                .map_err(ModelError::Observation)?,
+        }),
+        (None, Some(area)) => Cow::Owned(img.clone().center_cropped(area).ok_or_else(|| {
+            ModelError::Observation(format!(
+                "center crop of a {}x{} image failed",
+                img.height, img.width
+            ))
+        })?),
+        (None, None) => Cow::Borrowed(img),
+    })
+}
 
 /// One item of a policy step before batching.
 #[derive(Debug, Clone, Copy)]
@@ -99,12 +185,6 @@ impl PolicyProcessor {
             }
         }
         Ok(Self { stats })
-    }
-
-    /// A processor for policies that are not a [`crate::VlaModel`] (scripted ones in
-    /// tests), whose widths are the statistics' own.
-    pub fn from_statistics(stats: UnnormStatistics) -> Self {
-        Self { stats: Some(stats) }
     }
 
     pub fn statistics(&self) -> Option<&UnnormStatistics> {

@@ -328,7 +328,13 @@ impl Vla {
         };
         let (language, language_mask) = self.language_tokens(prompt, prompt_mask)?;
         let out = ava.forward(visual, &language, &language_mask, r_prev, opts.tau)?;
-        let (omega, kept) = prune(ava, &out, opts)?;
+        let start = self
+            .cfg
+            .ava
+            .neutral_start
+            .then(|| at_start_state(r_prev))
+            .transpose()?;
+        let (omega, kept) = prune(ava, &out, start.as_ref(), opts)?;
         Ok((Some(omega), Some(out.enhance_logit), kept))
     }
 
@@ -475,23 +481,43 @@ pub fn released_pruned_count(visual_tokens: usize, prune_ratio: f64) -> usize {
     ((visual_tokens as f64 * (1.0 - kept)) as usize).min(visual_tokens)
 }
 
+/// (B, 1) 1.0 for the items whose `r_prev` (B, L_A, d) is all zeros (the start state),
+/// 0.0 for the others.
+fn at_start_state(r_prev: &Tensor) -> Result<Tensor> {
+    r_prev
+        .abs()?
+        .flatten_from(1)?
+        .max_keepdim(1)?
+        .eq(0f32)?
+        .to_dtype(DType::F32)
+}
+
 /// omega as the LLM uses it and the visual tokens that stay in the sequence, per item, at
-/// `opts`' pruning.
+/// `opts`' pruning. Items marked in `start` (B, 1) get omega 1 (0 where the released rule
+/// pruned), ranked by their scores all the same.
 fn prune(
     ava: &AvaModule,
     out: &crate::ava::AvaOutput,
+    start: Option<&Tensor>,
     opts: &ForwardOptions,
 ) -> Result<(Tensor, Vec<Vec<usize>>)> {
     let (b, l_i) = out.omega.dims2()?;
     let all = vec![(0..l_i).collect::<Vec<_>>(); b];
+    // omega' = omega (1 - s) + s: 1 for a start-state item, omega for the others.
+    let neutral = |w: &Tensor| -> Result<Tensor> {
+        match start {
+            Some(s) => w.broadcast_mul(&s.affine(-1.0, 1.0)?)?.broadcast_add(s),
+            None => Ok(w.clone()),
+        }
+    };
     let pruning = opts.pruning;
     if !pruning.is_on() {
-        return Ok((out.omega.clone(), all));
+        return Ok((neutral(&out.omega)?, all));
     }
     match pruning.rule() {
         PruneRule::Avavla => {
             let keep = kept_count(l_i, pruning.ratio());
-            Ok((out.omega.clone(), top_tokens(&out.omega, keep)?))
+            Ok((neutral(&out.omega)?, top_tokens(&out.omega, keep)?))
         }
         PruneRule::Released => {
             let keep = l_i - released_pruned_count(l_i, pruning.ratio());
@@ -502,7 +528,7 @@ fn prune(
                 })
                 .collect();
             let survive = Tensor::from_vec(survive, (b, l_i), out.omega.device())?;
-            Ok((ava.sink_clamp(&(&out.unclamped * survive)?)?, all))
+            Ok((ava.sink_clamp(&(neutral(&out.unclamped)? * survive)?)?, all))
         }
     }
 }

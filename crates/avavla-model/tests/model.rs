@@ -6,14 +6,16 @@ use std::sync::Arc;
 
 use avavla_model::ava::{sincos_2d, SinCos};
 use avavla_model::checkpoint::{
-    frozen_model, init_model, parameter_shapes, save_checkpoint, varmap_tensors,
+    init_model, parameter_shapes, save_checkpoint, special_tokens, varmap_tensors,
 };
 use avavla_model::vla::{
-    attention_bias, kept_count, ForwardOptions, PruneRule, Pruning, SequenceLayout, StepInputs,
+    attention_bias, kept_count, ForwardOptions, PruneRule, Pruning, SequenceLayout, StepInputs, Vla,
 };
-use avavla_model::{ops, EpisodeState, ModelError, Policy, StepOptions, VlaConfig, VlaModel};
-use candle_core::{Device, Tensor, Var};
-use candle_nn::VarMap;
+use avavla_model::{
+    ops, EpisodeState, ModelError, Policy, PromptTokenizer, StepOptions, VlaConfig, VlaModel,
+};
+use candle_core::{DType, Device, Tensor, Var};
+use candle_nn::{VarBuilder, VarMap};
 use common::*;
 use rand::{Rng, SeedableRng};
 
@@ -399,10 +401,21 @@ fn batched_step_equals_per_episode_steps() {
 
 /// The tiny full model's initial weights (seed 9) in a VarMap, and an inference model of
 /// them built the way `VlaModel::load` builds (weights packed where this CPU packs them).
+/// An inference copy of the parameters a `VarMap` holds: plain tensors that autodiff
+/// does not track, so the model runs the fused inference kernels.
+fn frozen_model(cfg: &VlaConfig, varmap: &VarMap, tok: &PromptTokenizer) -> Vla {
+    let tensors = varmap_tensors(varmap)
+        .into_iter()
+        .map(|(k, t)| (k, t.detach()))
+        .collect();
+    let vb = VarBuilder::from_tensors(tensors, DType::F32, &Device::Cpu);
+    Vla::new(vb, cfg, special_tokens(tok)).unwrap()
+}
+
 fn initialised_model() -> (VarMap, Arc<VlaModel>) {
     let (cfg, tok) = (tiny_config(true, true), tokenizer());
     let (_, varmap) = init_model(&cfg, &tok, 9, &Device::Cpu).unwrap();
-    let vla = ops::with_packed_weights(|| frozen_model(&cfg, &varmap, &tok, &Device::Cpu)).unwrap();
+    let vla = ops::with_packed_weights(|| frozen_model(&cfg, &varmap, &tok));
     (varmap, Arc::new(VlaModel::new(cfg, vla, tok, Device::Cpu)))
 }
 
@@ -691,7 +704,7 @@ fn training_forms_equal_the_inference_kernels_on_the_whole_model() {
     // tensors (the inference path: candle's fused kernels), two recurrent steps of the
     // full model: actions, omega and the next state r agree to float rounding.
     let (model, varmap, inputs, zeros) = trainable_model(5, 30);
-    let frozen = frozen_model(model.config(), &varmap, model.tokenizer(), &Device::Cpu).unwrap();
+    let frozen = frozen_model(model.config(), &varmap, model.tokenizer());
     let opts = ForwardOptions {
         tau: 0.5,
         pruning: Pruning::NONE,
@@ -733,7 +746,7 @@ fn the_last_layer_computing_only_the_rows_read_changes_no_output() {
         assert_eq!(cfg.llm.layers, 2);
         let (vla, varmap) = init_model(&cfg, &tokenizer(), 6, &Device::Cpu).unwrap();
         let model = VlaModel::new(cfg.clone(), vla, tokenizer(), Device::Cpu);
-        let frozen = frozen_model(&cfg, &varmap, &tokenizer(), &Device::Cpu).unwrap();
+        let frozen = frozen_model(&cfg, &varmap, &tokenizer());
         let obs = [
             observation(&cfg, 40, "put the red block in the bowl"),
             observation(&cfg, 41, "open the drawer"),
@@ -933,4 +946,106 @@ fn presets_parse_and_the_7b_dry_run_counts_parameters() {
         "7b total {total}"
     );
     assert!(ava < 50_000_000, "AVA adds {ava}");
+}
+
+/// Purpose: a model config keeps the processor's settings in `[processor]` through a TOML
+/// round trip, reads a checkpoint's config that has them at the top level (as configs
+/// written before `[processor]` had them) into the same config, and refuses one that sets
+/// a key in both places, naming it.
+#[test]
+fn processor_settings_live_in_their_table_and_old_configs_still_load() {
+    let mut cfg = VlaConfig::preset("tiny").unwrap();
+    cfg.processor.center_crop_area = Some(0.9);
+    cfg.processor.prompt_suffix_token = Some(7);
+    let text = cfg.to_toml();
+    assert!(text.contains("[processor]"), "{text}");
+    assert_eq!(VlaConfig::from_toml(&text, "new").unwrap(), cfg);
+
+    let plain = VlaConfig::preset("tiny").unwrap().to_toml();
+    assert!(
+        !plain.contains("processor"),
+        "an empty table is not written"
+    );
+    let old = format!("center_crop_area = 0.9\nprompt_suffix_token = 7\n{plain}");
+    assert_eq!(VlaConfig::from_toml(&old, "old").unwrap(), cfg);
+
+    let both = format!("center_crop_area = 0.8\n{text}");
+    let err = VlaConfig::from_toml(&both, "both.toml")
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("both.toml") && err.contains("center_crop_area is set both"),
+        "{err}"
+    );
+}
+
+/// Purpose: with `ava.neutral_start`, an item whose r^{t-1} is the start state (zeros)
+/// gets omega = 1 on every token, so its step is the model without AVA's modulation (the
+/// same weights with `use_ava = false` give the same actions), while an item with history
+/// in the same batch is modulated as without the switch; pruning ranks a start-state item
+/// by its scores all the same (the kept tokens of both switches agree), and the released
+/// rule leaves its pruned tokens at 0.
+#[test]
+fn neutral_start_leaves_the_first_step_unmodulated_and_ranked() {
+    let mut on = tiny_config(true, true);
+    on.ava.neutral_start = true;
+    let off = tiny_config(true, true);
+    let plain = tiny_config(false, true);
+    let (m_on, m_off, m_plain) = (build(&on, 12), build(&off, 12), build(&plain, 12));
+    let obs = [
+        observation(&on, 60, "put the red block in the bowl"),
+        observation(&on, 61, "open the drawer"),
+    ];
+    let inputs = m_on.inputs(&obs).unwrap();
+    let (l_a, d, n) = (on.action_tokens(), on.llm.hidden, on.visual_tokens());
+    let history = Tensor::randn(0f32, 1.0, (1, l_a, d), &Device::Cpu).unwrap();
+    let start = Tensor::zeros((1, l_a, d), candle_core::DType::F32, &Device::Cpu).unwrap();
+    let r_prev = Tensor::cat(&[&start, &history], 0).unwrap();
+    let run = |m: &VlaModel, ratio, rule| {
+        let opts = ForwardOptions {
+            tau: 0.5,
+            pruning: Pruning::new(ratio, rule).unwrap(),
+            visual_hidden: false,
+            visual_attention: false,
+        };
+        m.vla().forward(&inputs, &r_prev, &opts).unwrap()
+    };
+    let omega = |out: &avavla_model::vla::StepForward| {
+        out.omega.as_ref().unwrap().to_vec2::<f32>().unwrap()
+    };
+
+    let (a, b, p) = (
+        run(&m_on, 0.0, PruneRule::Avavla),
+        run(&m_off, 0.0, PruneRule::Avavla),
+        run(&m_plain, 0.0, PruneRule::Avavla),
+    );
+    let (wa, wb) = (omega(&a), omega(&b));
+    assert!(wa[0].iter().all(|&w| w == 1.0), "start item: {:?}", wa[0]);
+    assert!(
+        wb[0].iter().any(|&w| (w - 1.0).abs() > 1e-3),
+        "off: modulated"
+    );
+    assert_eq!(wa[1], wb[1], "the item with history is modulated as before");
+    let first = |t: &Tensor| t.narrow(0, 0, 1).unwrap();
+    let second = |t: &Tensor| t.narrow(0, 1, 1).unwrap();
+    let diff = max_tensor_diff(&first(&a.actions), &first(&p.actions));
+    assert!(diff < 1e-5, "start item vs no AVA: {diff}");
+    let diff = max_tensor_diff(&second(&a.actions), &second(&b.actions));
+    assert!(diff < 1e-5, "item with history vs the switch off: {diff}");
+
+    let (a, b) = (
+        run(&m_on, 0.5, PruneRule::Avavla),
+        run(&m_off, 0.5, PruneRule::Avavla),
+    );
+    assert_eq!(a.kept_tokens, b.kept_tokens);
+    assert_eq!(a.kept_tokens[0].len(), n / 2);
+    assert!(omega(&a)[0].iter().all(|&w| w == 1.0));
+
+    let (wa, wb) = (
+        omega(&run(&m_on, 0.5, PruneRule::Released)),
+        omega(&run(&m_off, 0.5, PruneRule::Released)),
+    );
+    let survived: Vec<f32> = wb[0].iter().map(|&w| f32::from(w > 0.0)).collect();
+    assert_eq!(wa[0], survived);
+    assert!(wa[0].contains(&0.0));
 }

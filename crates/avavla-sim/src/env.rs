@@ -50,12 +50,6 @@ pub struct Observation {
     pub image_size: usize,
 }
 
-impl Observation {
-    pub fn camera_names(&self) -> &'static [&'static str] {
-        &CAMERA_NAMES
-    }
-}
-
 /// The proprio state of `world` (see [`Observation::proprio`]).
 pub fn proprio_of(world: &World) -> [f32; 8] {
     let g = &world.gripper;
@@ -294,39 +288,33 @@ pub struct Episode {
 
 /// Roll the scripted expert out from `Env::new(task, seed, cfg)` until the episode ends.
 pub fn record_expert_episode(task: &TaskSpec, seed: u64, cfg: &SimConfig) -> Episode {
-    record(Env::new(task, seed, cfg))
+    Env::new(task, seed, cfg).record_expert()
 }
 
-/// Like [`record_expert_episode`] with the hidden answer forced (see [`Env::with_answer`]).
-pub fn record_expert_episode_with_answer(
-    task: &TaskSpec,
-    seed: u64,
-    cfg: &SimConfig,
-    answer: usize,
-) -> Episode {
-    record(Env::with_answer(task, seed, cfg, answer))
-}
-
-fn record(mut env: Env) -> Episode {
-    let mut frames = Vec::new();
-    while !env.is_done() {
-        let obs = env.observe();
-        let action = env.expert_action();
-        frames.push(Frame {
-            images: obs.images,
-            proprio: obs.proprio,
-            action,
-        });
-        env.step(&action);
-    }
-    Episode {
-        task: env.task.name,
-        seed: env.seed,
-        answer: env.answer,
-        instruction: env.instruction.clone(),
-        image_size: env.cfg.image_size.max(1),
-        frames,
-        success: env.is_success(),
+impl Env {
+    /// Rolls the scripted expert out from this environment's current state until the
+    /// episode ends (for example from [`Env::with_answer`], a forced hidden answer).
+    pub fn record_expert(mut self) -> Episode {
+        let mut frames = Vec::new();
+        while !self.is_done() {
+            let obs = self.observe();
+            let action = self.expert_action();
+            frames.push(Frame {
+                images: obs.images,
+                proprio: obs.proprio,
+                action,
+            });
+            self.step(&action);
+        }
+        Episode {
+            task: self.task.name,
+            seed: self.seed,
+            answer: self.answer,
+            instruction: self.instruction.clone(),
+            image_size: self.cfg.image_size.max(1),
+            frames,
+            success: self.is_success(),
+        }
     }
 }
 

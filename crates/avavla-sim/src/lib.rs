@@ -47,9 +47,8 @@ pub mod world;
 mod env;
 
 pub use env::{
-    measure_steps_per_second, observe_world, proprio_of, record_expert_episode,
-    record_expert_episode_with_answer, Env, Episode, Frame, Observation, SimConfig, StepInfo,
-    CAMERA_NAMES,
+    measure_steps_per_second, observe_world, proprio_of, record_expert_episode, Env, Episode,
+    Frame, Observation, SimConfig, StepInfo, CAMERA_NAMES,
 };
 pub use tasks::{task_by_name, Goal, Suite, TaskKind, TaskSpec, UnknownSuite, CUE_FRAMES, TASKS};
 

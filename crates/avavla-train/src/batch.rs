@@ -78,11 +78,6 @@ pub struct PreparedData {
     /// The model's config (what [`processor::step_inputs`] builds inputs for).
     model: VlaConfig,
     pad: u32,
-    cameras: usize,
-    image_size: usize,
-    patch: usize,
-    chunk: usize,
-    action_dim: usize,
     device: Device,
 }
 
@@ -122,11 +117,6 @@ impl PreparedData {
             grounding,
             model: model.clone(),
             pad: tokenizer.pad,
-            cameras: model.cameras.len(),
-            image_size: model.image_size,
-            patch: model.patch_size,
-            chunk: model.chunk_len,
-            action_dim: model.action_dim,
             device: device.clone(),
         })
     }
@@ -138,7 +128,8 @@ impl PreparedData {
 
     /// Bytes of one decoded frame (every camera).
     pub fn frame_bytes(&self) -> usize {
-        self.cameras * 3 * self.image_size * self.image_size
+        let m = &self.model;
+        m.cameras.len() * 3 * m.image_size * m.image_size
     }
 
     /// When streaming, that `data.frame_cache_mb` holds the micro-batches decoded ahead
@@ -162,7 +153,7 @@ impl PreparedData {
             &self.meta,
             WindowConfig {
                 steps,
-                chunk: self.chunk,
+                chunk: self.model.chunk_len,
                 start_stride: data.start_stride,
                 allow_partial: data.allow_partial,
                 max_start: data.max_start,
@@ -183,8 +174,8 @@ impl PreparedData {
                     "no training window: a window of T = {steps} steps {} frames apart needs \
                      episodes of at least {} frames, the longest has {longest} \
                      (use a smaller window or data.allow_partial = true)",
-                    self.chunk,
-                    (steps - 1) * self.chunk + 1
+                    self.model.chunk_len,
+                    (steps - 1) * self.model.chunk_len + 1
                 ),
             ));
         }
@@ -268,8 +259,8 @@ impl Batcher<'_> {
             let at: Vec<usize> = w.steps.iter().map(|s| s.frame).collect();
             let mut got = d.frames.get(r.episode, &at)?;
             if let Some(area) = self.crop {
-                let boxes: Vec<CropBox> = (0..d.cameras)
-                    .map(|_| CropBox::random(&mut rng, d.image_size, area))
+                let boxes: Vec<CropBox> = (0..d.model.cameras.len())
+                    .map(|_| CropBox::random(&mut rng, d.model.image_size, area))
                     .collect();
                 for f in &mut got {
                     *f = std::sync::Arc::new(d.crop(f, &boxes, (r.episode, j))?);
@@ -290,7 +281,8 @@ impl Batcher<'_> {
         let frames = self.window_frames(index, refs, &windows)?;
         let b = windows.len();
         let t_steps = self.sampler.config().steps;
-        let (s, cams, lc, dim) = (d.image_size, d.cameras, d.chunk, d.action_dim);
+        let m = &d.model;
+        let (s, cams, lc, dim) = (m.image_size, m.cameras.len(), m.chunk_len, m.action_dim);
         let per_frame = cams * 3 * s * s;
         let mut steps = Vec::with_capacity(t_steps);
         for t in 0..t_steps {
@@ -304,7 +296,7 @@ impl Batcher<'_> {
                 let (step, frame) = (&w.steps[t], &got[t][..per_frame]);
                 if let Some((labeller, per_task)) = &d.grounding {
                     let n = &per_task[step.task_index];
-                    labels.extend(labeller.labels(frame, s, d.patch, n));
+                    labels.extend(labeller.labels(frame, s, m.patch_size, n));
                     named.push(n.clone());
                 }
                 let mut state = step.state.clone();
@@ -421,7 +413,7 @@ impl PreparedData {
     /// A frame (every camera's CHW bytes) with each camera cropped by its box and resized
     /// back to the model's size.
     fn crop(&self, frame: &[u8], boxes: &[CropBox], at: (usize, usize)) -> Result<Vec<u8>> {
-        let s = self.image_size;
+        let s = self.model.image_size;
         let hw = s * s;
         let mut out = Vec::with_capacity(frame.len());
         for (chw, b) in frame.chunks(3 * hw).zip(boxes) {

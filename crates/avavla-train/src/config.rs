@@ -57,6 +57,10 @@ pub struct ModelSource {
     /// [0.1, 1.9]; CALVIN `[1, -1, 1]`, omega in [0, 2]).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ava_score_config: Option<[f64; 3]>,
+    /// Overrides the model config's `ava.neutral_start` (omega = 1 at the steps whose
+    /// r^{t-1} is the start state).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ava_neutral_start: Option<bool>,
 }
 
 impl ModelSource {
@@ -74,6 +78,9 @@ impl ModelSource {
         }
         if let Some([s_pos, s_neg, bias]) = self.ava_score_config {
             (cfg.ava.s_pos, cfg.ava.s_neg, cfg.ava.bias) = (s_pos, s_neg, bias);
+        }
+        if let Some(v) = self.ava_neutral_start {
+            cfg.ava.neutral_start = v;
         }
         if let Some(v) = self.image_size {
             if v == 0 || !v.is_multiple_of(cfg.patch_size) {

@@ -354,7 +354,7 @@ pub fn check_parameters(
 /// score head's temperature the training anneals to (`tau_end`), which inference keeps.
 fn run_model_config(cfg: &TrainConfig, model_cfg: &mut VlaConfig) -> Result<()> {
     cfg.model.apply_overrides(model_cfg)?;
-    model_cfg.center_crop_area = cfg.data.random_crop.then_some(cfg.data.crop_area);
+    model_cfg.processor.center_crop_area = cfg.data.random_crop.then_some(cfg.data.crop_area);
     model_cfg.ava.tau = cfg.tau_end;
     Ok(())
 }

@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 
 use avavla_data::FeatureMap;
 use avavla_model::config::{ActionHeadConfig, AvaConfig, LlmConfig, VitConfig, VlaConfig};
+use avavla_model::processor::ProcessorConfig;
 use avavla_train::config::{OptimizerKind, TauSchedule};
 use avavla_train::grounding::GroundingConfig;
 use avavla_train::{DataConfig, LoraConfig, LoraGroup, ModelSource, TrainConfig};
@@ -39,6 +40,7 @@ fn full_train_config() -> TrainConfig {
             film: Some(false),
             image_size: Some(64),
             ava_score_config: Some([1.0, -1.0, 1.0]),
+            ava_neutral_start: Some(true),
         },
         data: DataConfig {
             features: FeatureMap {
@@ -153,6 +155,7 @@ fn full_model_config() -> VlaConfig {
             state_layer: a.state_layer,
             rope_theta: a.rope_theta,
             key_position_offset: a.key_position_offset,
+            neutral_start: true,
         },
         action_head: ActionHeadConfig {
             hidden: d.action_head.hidden,
@@ -161,8 +164,10 @@ fn full_model_config() -> VlaConfig {
         use_ava: d.use_ava,
         state_init: d.state_init,
         film: true,
-        prompt_suffix_token: Some(29871),
-        center_crop_area: Some(0.9),
+        processor: ProcessorConfig {
+            prompt_suffix_token: Some(29871),
+            center_crop_area: Some(0.9),
+        },
     }
 }
 
@@ -257,7 +262,7 @@ fn config_reference_names_every_key() {
             train.keys
         );
     }
-    for key in ["vision.gelu", "ava.s_pos", "center_crop_area"] {
+    for key in ["vision.gelu", "ava.s_pos", "processor.center_crop_area"] {
         assert!(
             model.keys.contains(key),
             "{key} not walked: {:?}",

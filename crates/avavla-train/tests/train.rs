@@ -335,11 +335,11 @@ fn follow_loss_and_pruned_steps_train_and_the_final_tau_is_kept() {
 }
 
 /// `model.ava_score_config` sets the score head's `[s_pos, s_neg, bias]` of the model a
-/// run trains.
+/// run trains, and `model.ava_neutral_start` its `ava.neutral_start`.
 #[test]
-fn the_ava_score_config_override_reaches_the_model() {
+fn the_ava_overrides_reach_the_model() {
     let cfg = TrainConfig::from_toml(
-        "steps = 1\nbatch_size = 1\n[model]\npreset = \"tiny\"\nava_score_config = [1.0, -1.0, 1.0]\n",
+        "steps = 1\nbatch_size = 1\n[model]\npreset = \"tiny\"\nava_score_config = [1.0, -1.0, 1.0]\nava_neutral_start = true\n",
         "t.toml",
     )
     .unwrap();
@@ -349,7 +349,9 @@ fn the_ava_score_config_override_reaches_the_model() {
         (model.ava.s_pos, model.ava.s_neg, model.ava.bias),
         (1.0, -1.0, 1.0)
     );
-    assert_ne!(VlaConfig::preset("tiny").unwrap().ava.s_neg, -1.0);
+    assert!(model.ava.neutral_start);
+    let preset = VlaConfig::preset("tiny").unwrap();
+    assert!(preset.ava.s_neg != -1.0 && !preset.ava.neutral_start);
 }
 
 /// `train_prune_from` holds the pruned steps back until its share of the run.
@@ -837,7 +839,7 @@ fn an_openvla_oft_directory_starts_an_ava_run() {
     let cfg = TrainConfig::from_toml(&text, "oft init test").unwrap();
     let (run_cfg, tok, params) = initial_parameters(&cfg, &[], &dev).unwrap();
     assert!(run_cfg.use_ava && run_cfg.state_init);
-    assert_eq!(run_cfg.prompt_suffix_token, Some(29871));
+    assert_eq!(run_cfg.processor.prompt_suffix_token, Some(29871));
     let ids = tok.encode_instruction("open the drawer").unwrap();
     assert_eq!(ids.last(), Some(&29871));
     let oft = avavla_model::hf::HfCheckpoint::open(&dir, &Default::default())
@@ -1231,7 +1233,7 @@ fn a_model_trained_with_random_crops_is_run_center_cropped() {
     cfg.data.random_crop = true;
     train(&cfg, &ds_dir, &tmp.path().join("out"), &quiet()).unwrap();
     let model = VlaModel::load(&tmp.path().join("out").join(FINAL_DIR), &Device::Cpu).unwrap();
-    assert_eq!(model.config().center_crop_area, Some(0.9));
+    assert_eq!(model.config().processor.center_crop_area, Some(0.9));
     let ds = open(&ds_dir);
     let frames = ds.episodes[0].images_at(5).unwrap();
     let obs = avavla_model::Observation {

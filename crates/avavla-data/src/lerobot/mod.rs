@@ -499,8 +499,8 @@ pub(crate) fn chunk_file(chunk: u64, file: u64) -> [(&'static str, Slot<'static>
 /// the proprio state and the action.
 ///
 /// The default fits the datasets this project writes itself (`observation.images.image`,
-/// `observation.images.wrist_image`, `observation.state`, `action`); [`FeatureMap::lerobot_libero`]
-/// fits the public `lerobot/libero` (`observation.images.image`, `observation.images.image2`).
+/// `observation.images.wrist_image`, `observation.state`, `action`); the public `lerobot/libero`
+/// has `observation.images.image` and `observation.images.image2`.
 /// In a config file every field may be left out (it then takes the default), but unknown
 /// fields are rejected so that a misspelt key is not silently ignored.
 #[derive(Debug, Clone, PartialEq, Eq, Serialize, Deserialize)]
@@ -521,27 +521,6 @@ impl Default for FeatureMap {
             state: "observation.state".into(),
             action: "action".into(),
         }
-    }
-}
-
-impl FeatureMap {
-    /// Keys of the public `lerobot/libero` dataset (third-person camera, then wrist camera).
-    pub fn lerobot_libero() -> Self {
-        FeatureMap {
-            cameras: vec![
-                "observation.images.image".into(),
-                "observation.images.image2".into(),
-            ],
-            ..FeatureMap::default()
-        }
-    }
-
-    /// Parses a JSON feature-map document; `origin` (a file name) names it in errors.
-    pub fn from_json_str(text: &str, origin: &str) -> Result<Self> {
-        serde_json::from_str(text).map_err(|e| DataError::Config {
-            origin: origin.to_string(),
-            message: format!("feature map: {e}"),
-        })
     }
 }
 

@@ -333,11 +333,6 @@ impl LeRobotWriter {
         &self.root
     }
 
-    /// Episodes added so far.
-    pub fn num_episodes(&self) -> usize {
-        self.episodes.len()
-    }
-
     /// Appends one episode performing `task`. Checks every frame before changing anything,
     /// so a rejected episode leaves the writer as it was.
     pub fn add_episode(&mut self, task: &str, frames: &[FrameRecord]) -> Result<()> {

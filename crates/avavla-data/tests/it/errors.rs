@@ -235,14 +235,11 @@ fn info_json_missing_key_and_old_version() {
 /// is reported with the features there are.
 #[test]
 fn feature_map_errors() {
-    let err = FeatureMap::from_json_str(
-        r#"{"camera": ["observation.images.image"]}"#,
-        "configs/train.json",
-    )
-    .unwrap_err()
-    .to_string();
-    assert_has(&err, &["configs/train.json", "unknown field `camera`"]);
-    let map = FeatureMap::from_json_str(r#"{"action": "actions"}"#, "x.json").unwrap();
+    let err = serde_json::from_str::<FeatureMap>(r#"{"camera": ["observation.images.image"]}"#)
+        .unwrap_err()
+        .to_string();
+    assert_has(&err, &["unknown field `camera`"]);
+    let map: FeatureMap = serde_json::from_str(r#"{"action": "actions"}"#).unwrap();
     assert_eq!(map.cameras, FeatureMap::default().cameras);
 
     let dir = fresh();

@@ -60,9 +60,14 @@ fn reads_python_written_lerobot_v30_fixture() {
 /// fixture has no `image2`, and the error says which key and what there is.
 #[test]
 fn libero_feature_map_on_fixture_names_missing_key() {
-    let err = Dataset::open(fixture(), &FeatureMap::lerobot_libero())
-        .unwrap_err()
-        .to_string();
+    let libero = FeatureMap {
+        cameras: vec![
+            "observation.images.image".into(),
+            "observation.images.image2".into(),
+        ],
+        ..FeatureMap::default()
+    };
+    let err = Dataset::open(fixture(), &libero).unwrap_err().to_string();
     assert!(err.contains("meta/info.json"), "{err}");
     assert!(err.contains("\"observation.images.image2\""), "{err}");
     assert!(err.contains("observation.images.wrist_image"), "{err}");

@@ -210,10 +210,16 @@ fn unfinished_dataset_is_visibly_incomplete() {
     bad[1].images[0].pop();
     let err = w.add_episode("t", &bad).unwrap_err().to_string();
     assert!(err.contains("frame 1") && err.contains(CAM_MAIN), "{err}");
-    assert_eq!(w.num_episodes(), 0);
     w.add_episode("t", &random_frames(&mut rng, &cams, 2, 8, 7))
         .unwrap();
     drop(w);
+    // The same in a writer that finishes: the rejected episode was not kept.
+    let kept = tempfile::tempdir().unwrap();
+    let mut w = LeRobotWriter::create(kept.path(), 10.0, &cams, 8, 7).unwrap();
+    assert!(w.add_episode("t", &bad).is_err());
+    w.add_episode("t", &random_frames(&mut rng, &cams, 2, 8, 7))
+        .unwrap();
+    assert_eq!(w.finish().unwrap().total_episodes, 1);
     assert!(!dir.path().join("meta/info.json").exists());
     let err = Dataset::open(dir.path(), &FeatureMap::default())
         .unwrap_err()

@@ -23,6 +23,7 @@ use crate::config::{
     RELEASED_KEY_POSITION_OFFSET,
 };
 use crate::error::{ModelError, Result};
+use crate::processor::ProcessorConfig;
 use crate::vit::{pixel_mean_std, BRANCH_PREFIXES};
 
 /// The fields of prismatic's `OpenVLAConfig` that decide the network; the others (norm
@@ -289,6 +290,7 @@ fn released_ava(llm: &LlmConfig, opts: &AvaOptions) -> AvaConfig {
         state_layer: llm.layers.saturating_sub(2),
         rope_theta: 10000.0,
         key_position_offset: RELEASED_KEY_POSITION_OFFSET,
+        neutral_start: false,
     }
 }
 
@@ -385,8 +387,10 @@ pub fn derive(
         use_ava: is_ava,
         state_init: is_ava,
         film: false,
-        prompt_suffix_token: Some(LLAMA_EMPTY_PIECE),
-        center_crop_area: None,
+        processor: ProcessorConfig {
+            prompt_suffix_token: Some(LLAMA_EMPTY_PIECE),
+            center_crop_area: None,
+        },
     };
     // Round trip through TOML: the same checks as any other config.
     VlaConfig::from_toml(&cfg.to_toml(), &dir.join(CONFIG_JSON).display().to_string())

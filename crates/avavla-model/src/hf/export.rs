@@ -281,12 +281,14 @@ fn reference_problems(cfg: &VlaConfig) -> (Vec<String>, Option<&'static str>) {
     if cfg.llm.qkv_bias {
         p.push("llm.qkv_bias = true (Qwen2): OpenVLA-OFT's LLM is Llama-2".to_string());
     }
-    if cfg.llm.vocab_size <= PAD_TOKEN_ID || cfg.prompt_suffix_token != Some(LLAMA_EMPTY_PIECE) {
+    if cfg.llm.vocab_size <= PAD_TOKEN_ID
+        || cfg.processor.prompt_suffix_token != Some(LLAMA_EMPTY_PIECE)
+    {
         p.push(format!(
             "vocab_size {} and prompt_suffix_token {:?}: the reference appends Llama-2's \"▁\" \
              ({LLAMA_EMPTY_PIECE}) to every prompt and pads with <PAD> ({PAD_TOKEN_ID}): it needs \
              the Llama-2 tokenizer",
-            cfg.llm.vocab_size, cfg.prompt_suffix_token
+            cfg.llm.vocab_size, cfg.processor.prompt_suffix_token
         ));
     }
     let head = &cfg.action_head;

@@ -156,7 +156,8 @@ fn read_tokenizer(dir: &Path, cfg: &VlaConfig) -> Result<PromptTokenizer> {
             message: format!("missing {}", checkpoint::TOKENIZER_FILE),
         });
     }
-    let tokenizer = PromptTokenizer::from_file(&path)?.with_prompt_suffix(cfg.prompt_suffix_token);
+    let tokenizer =
+        PromptTokenizer::from_file(&path)?.with_prompt_suffix(cfg.processor.prompt_suffix_token);
     checkpoint::check_vocab(cfg, &tokenizer)?;
     Ok(tokenizer)
 }
