@@ -152,8 +152,9 @@ impl VlaModel {
         &self.cfg
     }
 
-    /// Whether frames of any size are taken and pre-processed the checkpoint's own way
-    /// (OpenVLA-OFT's: [`crate::hf::preprocess`]), rather than expected at `image_size`.
+    /// Whether frames are pre-processed the checkpoint's own way (OpenVLA-OFT's:
+    /// [`crate::hf::preprocess`]) rather than resized to `image_size`
+    /// ([`crate::processor::model_frame`]).
     pub fn preprocesses_images(&self) -> bool {
         self.image_pipeline.is_some()
     }
@@ -185,16 +186,6 @@ impl VlaModel {
         for (img, name) in obs.images.iter().zip(&cfg.cameras) {
             if img.width == 0 || img.height == 0 {
                 return bad(format!("camera {name:?}: the image is empty"));
-            }
-            if self.image_pipeline.is_none()
-                && (img.width != cfg.image_size || img.height != cfg.image_size)
-            {
-                return bad(format!(
-                    "camera {name:?}: expected a {s}x{s} image, found {}x{}",
-                    img.width,
-                    img.height,
-                    s = cfg.image_size
-                ));
             }
             let want = img.width * img.height * 3;
             if img.data.len() != want {

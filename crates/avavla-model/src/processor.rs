@@ -2,8 +2,9 @@
 //! processors, and the one place of each step for `train`, `eval`, `serve` and `bench`:
 //! - [`ProcessorConfig`]: the settings, saved as `[processor]` in a model's `config.toml`
 //!   beside its shapes.
-//! - [`model_frame`]: one camera frame as the model takes it (the checkpoint's own image
-//!   pipeline, or the center crop of a model trained with random crops).
+//! - [`model_frame`]: one camera frame of any size as the model takes it (the
+//!   checkpoint's own image pipeline, or the resize to the model's size and the center
+//!   crop of a model trained with random crops).
 //! - [`step_inputs`]: the model's input tensors of one policy step from per-item frames
 //!   (CHW bytes at the model's image size), normalised proprio and prompt token ids: the
 //!   pixel scaling to [0, 1] and the prompts' left padding. The trainer's batches
@@ -13,9 +14,9 @@
 //!   un-normalisation of the action chunks coming out, with the statistics the checkpoint
 //!   was trained with, checked against the model's widths.
 //!
-//! Frames of another size are resized before, by the one resize of the project
-//! ([`avavla_data::RgbImage::resized`]): in the data pipeline for training, in the
-//! server's observation mapping for requests. Prompts are tokenised by
+//! Training's frames are resized to the model's size when decoded (to cache them small),
+//! by the same resize [`model_frame`] uses ([`avavla_data::RgbImage::resized`]). Prompts
+//! are tokenised by
 //! [`crate::PromptTokenizer::encode_instruction`], which appends the configured suffix.
 
 use std::borrow::Cow;
@@ -78,31 +79,45 @@ impl ProcessorConfig {
     }
 }
 
-/// One camera image as the model takes it, `image_size` square: through the checkpoint's
-/// own pipeline when it has one (OpenVLA-OFT's, [`crate::hf::preprocess`]), else
-/// center-cropped when the config says so, else as it is (it must be `image_size` square
-/// already: [`crate::VlaModel::validate`] checks).
+/// One camera image of any size as the model takes it, `image_size` square: through the
+/// checkpoint's own pipeline when it has one (OpenVLA-OFT's, [`crate::hf::preprocess`]);
+/// else resized to `image_size` ([`RgbImage::resized`], as training's frames are when
+/// decoded) and center-cropped when the config says so (as training's random crops are
+/// taken after that resize).
 pub fn model_frame<'a>(
     cfg: &VlaConfig,
     pipeline: Option<&ImagePipeline>,
     img: &'a RgbImage,
 ) -> Result<Cow<'a, RgbImage>> {
     let s = cfg.image_size;
-    Ok(match (pipeline, cfg.processor.center_crop_area) {
-        (Some(p), _) => Cow::Owned(RgbImage {
+    let failed = |what: &str| {
+        ModelError::Observation(format!(
+            "{what} of a {}x{} image failed",
+            img.height, img.width
+        ))
+    };
+    if let Some(p) = pipeline {
+        return Ok(Cow::Owned(RgbImage {
             height: s,
             width: s,
             data: p
                 .apply(&img.data, img.width, img.height)
                 .map_err(ModelError::Observation)?,
-        }),
-        (None, Some(area)) => Cow::Owned(img.clone().center_cropped(area).ok_or_else(|| {
-            ModelError::Observation(format!(
-                "center crop of a {}x{} image failed",
-                img.height, img.width
-            ))
-        })?),
-        (None, None) => Cow::Borrowed(img),
+        }));
+    }
+    let sized = if (img.width, img.height) == (s, s) {
+        Cow::Borrowed(img)
+    } else {
+        Cow::Owned(img.clone().resized(s).ok_or_else(|| failed("resize"))?)
+    };
+    Ok(match cfg.processor.center_crop_area {
+        Some(area) => Cow::Owned(
+            sized
+                .into_owned()
+                .center_cropped(area)
+                .ok_or_else(|| failed("center crop"))?,
+        ),
+        None => sized,
     })
 }
 

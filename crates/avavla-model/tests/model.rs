@@ -538,11 +538,10 @@ fn bad_observations_get_named_errors() {
     };
     check(
         &|o| {
-            o.images[1].width = 16;
-            o.images[1].height = 16;
-            o.images[1].data.truncate(16 * 16 * 3)
+            o.images[1].width = 0;
+            o.images[1].data.clear()
         },
-        "camera \"wrist_image\": expected a 32x32 image, found 16x16",
+        "camera \"wrist_image\": the image is empty",
     );
     check(
         &|o| {
@@ -1048,4 +1047,40 @@ fn neutral_start_leaves_the_first_step_unmodulated_and_ranked() {
     let survived: Vec<f32> = wb[0].iter().map(|&w| f32::from(w > 0.0)).collect();
     assert_eq!(wa[0], survived);
     assert!(wa[0].contains(&0.0));
+}
+
+/// Purpose: frames of another size are resized by the model's processor, the same resize
+/// as training's decoded frames (`RgbImage::resized`): a step on 64 x 48 frames equals the
+/// step on the frames resized beforehand, bit for bit, and a constant frame stays constant.
+#[test]
+fn the_processor_resizes_frames_of_any_size() {
+    let cfg = tiny_config(true, true);
+    let model = build(&cfg, 3);
+    let mut big = observation(&cfg, 70, "open the drawer");
+    let mut rng = rand::rngs::StdRng::seed_from_u64(70);
+    for img in &mut big.images {
+        *img = avavla_model::RgbImage {
+            width: 64,
+            height: 48,
+            data: (0..64 * 48 * 3).map(|_| rng.random()).collect(),
+        };
+    }
+    let mut small = big.clone();
+    for img in &mut small.images {
+        *img = img.clone().resized(cfg.image_size).unwrap();
+    }
+    let (a, b) = (
+        model.inputs(&[big]).unwrap(),
+        model.inputs(&[small]).unwrap(),
+    );
+    assert_eq!(max_tensor_diff(&a.pixels, &b.pixels), 0.0);
+
+    let flat = avavla_model::RgbImage {
+        width: 224,
+        height: 224,
+        data: [10u8, 20, 30].repeat(224 * 224),
+    };
+    let out = avavla_model::processor::model_frame(&cfg, None, &flat).unwrap();
+    assert_eq!((out.width, out.height), (cfg.image_size, cfg.image_size));
+    assert!(out.data.chunks(3).all(|p| p == [10, 20, 30]));
 }

@@ -1,11 +1,10 @@
 //! From a decoded request to the model's [`Observation`] and back to robot actions: which
 //! keys hold the camera images, the proprio state and the prompt ([`ObservationMapping`],
-//! defaulting to openpi's LIBERO keys), the episode controls (`reset`, `episode_id`), image
-//! preprocessing (uint8 or [0, 1] float, HWC or CHW, any size: resized with a triangle
-//! filter to the model's `image_size` unless the model has its checkpoint's own
-//! pre-processing (OpenVLA-OFT's), optionally rotated by 180 degrees) and, through the
-//! model's [`PolicyProcessor`], the q01/q99 normalisation of proprio in and actions out
-//! with the checkpoint's dataset statistics.
+//! defaulting to openpi's LIBERO keys), the episode controls (`reset`, `episode_id`), the
+//! wire's image layouts (uint8 or [0, 1] float, HWC or CHW, any size, optionally rotated by
+//! 180 degrees; the model's processor resizes and crops them) and, through the model's
+//! [`PolicyProcessor`], the q01/q99 normalisation of proprio in and actions out with the
+//! checkpoint's dataset statistics.
 //! Every error names the key it is about, so a client can fix its request from the message.
 
 use std::path::Path;
@@ -97,9 +96,6 @@ pub struct Request {
 pub struct RequestAdapter {
     mapping: ObservationMapping,
     cameras: Vec<String>,
-    /// The size images are resized to; `None` passes them on at their own size (a model
-    /// with its checkpoint's own pre-processing, OpenVLA-OFT's, resizes them itself).
-    image_size: Option<usize>,
     proprio_dim: usize,
     processor: PolicyProcessor,
 }
@@ -126,19 +122,9 @@ impl RequestAdapter {
         Ok(Self {
             mapping,
             cameras: cfg.cameras.clone(),
-            image_size: Some(cfg.image_size),
             proprio_dim: cfg.proprio_dim,
             processor,
         })
-    }
-
-    /// Images pass through at their own size: for a model that pre-processes them itself
-    /// ([`avavla_model::VlaModel::preprocesses_images`]).
-    pub fn keeping_image_size(self) -> Self {
-        Self {
-            image_size: None,
-            ..self
-        }
     }
 
     /// The mapping in use (image keys cut to the model's camera count).
@@ -216,7 +202,7 @@ impl RequestAdapter {
 
     fn image(&self, key: &str, v: &Value) -> Result<RgbImage, RequestError> {
         let arr = v.to_ndarray().map_err(|e| obs_err(key, e.0))?;
-        prepare_image(key, &arr, self.image_size, self.mapping.rotate_180)
+        prepare_image(key, &arr, self.mapping.rotate_180)
     }
 
     fn proprio(&self, key: &str, v: &Value) -> Result<Vec<f32>, RequestError> {
@@ -317,14 +303,9 @@ fn control(doc: &Value) -> Result<EpisodeControl, RequestError> {
     Ok(EpisodeControl { reset, episode_id })
 }
 
-/// One camera image into the model's input: HWC uint8 RGB of `size` x `size` (of its own
-/// size when `size` is `None`).
-pub fn prepare_image(
-    key: &str,
-    arr: &NdArray,
-    size: Option<usize>,
-    rotate_180: bool,
-) -> Result<RgbImage, RequestError> {
+/// One camera image as HWC uint8 RGB at its own size (the model's processor resizes it,
+/// [`avavla_model::processor::model_frame`]), turned half a turn when the mapping says so.
+pub fn prepare_image(key: &str, arr: &NdArray, rotate_180: bool) -> Result<RgbImage, RequestError> {
     let (chw, h, w) = image_layout(key, arr)?;
     let bytes = to_u8(key, arr)?;
     let mut hwc = if chw {
@@ -334,11 +315,6 @@ pub fn prepare_image(
     } else {
         bytes
     };
-    let (mut w, mut h) = (w, h);
-    if let Some(size) = size.filter(|&s| w != s || h != s) {
-        hwc = resize(key, arr, hwc, (w, h), size)?;
-        (w, h) = (size, size);
-    }
     if rotate_180 {
         rotate_half_turn(&mut hwc);
     }
@@ -387,25 +363,6 @@ fn image_layout(key: &str, arr: &NdArray) -> Result<(bool, usize, usize), Reques
         ));
     }
     Ok((chw, h, w))
-}
-
-/// Resizes a `w` x `h` HWC image to `size` x `size` ([`RgbImage::resized`]).
-fn resize(
-    key: &str,
-    arr: &NdArray,
-    hwc: Vec<u8>,
-    (w, h): (usize, usize),
-    size: usize,
-) -> Result<Vec<u8>, RequestError> {
-    let img = RgbImage {
-        height: h,
-        width: w,
-        data: hwc,
-    };
-    Ok(img
-        .resized(size)
-        .ok_or_else(|| bad_image_shape(key, arr))?
-        .data)
 }
 
 /// Rotates an HWC RGB image by 180 degrees in place: reversing the pixel order, each RGB
@@ -490,21 +447,10 @@ mod tests {
     }
 
     #[test]
-    fn resize_keeps_a_constant_image_constant() {
-        let a = arr_u8(vec![224, 224, 3], [10u8, 20, 30].repeat(224 * 224));
-        let img = prepare_image("img", &a, Some(32), false).unwrap();
-        assert_eq!(
-            (img.width, img.height, img.data.len()),
-            (32, 32, 32 * 32 * 3)
-        );
-        assert!(img.data.chunks(3).all(|p| p == [10, 20, 30]));
-    }
-
-    #[test]
     fn rotation_and_chw() {
         // 2x2 image, pixels numbered 0..4 in the red channel.
         let hwc: Vec<u8> = (0..4u8).flat_map(|i| [i, 100 + i, 200 + i]).collect();
-        let img = prepare_image("img", &arr_u8(vec![2, 2, 3], hwc.clone()), Some(2), true).unwrap();
+        let img = prepare_image("img", &arr_u8(vec![2, 2, 3], hwc.clone()), true).unwrap();
         let red: Vec<u8> = img.data.chunks(3).map(|p| p[0]).collect();
         assert_eq!(red, vec![3, 2, 1, 0]);
         assert_eq!(&img.data[..3], &[3, 103, 203]);
@@ -514,7 +460,7 @@ mod tests {
                 chw[c * 4 + i] = hwc[i * 3 + c];
             }
         }
-        let img = prepare_image("img", &arr_u8(vec![3, 2, 2], chw), Some(2), false).unwrap();
+        let img = prepare_image("img", &arr_u8(vec![3, 2, 2], chw), false).unwrap();
         assert_eq!(img.data, hwc);
     }
 
@@ -522,16 +468,14 @@ mod tests {
     fn float_images() {
         let a = NdArray::from_f32(vec![1, 1, 3], &[0.0, 0.5, 1.0]);
         assert_eq!(
-            prepare_image("img", &a, Some(1), false).unwrap().data,
+            prepare_image("img", &a, false).unwrap().data,
             vec![0, 128, 255]
         );
         let a = NdArray::from_f32(vec![1, 1, 3], &[0.0, 128.0, 255.0]);
-        let e = prepare_image("img", &a, Some(1), false)
-            .unwrap_err()
-            .to_string();
+        let e = prepare_image("img", &a, false).unwrap_err().to_string();
         assert!(e.contains("must be in [0, 1]"), "{e}");
         let a = NdArray::from_f32(vec![1, 1, 3], &[0.0, f32::NAN, 1.0]);
-        assert!(prepare_image("img", &a, Some(1), false)
+        assert!(prepare_image("img", &a, false)
             .unwrap_err()
             .to_string()
             .contains("not finite"));
@@ -539,11 +483,11 @@ mod tests {
 
     #[test]
     fn bad_image_shapes() {
-        let e = prepare_image("cam", &arr_u8(vec![4, 4], vec![0; 16]), Some(4), false)
+        let e = prepare_image("cam", &arr_u8(vec![4, 4], vec![0; 16]), false)
             .unwrap_err()
             .to_string();
         assert!(e.starts_with("cam: expected an RGB image"), "{e}");
-        assert!(prepare_image("cam", &arr_u8(vec![4, 4, 4], vec![0; 64]), Some(4), false).is_err());
-        assert!(prepare_image("cam", &arr_u8(vec![0, 4, 3], vec![]), Some(4), false).is_err());
+        assert!(prepare_image("cam", &arr_u8(vec![4, 4, 4], vec![0; 64]), false).is_err());
+        assert!(prepare_image("cam", &arr_u8(vec![0, 4, 3], vec![]), false).is_err());
     }
 }

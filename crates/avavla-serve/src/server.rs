@@ -105,10 +105,7 @@ impl Server {
         let cfg = model.config();
         check_pruning(&config.pruning()?, cfg.use_ava)
             .map_err(|e| ServeError::Config(format!("--prune: {e}")))?;
-        let mut pre = RequestAdapter::new(cfg, config.mapping.clone(), stats)?;
-        if model.preprocesses_images() {
-            pre = pre.keeping_image_size();
-        }
+        let pre = RequestAdapter::new(cfg, config.mapping.clone(), stats)?;
         let metadata = metadata(&model, &pre, &config);
         let metadata_frame =
             Bytes::from(msgpack_numpy::encode(&msgpack_numpy::from_json(&metadata)));
