@@ -52,6 +52,14 @@ pub struct ModelSource {
     /// fails, naming the mismatched tensors.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub image_size: Option<usize>,
+    /// Overrides the model config's `proprio_dim`: a preset trained on a robot whose state
+    /// has another width. A checkpoint's projector fixes it (starting one with another
+    /// width fails, naming the mismatched tensors).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub proprio_dim: Option<usize>,
+    /// Overrides the model config's `action_dim` (D), as `proprio_dim`.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub action_dim: Option<usize>,
     /// Overrides the AVA score head's `[s_pos, s_neg, bias]` (omega = bias + rho_0 s_pos +
     /// rho_1 s_neg; the AVA-VLA release's `score_config`: LIBERO `[1.9, 0.1, 0]`, omega in
     /// [0.1, 1.9]; CALVIN `[1, -1, 1]`, omega in [0, 2]).
@@ -93,6 +101,21 @@ impl ModelSource {
                 });
             }
             cfg.image_size = v;
+        }
+        for (key, value, slot) in [
+            ("model.proprio_dim", self.proprio_dim, &mut cfg.proprio_dim),
+            ("model.action_dim", self.action_dim, &mut cfg.action_dim),
+        ] {
+            match value {
+                Some(0) => {
+                    return Err(TrainError::Config {
+                        origin: key.to_string(),
+                        message: "must be > 0".to_string(),
+                    })
+                }
+                Some(v) => *slot = v,
+                None => {}
+            }
         }
         Ok(())
     }

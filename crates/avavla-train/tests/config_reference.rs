@@ -39,6 +39,8 @@ fn full_train_config() -> TrainConfig {
             state_init: Some(true),
             film: Some(false),
             image_size: Some(64),
+            proprio_dim: Some(4),
+            action_dim: Some(4),
             ava_score_config: Some([1.0, -1.0, 1.0]),
             ava_neutral_start: Some(true),
         },

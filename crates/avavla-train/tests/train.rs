@@ -1281,3 +1281,61 @@ fn a_video_cut_short_stops_a_streamed_run_before_it_starts() {
     );
     assert!(FrameStore::new(&open(&lerobot_video_fixture()), 32, 0, 1).is_ok());
 }
+
+/// Purpose: `model.proprio_dim` and `model.action_dim` fit a preset to a robot whose state
+/// and action have other widths (here 4 and 4, as Meta-World's): training runs on such a
+/// dataset, the saved model has those widths and steps with them; 0 is refused by name.
+#[test]
+fn a_preset_trains_on_state_and_action_of_other_widths() {
+    use avavla_data::lerobot::writer::{CameraSpec, FrameRecord, LeRobotWriter};
+    use rand::{Rng, SeedableRng};
+    let tmp = tempfile::tempdir().unwrap();
+    let cams: Vec<CameraSpec> = ["image", "wrist_image"]
+        .iter()
+        .map(|c| CameraSpec {
+            key: format!("observation.images.{c}"),
+            height: 32,
+            width: 32,
+        })
+        .collect();
+    let data = tmp.path().join("ds");
+    let mut w = LeRobotWriter::create(&data, 10.0, &cams, 4, 4).unwrap();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(4);
+    for _ in 0..2 {
+        let frames: Vec<FrameRecord> = (0..25)
+            .map(|_| FrameRecord {
+                images: (0..2)
+                    .map(|_| (0..32 * 32 * 3).map(|_| rng.random::<u8>()).collect())
+                    .collect(),
+                state: (0..4).map(|_| rng.random_range(-1.0f32..1.0)).collect(),
+                action: (0..4).map(|_| rng.random_range(-1.0f32..1.0)).collect(),
+            })
+            .collect();
+        w.add_episode("press the button", &frames).unwrap();
+    }
+    w.finish().unwrap();
+    let mut cfg = tiny_config(2, 2);
+    (cfg.model.proprio_dim, cfg.model.action_dim) = (Some(4), Some(4));
+    let summary =
+        train_dataset(&cfg, &open(&data), &tmp.path().join("out"), &quiet(), None).unwrap();
+    let model = std::sync::Arc::new(
+        VlaModel::load(summary.final_dir.as_ref().unwrap(), &Device::Cpu).unwrap(),
+    );
+    assert_eq!(
+        (model.config().proprio_dim, model.config().action_dim),
+        (4, 4)
+    );
+    let obs = avavla_model::bench::random_observation(model.config(), 1);
+    assert_eq!(obs.proprio.len(), 4);
+    let out = avavla_model::Policy::new(model).step(&obs).unwrap();
+    assert!(out.actions.iter().all(|a| a.len() == 4));
+
+    cfg.model.action_dim = Some(0);
+    let err = train_dataset(&cfg, &open(&data), &tmp.path().join("bad"), &quiet(), None)
+        .unwrap_err()
+        .to_string();
+    assert!(
+        err.contains("model.action_dim") && err.contains("> 0"),
+        "{err}"
+    );
+}
