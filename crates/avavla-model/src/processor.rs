@@ -32,17 +32,17 @@ use crate::vla::StepInputs;
 
 /// How observations are turned into model inputs, beyond the model's shapes.
 #[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(deny_unknown_fields, default)]
 pub struct ProcessorConfig {
     /// A token id appended to every prompt unless it already ends with it. OpenVLA-OFT
     /// appends Llama's empty piece `"▁"` (29871) after `Out:`, as its training sequences
     /// have it before the actions.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub prompt_suffix_token: Option<u32>,
     /// Area of the centred square every camera image is cropped to (and resized back to
     /// `image_size` from) before the model: set by training with OpenVLA-OFT's random-crop
     /// augmentation (`[data] random_crop`), as OFT center-crops the models trained so.
-    #[serde(default, skip_serializing_if = "Option::is_none")]
+    #[serde(skip_serializing_if = "Option::is_none")]
     pub center_crop_area: Option<f64>,
 }
 

@@ -784,6 +784,24 @@ fn the_last_layer_computing_only_the_rows_read_changes_no_output() {
     }
 }
 
+/// One `Vla::forward` at tau 0.5 with `pruning` (ratio, rule), the visual tokens'
+/// outputs when `visual_hidden`.
+fn forward_at_tau_half(
+    model: &VlaModel,
+    inputs: &StepInputs,
+    r_prev: &Tensor,
+    (ratio, rule): (f64, PruneRule),
+    visual_hidden: bool,
+) -> avavla_model::vla::StepForward {
+    let opts = ForwardOptions {
+        tau: 0.5,
+        pruning: Pruning::new(ratio, rule).unwrap(),
+        visual_hidden,
+        visual_attention: false,
+    };
+    model.vla().forward(inputs, r_prev, &opts).unwrap()
+}
+
 /// Pruning as the policy step runs it (`Vla::forward`: the removed visual tokens leave
 /// the sequence, the kept ones keep their RoPE positions, the prompts of the batch
 /// left-padded) equals the unpruned sequence with omega = 0 for the removed tokens
@@ -804,15 +822,7 @@ fn pruned_step_equals_omega_zero_for_the_removed_tokens() {
     assert_ne!(inputs.prompt_lens[0], inputs.prompt_lens[1]);
     let shape = (2, cfg.action_tokens(), cfg.llm.hidden);
     let r_prev = Tensor::randn(0f32, 1.0, shape, &Device::Cpu).unwrap();
-    let run = |prune_ratio, prune_rule| {
-        let opts = ForwardOptions {
-            tau: 0.5,
-            pruning: Pruning::new(prune_ratio, prune_rule).unwrap(),
-            visual_hidden: true,
-            visual_attention: false,
-        };
-        model.vla().forward(&inputs, &r_prev, &opts).unwrap()
-    };
+    let run = |ratio, rule| forward_at_tau_half(&model, &inputs, &r_prev, (ratio, rule), true);
     let n = cfg.visual_tokens();
     assert!(n.is_multiple_of(2));
     let removed = run(0.5, PruneRule::Avavla);
@@ -969,13 +979,13 @@ fn processor_settings_live_in_their_table_and_old_configs_still_load() {
     assert_eq!(VlaConfig::from_toml(&old, "old").unwrap(), cfg);
 
     let both = format!("center_crop_area = 0.8\n{text}");
-    let err = VlaConfig::from_toml(&both, "both.toml")
-        .unwrap_err()
-        .to_string();
-    assert!(
-        err.contains("both.toml") && err.contains("center_crop_area is set both"),
-        "{err}"
-    );
+    let msg = match VlaConfig::from_toml(&both, "both.toml") {
+        Err(e) => e.to_string(),
+        Ok(_) => panic!("a key set twice was accepted"),
+    };
+    for part in ["both.toml", "center_crop_area is set both"] {
+        assert!(msg.contains(part), "{msg}");
+    }
 }
 
 /// Purpose: with `ava.neutral_start`, an item whose r^{t-1} is the start state (zeros)
@@ -1000,15 +1010,8 @@ fn neutral_start_leaves_the_first_step_unmodulated_and_ranked() {
     let history = Tensor::randn(0f32, 1.0, (1, l_a, d), &Device::Cpu).unwrap();
     let start = Tensor::zeros((1, l_a, d), candle_core::DType::F32, &Device::Cpu).unwrap();
     let r_prev = Tensor::cat(&[&start, &history], 0).unwrap();
-    let run = |m: &VlaModel, ratio, rule| {
-        let opts = ForwardOptions {
-            tau: 0.5,
-            pruning: Pruning::new(ratio, rule).unwrap(),
-            visual_hidden: false,
-            visual_attention: false,
-        };
-        m.vla().forward(&inputs, &r_prev, &opts).unwrap()
-    };
+    let run =
+        |m: &VlaModel, ratio, rule| forward_at_tau_half(m, &inputs, &r_prev, (ratio, rule), false);
     let omega = |out: &avavla_model::vla::StepForward| {
         out.omega.as_ref().unwrap().to_vec2::<f32>().unwrap()
     };
