@@ -413,6 +413,7 @@ impl ProbeModel {
             pruning: Pruning::NONE,
             visual_hidden: grounding.is_some(),
             visual_attention: false,
+            omega_off: false,
         };
         Ok(ProbeModel {
             readout,

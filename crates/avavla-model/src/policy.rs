@@ -291,6 +291,7 @@ impl VlaModel {
                 pruning: opts.pruning,
                 visual_hidden: false,
                 visual_attention: opts.visual_attention,
+                omega_off: false,
             },
         )?;
         let actions = fwd.actions.to_vec3::<f32>()?;

@@ -66,6 +66,10 @@ pub struct ForwardOptions {
     pub visual_hidden: bool,
     /// Return [`StepForward::visual_attention`].
     pub visual_attention: bool,
+    /// omega = 1 on every token of every item: AVA's modulation off, as at a start state
+    /// with `ava.neutral_start` (its scores still rank the tokens for pruning and are
+    /// returned). Training's phase before `ava_from`.
+    pub omega_off: bool,
 }
 
 /// Token pruning by omega: the share of the visual tokens pruned and the rule that takes
@@ -328,12 +332,19 @@ impl Vla {
         };
         let (language, language_mask) = self.language_tokens(prompt, prompt_mask)?;
         let out = ava.forward(visual, &language, &language_mask, r_prev, opts.tau)?;
-        let start = self
-            .cfg
-            .ava
-            .neutral_start
-            .then(|| at_start_state(r_prev))
-            .transpose()?;
+        let start = if opts.omega_off {
+            Some(Tensor::ones(
+                (visual.dim(0)?, 1),
+                DType::F32,
+                visual.device(),
+            )?)
+        } else {
+            self.cfg
+                .ava
+                .neutral_start
+                .then(|| at_start_state(r_prev))
+                .transpose()?
+        };
         let (omega, kept) = prune(ava, &out, start.as_ref(), opts)?;
         Ok((Some(omega), Some(out.enhance_logit), kept))
     }

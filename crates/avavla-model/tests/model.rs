@@ -281,6 +281,7 @@ fn prune_ratio_zero_changes_nothing_and_pruning_keeps_the_top_k() {
                     pruning: Pruning::new(ratio, PruneRule::Avavla).unwrap(),
                     visual_hidden: false,
                     visual_attention: false,
+                    omega_off: false,
                 },
             )
             .unwrap()
@@ -674,6 +675,7 @@ fn every_trainable_parameter_gets_a_gradient() {
                     pruning: Pruning::NONE,
                     visual_hidden: false,
                     visual_attention: false,
+                    omega_off: false,
                 },
             )
             .unwrap();
@@ -709,6 +711,7 @@ fn training_forms_equal_the_inference_kernels_on_the_whole_model() {
         pruning: Pruning::NONE,
         visual_hidden: false,
         visual_attention: false,
+        omega_off: false,
     };
     let (mut r_train, mut r_infer) = (zeros.clone(), zeros);
     for step in 0..2 {
@@ -761,6 +764,7 @@ fn the_last_layer_computing_only_the_rows_read_changes_no_output() {
                     pruning: Pruning::new(0.5, PruneRule::Avavla).unwrap(),
                     visual_hidden,
                     visual_attention: false,
+                    omega_off: false,
                 };
                 vla.forward(&inputs, &r_prev, &opts).unwrap()
             };
@@ -798,6 +802,7 @@ fn forward_at_tau_half(
         pruning: Pruning::new(ratio, rule).unwrap(),
         visual_hidden,
         visual_attention: false,
+        omega_off: false,
     };
     model.vla().forward(inputs, r_prev, &opts).unwrap()
 }
@@ -888,6 +893,7 @@ fn released_pruning_zeroes_the_lowest_before_the_sink_clamp() {
             pruning: Pruning::new(prune_ratio, PruneRule::Released).unwrap(),
             visual_hidden: false,
             visual_attention: false,
+            omega_off: false,
         };
         model.vla().forward(&inputs, &r_prev, &opts).unwrap()
     };

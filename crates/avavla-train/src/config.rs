@@ -368,6 +368,14 @@ pub struct TrainConfig {
     /// been learned and its temperature annealed. 0 (default): from the first step.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub train_prune_from: f64,
+    /// The share of the steps, in [0, 1), during which the variants with AVA train with
+    /// omega = 1 on every token (AVA's modulation off; the score head is still trained by
+    /// L_follow and still ranks the tokens for pruned steps), as the paper continues a
+    /// trained OpenVLA-OFT with AVA: the same run, first without AVA's modulation, then
+    /// with it. A departure from the paper's single phase. 0 (default): AVA from the first
+    /// step.
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub ava_from: f64,
     #[serde(default)]
     pub lora: LoraConfig,
     /// The colour-word grounding loss (a departure from the paper, see
@@ -539,6 +547,12 @@ impl TrainConfig {
         {
             problems.push(format!("train_prune_ratios must be in [0, 1), found {r}"));
         }
+        if !(0.0..1.0).contains(&self.ava_from) {
+            problems.push(format!(
+                "ava_from must be in [0, 1), found {}",
+                self.ava_from
+            ));
+        }
         if !(0.0..=1.0).contains(&self.train_prune_from) {
             problems.push(format!(
                 "train_prune_from must be in [0, 1], found {}",
@@ -594,6 +608,12 @@ impl TrainConfig {
             _ if step < from => 0.0,
             n => self.train_prune_ratios[step % n],
         }
+    }
+
+    /// Whether AVA's modulation is on at (0-based) optimiser step `step` (from
+    /// [`Self::ava_from`] of the steps on).
+    pub fn ava_on_at(&self, step: usize) -> bool {
+        step >= (self.ava_from * self.steps as f64).ceil() as usize
     }
 
     /// Softmax temperature at (0-based) optimiser step `step`: from `tau_start`, reaching

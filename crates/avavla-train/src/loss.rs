@@ -52,6 +52,8 @@ pub struct LossOptions {
     pub omega_follow: f64,
     /// Token pruning by omega in this window's steps (AVA only).
     pub pruning: Pruning,
+    /// omega = 1 on every token ([`ForwardOptions::omega_off`]; AVA only).
+    pub omega_off: bool,
 }
 
 /// Whether the recurrent state entering (0-based) step `t` is detached.
@@ -224,6 +226,7 @@ pub fn run_window(
         pruning: if ava { opts.pruning } else { Pruning::NONE },
         visual_hidden: grounding.is_some(),
         visual_attention: ava && opts.omega_follow > 0.0,
+        omega_off: ava && opts.omega_off,
     };
     let mut values = Vec::with_capacity(batch.steps.len());
     let mut segment: Vec<StepLoss> = Vec::new();

@@ -539,6 +539,7 @@ fn optimiser_step(
         grounding_weight: cfg.grounding.as_ref().map_or(0.0, |g| g.weight),
         omega_follow: cfg.omega_follow,
         pruning: Pruning::new(cfg.prune_ratio_at(step), PruneRule::Avavla)?,
+        omega_off: !cfg.ava_on_at(step),
     };
     let vla = model.store.build_vla()?;
     let mut grads = BTreeMap::new();

@@ -123,6 +123,7 @@ fn detach_stops_the_gradient_between_segments_and_the_state_carries_it_within() 
             grounding_weight: 0.0,
             omega_follow: 0.0,
             pruning: Pruning::NONE,
+            omega_off: false,
         };
         let mut losses = Vec::new();
         run_window(&vla, &batch, &opts, None, |seg| {
@@ -193,6 +194,7 @@ fn detach_stops_the_gradient_between_segments_and_the_state_carries_it_within() 
         grounding_weight: 0.0,
         omega_follow: 0.0,
         pruning: Pruning::NONE,
+        omega_off: false,
     };
     run_window(&vla, &batch, &opts, None, |seg| {
         losses.extend_from_slice(seg);
@@ -225,6 +227,7 @@ fn steps_past_every_window_end_are_skipped_because_their_loss_is_exactly_zero() 
         grounding_weight: 0.0,
         omega_follow: 0.0,
         pruning: Pruning::NONE,
+        omega_off: false,
     };
     // The premise: a padding step's loss (L1 and L_omega) is exactly 0 whatever the state.
     let state = Tensor::ones(
@@ -238,6 +241,7 @@ fn steps_past_every_window_end_are_skipped_because_their_loss_is_exactly_zero() 
         pruning: Pruning::NONE,
         visual_hidden: false,
         visual_attention: false,
+        omega_off: false,
     };
     for step in &batch.steps[3..] {
         let out = vla.forward(&step.inputs, &state, &fwd).unwrap();
@@ -371,6 +375,38 @@ fn pruned_steps_start_where_train_prune_from_says() {
     .unwrap_err()
     .to_string();
     assert!(bad.contains("train_prune_from"), "{bad}");
+}
+
+/// Purpose: before `ava_from` of the steps, AVA's modulation is off (omega = 1 on every
+/// token, so the logged mean is exactly 1), after it on; a share outside [0, 1) is refused.
+#[test]
+fn ava_modulates_only_from_ava_from_on() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = open(&sim_dataset(&tmp.path().join("ds"), 2, 25, 32));
+    let mut cfg = tiny_config(4, 2);
+    cfg.ava_from = 0.5;
+    cfg.omega_follow = 1.0;
+    assert_eq!(
+        (0..4).map(|s| cfg.ava_on_at(s)).collect::<Vec<_>>(),
+        [false, false, true, true]
+    );
+    let summary = train_dataset(&cfg, &ds, &tmp.path().join("out"), &quiet(), None).unwrap();
+    let records = avavla_train::metrics::read_metrics(&summary.metrics).unwrap();
+    let means: Vec<f64> = records.iter().map(|m| m.omega_mean.unwrap()).collect();
+    assert_eq!(&means[..2], &[1.0, 1.0], "{means:?}");
+    assert!(
+        means[2..].iter().all(|&m| (m - 1.0).abs() > 1e-4),
+        "{means:?}"
+    );
+    assert!(records.iter().all(|m| m.l_follow.unwrap() > 0.0));
+    let bad = TrainConfig::from_toml(
+        "steps = 1\nbatch_size = 1\nava_from = 1.0\n[model]\npreset = \"tiny\"\n",
+        "t.toml",
+    );
+    assert!(bad
+        .unwrap_err()
+        .to_string()
+        .contains("ava_from must be in [0, 1)"));
 }
 
 fn file_bytes(p: &Path) -> Vec<u8> {
@@ -587,6 +623,7 @@ fn lora_trains_only_adapters_and_full_groups_and_merge_reproduces_it() {
         pruning: Pruning::NONE,
         visual_hidden: false,
         visual_attention: false,
+        omega_off: false,
     };
     let mut r_lora = Tensor::zeros((2, 56, 64), DType::F32, &dev).unwrap();
     let mut r_merged = r_lora.clone();
@@ -989,12 +1026,14 @@ fn grounding_targets_mark_the_named_colour_in_sim_frames() {
         grounding_weight: 1.0,
         omega_follow: 0.0,
         pruning: Pruning::NONE,
+        omega_off: false,
     };
     let fwd = ForwardOptions {
         tau: 1.0,
         pruning: Pruning::NONE,
         visual_hidden: true,
         visual_attention: false,
+        omega_off: false,
     };
     let state = Tensor::zeros(
         (3, store.config().action_tokens(), store.config().llm.hidden),
