@@ -9,7 +9,6 @@
 use serde::{Deserialize, Serialize};
 
 use crate::error::{ModelError, Result};
-use crate::processor::ProcessorConfig;
 
 /// Which ViT family a vision branch follows; decides the block layout and the
 /// parameter names (timm's).
@@ -198,6 +197,55 @@ pub struct VlaConfig {
     /// The pre-processing settings of the model's inputs (`[processor]`).
     #[serde(default, skip_serializing_if = "ProcessorConfig::is_default")]
     pub processor: ProcessorConfig,
+}
+
+/// How observations are turned into model inputs, beyond the model's shapes.
+#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ProcessorConfig {
+    /// A token id appended to every prompt unless it already ends with it. OpenVLA-OFT
+    /// appends Llama's empty piece `"▁"` (29871) after `Out:`, as its training sequences
+    /// have it before the actions.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub prompt_suffix_token: Option<u32>,
+    /// Area of the centred square every camera image is cropped to (and resized back to
+    /// `image_size` from) before the model: set by training with OpenVLA-OFT's random-crop
+    /// augmentation (`[data] random_crop`), as OFT center-crops the models trained so.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub center_crop_area: Option<f64>,
+}
+
+impl ProcessorConfig {
+    const KEYS: [&str; 2] = ["prompt_suffix_token", "center_crop_area"];
+
+    pub fn is_default(&self) -> bool {
+        *self == Self::default()
+    }
+
+    /// A model config's text with the processor's keys moved from the top level into
+    /// `[processor]`, or `None` when none is at the top level.
+    pub(crate) fn lift_top_level_keys(text: &str) -> std::result::Result<Option<String>, String> {
+        let mut doc: toml::Table = text.parse().map_err(|e: toml::de::Error| e.to_string())?;
+        if !Self::KEYS.iter().any(|k| doc.contains_key(*k)) {
+            return Ok(None);
+        }
+        let mut table = match doc.remove("processor") {
+            Some(toml::Value::Table(t)) => t,
+            Some(_) => return Err("processor: expected a table".to_string()),
+            None => toml::Table::new(),
+        };
+        for key in Self::KEYS {
+            if let Some(v) = doc.remove(key) {
+                if table.insert(key.to_string(), v).is_some() {
+                    return Err(format!(
+                        "{key} is set both at the top level and in [processor]"
+                    ));
+                }
+            }
+        }
+        doc.insert("processor".to_string(), toml::Value::Table(table));
+        Ok(Some(doc.to_string()))
+    }
 }
 
 pub const PRESETS: &[(&str, &str)] = &[

@@ -1,7 +1,7 @@
 //! A policy's pre- and post-processing, beside the model as LeRobot keeps a policy's
 //! processors, and the one place of each step for `train`, `eval`, `serve` and `bench`:
-//! - [`ProcessorConfig`]: the settings, saved as `[processor]` in a model's `config.toml`
-//!   beside its shapes.
+//! - its settings: [`crate::config::ProcessorConfig`], saved as `[processor]` in a model's
+//!   `config.toml` beside its shapes.
 //! - [`model_frame`]: one camera frame of any size as the model takes it (the
 //!   checkpoint's own image pipeline, or the resize to the model's size and the center
 //!   crop of a model trained with random crops).
@@ -23,61 +23,11 @@ use std::borrow::Cow;
 
 use avavla_data::{RgbImage, UnnormStatistics};
 use candle_core::{Device, Tensor};
-use serde::{Deserialize, Serialize};
 
 use crate::config::VlaConfig;
 use crate::error::{ModelError, Result};
 use crate::hf::preprocess::ImagePipeline;
 use crate::vla::StepInputs;
-
-/// How observations are turned into model inputs, beyond the model's shapes.
-#[derive(Debug, Clone, PartialEq, Default, Serialize, Deserialize)]
-#[serde(deny_unknown_fields, default)]
-pub struct ProcessorConfig {
-    /// A token id appended to every prompt unless it already ends with it. OpenVLA-OFT
-    /// appends Llama's empty piece `"▁"` (29871) after `Out:`, as its training sequences
-    /// have it before the actions.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub prompt_suffix_token: Option<u32>,
-    /// Area of the centred square every camera image is cropped to (and resized back to
-    /// `image_size` from) before the model: set by training with OpenVLA-OFT's random-crop
-    /// augmentation (`[data] random_crop`), as OFT center-crops the models trained so.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub center_crop_area: Option<f64>,
-}
-
-impl ProcessorConfig {
-    const KEYS: [&str; 2] = ["prompt_suffix_token", "center_crop_area"];
-
-    pub fn is_default(&self) -> bool {
-        *self == Self::default()
-    }
-
-    /// A model config's text with the processor's keys moved from the top level into
-    /// `[processor]`, or `None` when none is at the top level.
-    pub(crate) fn lift_top_level_keys(text: &str) -> std::result::Result<Option<String>, String> {
-        let mut doc: toml::Table = text.parse().map_err(|e: toml::de::Error| e.to_string())?;
-        if !Self::KEYS.iter().any(|k| doc.contains_key(*k)) {
-            return Ok(None);
-        }
-        let mut table = match doc.remove("processor") {
-            Some(toml::Value::Table(t)) => t,
-            Some(_) => return Err("processor: expected a table".to_string()),
-            None => toml::Table::new(),
-        };
-        for key in Self::KEYS {
-            if let Some(v) = doc.remove(key) {
-                if table.insert(key.to_string(), v).is_some() {
-                    return Err(format!(
-                        "{key} is set both at the top level and in [processor]"
-                    ));
-                }
-            }
-        }
-        doc.insert("processor".to_string(), toml::Value::Table(table));
-        Ok(Some(doc.to_string()))
-    }
-}
 
 /// One camera image of any size as the model takes it, `image_size` square: through the
 /// checkpoint's own pipeline when it has one (OpenVLA-OFT's, [`crate::hf::preprocess`]);

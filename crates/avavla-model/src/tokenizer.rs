@@ -33,7 +33,7 @@ pub struct PromptTokenizer {
     pub bos: u32,
     pub eos: u32,
     pub pad: u32,
-    /// See [`crate::processor::ProcessorConfig::prompt_suffix_token`].
+    /// See [`crate::config::ProcessorConfig::prompt_suffix_token`].
     suffix: Option<u32>,
 }
 
@@ -95,7 +95,7 @@ impl PromptTokenizer {
     }
 
     /// The same tokenizer, ending every prompt with `suffix` (see
-    /// [`crate::processor::ProcessorConfig::prompt_suffix_token`]).
+    /// [`crate::config::ProcessorConfig::prompt_suffix_token`]).
     pub fn with_prompt_suffix(self, suffix: Option<u32>) -> Self {
         Self { suffix, ..self }
     }

@@ -11,8 +11,9 @@ use std::collections::{BTreeMap, BTreeSet};
 use std::path::{Path, PathBuf};
 
 use avavla_data::FeatureMap;
-use avavla_model::config::{ActionHeadConfig, AvaConfig, LlmConfig, VitConfig, VlaConfig};
-use avavla_model::processor::ProcessorConfig;
+use avavla_model::config::{
+    ActionHeadConfig, AvaConfig, LlmConfig, ProcessorConfig, VitConfig, VlaConfig,
+};
 use avavla_train::config::{OptimizerKind, TauSchedule};
 use avavla_train::grounding::GroundingConfig;
 use avavla_train::{DataConfig, LoraConfig, LoraGroup, ModelSource, TrainConfig};

@@ -19,11 +19,10 @@ use super::generator::{self, HEAD_DIM};
 use super::weights::{Shapes, Weights};
 use super::{AvaOptions, HfOptions, CONFIG_JSON, LIBERO_SINK_TOKENS, PREPROCESSOR_JSON};
 use crate::config::{
-    ActionHeadConfig, AvaConfig, Gelu, LlmConfig, VitConfig, VitKind, VlaConfig,
+    ActionHeadConfig, AvaConfig, Gelu, LlmConfig, ProcessorConfig, VitConfig, VitKind, VlaConfig,
     RELEASED_KEY_POSITION_OFFSET,
 };
 use crate::error::{ModelError, Result};
-use crate::processor::ProcessorConfig;
 use crate::vit::{pixel_mean_std, BRANCH_PREFIXES};
 
 /// The fields of prismatic's `OpenVLAConfig` that decide the network; the others (norm
