@@ -18,9 +18,12 @@
 //! 6. rho^t = softmax(W(LN(O^t)) / tau) in R^{L_I x 2};
 //!    omega^t = bias + rho_0 * s_pos + rho_1 * s_neg (= rho^t . gamma for bias 0), then the
 //!    sink tokens are clamped to omega >= 1.
+//!
+//! With `ava.gate` (a departure from the release) the LLM's attention uses
+//! U = 1 + tanh(a) (omega - 1) instead of omega, a learned scalar a starting at 0.
 
 use candle_core::{Device, Module, Result, Tensor, D};
-use candle_nn::VarBuilder;
+use candle_nn::{Init, VarBuilder};
 
 use crate::config::{AvaConfig, VlaConfig};
 use crate::ops::{self, LayerNorm, Linear, SiluMlp};
@@ -179,6 +182,8 @@ pub struct AvaModule {
     state_rope: Rope,
     /// (L_I,) 1.0 at sink tokens, 0.0 elsewhere.
     sink_mask: Tensor,
+    /// (1,) the gate's parameter a, with `ava.gate`.
+    gate: Option<Tensor>,
     cfg: AvaConfig,
     cameras: usize,
 }
@@ -220,6 +225,10 @@ impl AvaModule {
             image_rope: rope(0, l_i)?,
             state_rope: rope(l_i + a.key_position_offset, cfg.action_tokens())?,
             sink_mask: Tensor::from_vec(sink, l_i, &dev)?,
+            gate: a
+                .gate
+                .then(|| vb.get_with_hints(1, "gate", Init::Const(0.0)))
+                .transpose()?,
             cfg: a.clone(),
             cameras: cfg.cameras.len(),
         })
@@ -284,6 +293,23 @@ impl AvaModule {
         let rho_neg = rho.narrow(D::Minus1, 1, 1)?.squeeze(D::Minus1)?;
         let a = &self.cfg;
         ((rho_pos * a.s_pos)? + (rho_neg * a.s_neg)?)? + a.bias
+    }
+
+    /// The weights U the LLM's attention uses for omega (B, L_I): omega itself, or with
+    /// the gate 1 + tanh(a) (omega - 1) (1 everywhere while a = 0).
+    pub fn modulation(&self, omega: &Tensor) -> Result<Tensor> {
+        match &self.gate {
+            Some(a) => (omega - 1.0)?.broadcast_mul(&a.tanh()?)? + 1.0,
+            None => Ok(omega.clone()),
+        }
+    }
+
+    /// g = tanh(a), the gate's value, with `ava.gate`.
+    pub fn gate(&self) -> Result<Option<f32>> {
+        self.gate
+            .as_ref()
+            .map(|a| a.tanh()?.to_vec1::<f32>().map(|v| v[0]))
+            .transpose()
     }
 
     /// The sink clamp: omega (B, L_I) with the sink tokens lifted to at least 1.

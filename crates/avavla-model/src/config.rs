@@ -140,6 +140,21 @@ pub struct AvaConfig {
     /// state. Off unless set.
     #[serde(default, skip_serializing_if = "std::ops::Not::not")]
     pub neutral_start: bool,
+    /// A learned gate on the modulation: the LLM's attention uses U = 1 + g (omega - 1)
+    /// with g = tanh(a), a the parameter `ava.gate` (one scalar), which starts at 0, so a
+    /// fresh module leaves the LLM's attention as it was and the action loss sets how much
+    /// of omega it uses. omega itself (what pruning ranks, L_omega and the reports read)
+    /// is the score head's. A departure from the release, whose modulation is omega. Off
+    /// unless set.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub gate: bool,
+    /// The module reads its inputs (the visual and language tokens, r^{t-1}) detached, so
+    /// that its losses (L_omega, L_follow) and the action loss through the modulation train
+    /// the module only, not the vision tower, the LLM or the state MLP B it reads. Changes
+    /// gradients, never a forward value. A departure from the release (trained end to
+    /// end). Off unless set.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub detach_inputs: bool,
 }
 
 /// The released AVA module's gap between the image and the state rotary positions.

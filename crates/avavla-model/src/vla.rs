@@ -250,14 +250,21 @@ impl Vla {
         let ls = inputs.prompt_ids.dim(1)?;
         let prompt_mask = prompt_mask(&inputs.prompt_lens, ls, dev)?;
         let visual = self.visual_tokens(&inputs.pixels, &prompt, &prompt_mask)?;
-        let (omega, omega_logit, kept_tokens) =
-            self.score_visual_tokens(&visual, &prompt, &prompt_mask, r_prev, opts)?;
+        let ScoredTokens {
+            omega,
+            modulation,
+            omega_logit,
+            kept: kept_tokens,
+        } = self.score_visual_tokens(&visual, &prompt, &prompt_mask, r_prev, opts)?;
         let keep = kept_tokens[0].len();
-        let (visual, kept_omega) = if keep == l_i {
-            (visual, omega.clone())
+        let (visual, kept_modulation) = if keep == l_i {
+            (visual, modulation)
         } else {
             let gather = |x: &Tensor| gather_tokens(x, &kept_tokens);
-            (gather(&visual)?, omega.as_ref().map(gather).transpose()?)
+            (
+                gather(&visual)?,
+                modulation.as_ref().map(gather).transpose()?,
+            )
         };
         let unpruned = SequenceLayout::new(l_i, ls, l_a);
         let layout = SequenceLayout::new(keep, ls, l_a);
@@ -266,7 +273,7 @@ impl Vla {
         debug_assert_eq!(x.dim(1)?, seq_len);
         let positions = positions(&kept_tokens, &inputs.prompt_lens, &unpruned, dev)?;
         let lens = &inputs.prompt_lens;
-        let bias = attention_bias(kept_omega.as_ref(), lens, &layout, dev)?;
+        let bias = attention_bias(kept_modulation.as_ref(), lens, &layout, dev)?;
         // The action head and B read the action rows. The visual tokens' outputs are most of
         // the sequence: with them the last layer computes every row.
         let action_rows = layout.action_rows();
@@ -313,9 +320,8 @@ impl Vla {
         })
     }
 
-    /// omega^t as the LLM uses it and the score head's logits (with AVA), and the visual
+    /// omega^t, the LLM's weights U and the score head's logits (with AVA), and the visual
     /// tokens that stay in the sequence per item at `opts`' pruning (all without AVA).
-    #[allow(clippy::type_complexity)]
     fn score_visual_tokens(
         &self,
         visual: &Tensor,
@@ -323,15 +329,25 @@ impl Vla {
         prompt_mask: &Tensor,
         r_prev: &Tensor,
         opts: &ForwardOptions,
-    ) -> Result<(Option<Tensor>, Option<Tensor>, Vec<Vec<usize>>)> {
+    ) -> Result<ScoredTokens> {
         check_pruning(&opts.pruning, self.ava.is_some())
             .map_err(|e| candle_core::Error::Msg(e.to_string()))?;
         let Some(ava) = &self.ava else {
             let (b, l_i) = (visual.dim(0)?, self.cfg.visual_tokens());
-            return Ok((None, None, vec![(0..l_i).collect(); b]));
+            return Ok(ScoredTokens {
+                omega: None,
+                modulation: None,
+                omega_logit: None,
+                kept: vec![(0..l_i).collect(); b],
+            });
         };
         let (language, language_mask) = self.language_tokens(prompt, prompt_mask)?;
-        let out = ava.forward(visual, &language, &language_mask, r_prev, opts.tau)?;
+        let out = if self.cfg.ava.detach_inputs {
+            let (v, l, r) = (visual.detach(), language.detach(), r_prev.detach());
+            ava.forward(&v, &l, &language_mask, &r, opts.tau)?
+        } else {
+            ava.forward(visual, &language, &language_mask, r_prev, opts.tau)?
+        };
         let start = if opts.omega_off {
             Some(Tensor::ones(
                 (visual.dim(0)?, 1),
@@ -345,8 +361,7 @@ impl Vla {
                 .then(|| at_start_state(r_prev))
                 .transpose()?
         };
-        let (omega, kept) = prune(ava, &out, start.as_ref(), opts)?;
-        Ok((Some(omega), Some(out.enhance_logit), kept))
+        prune(ava, &out, start.as_ref(), opts)
     }
 
     /// z_I^t: (B, L_I, d) the projected visual tokens, cameras in order, patches row-major
@@ -503,17 +518,29 @@ fn at_start_state(r_prev: &Tensor) -> Result<Tensor> {
         .to_dtype(DType::F32)
 }
 
-/// omega as the LLM uses it and the visual tokens that stay in the sequence, per item, at
-/// `opts`' pruning. Items marked in `start` (B, 1) get omega 1 (0 where the released rule
-/// pruned), ranked by their scores all the same.
+/// What AVA decides for a batch's visual tokens (all `None` and every token kept without
+/// AVA).
+struct ScoredTokens {
+    /// (B, L_I) omega^t as the step reports it (1 at the items marked as start states).
+    omega: Option<Tensor>,
+    /// (B, L_I) the weights U of the LLM's attention ([`AvaModule::modulation`] of omega).
+    modulation: Option<Tensor>,
+    /// (B, L_I) the score head's enhance-minus-weaken logit.
+    omega_logit: Option<Tensor>,
+    /// The visual tokens that stay in the sequence, per item, ascending.
+    kept: Vec<Vec<usize>>,
+}
+
+/// omega, the LLM's weights U and the visual tokens that stay in the sequence, per item,
+/// at `opts`' pruning. Items marked in `start` (B, 1) get omega 1 (0 where the released
+/// rule pruned), ranked by their scores all the same.
 fn prune(
     ava: &AvaModule,
     out: &crate::ava::AvaOutput,
     start: Option<&Tensor>,
     opts: &ForwardOptions,
-) -> Result<(Tensor, Vec<Vec<usize>>)> {
+) -> Result<ScoredTokens> {
     let (b, l_i) = out.omega.dims2()?;
-    let all = vec![(0..l_i).collect::<Vec<_>>(); b];
     // omega' = omega (1 - s) + s: 1 for a start-state item, omega for the others.
     let neutral = |w: &Tensor| -> Result<Tensor> {
         match start {
@@ -522,14 +549,9 @@ fn prune(
         }
     };
     let pruning = opts.pruning;
-    if !pruning.is_on() {
-        return Ok((neutral(&out.omega)?, all));
-    }
-    match pruning.rule() {
-        PruneRule::Avavla => {
-            let keep = kept_count(l_i, pruning.ratio());
-            Ok((neutral(&out.omega)?, top_tokens(&out.omega, keep)?))
-        }
+    let kept = match pruning.rule() {
+        _ if !pruning.is_on() => vec![(0..l_i).collect::<Vec<_>>(); b],
+        PruneRule::Avavla => top_tokens(&out.omega, kept_count(l_i, pruning.ratio()))?,
         PruneRule::Released => {
             let keep = l_i - released_pruned_count(l_i, pruning.ratio());
             let survive: Vec<f32> = top_tokens(&out.unclamped, keep)?
@@ -539,9 +561,24 @@ fn prune(
                 })
                 .collect();
             let survive = Tensor::from_vec(survive, (b, l_i), out.omega.device())?;
-            Ok((ava.sink_clamp(&(neutral(&out.unclamped)? * survive)?)?, all))
+            // Every token stays in the sequence; the pruned ones get weight 0.
+            let unclamped = neutral(&out.unclamped)?;
+            let zeroed = |w: &Tensor| ava.sink_clamp(&(w * &survive)?);
+            return Ok(ScoredTokens {
+                omega: Some(zeroed(&unclamped)?),
+                modulation: Some(zeroed(&ava.modulation(&unclamped)?)?),
+                omega_logit: Some(out.enhance_logit.clone()),
+                kept: vec![(0..l_i).collect(); b],
+            });
         }
-    }
+    };
+    let omega = neutral(&out.omega)?;
+    Ok(ScoredTokens {
+        modulation: Some(ava.modulation(&omega)?),
+        omega: Some(omega),
+        omega_logit: Some(out.enhance_logit.clone()),
+        kept,
+    })
 }
 
 /// The `keep` visual tokens of highest `scores` (B, L_I) per item (ties to the lower
@@ -666,24 +703,25 @@ fn positions(
 /// The additive score bias (B, 1, L, L) shared by all LLM layers for `layout`, or `None`
 /// when there is nothing to add (no AVA, no padding).
 ///
-/// bias_ij = log U_ij + mask_j with U_ij = omega_j for a visual key j != i and 1 otherwise
-/// (the paper's diagonal rule: a token's weight on itself is never modulated), and
+/// bias_ij = log U_ij + mask_j with U_ij = u_j for a visual key j != i and 1 otherwise
+/// (the paper's diagonal rule: a token's weight on itself is never modulated), u the kept
+/// tokens' `modulation` (omega_j, or [`AvaModule::modulation`]'s gated weights), and
 /// mask_j = MASKED for padded keys.
 pub fn attention_bias(
-    kept_omega: Option<&Tensor>,
+    modulation: Option<&Tensor>,
     prompt_lens: &[usize],
     layout: &SequenceLayout,
     dev: &Device,
 ) -> Result<Option<Tensor>> {
     let (b, seq_len) = (prompt_lens.len(), layout.seq_len());
     let padded = prompt_lens.iter().any(|&n| n < layout.prompt_tokens);
-    if kept_omega.is_none() && !padded {
+    if modulation.is_none() && !padded {
         return Ok(None);
     }
     let mut bias = Tensor::zeros((b, seq_len, seq_len), DType::F32, dev)?;
-    if let Some(omega) = kept_omega {
-        // log omega, floored so that omega = 0 (allowed by some score configs) stays finite.
-        let log_w = omega.clamp(1e-12f32, f32::MAX)?.log()?;
+    if let Some(u) = modulation {
+        // log u, floored so that u = 0 (allowed by some score configs) stays finite.
+        let log_w = u.clamp(1e-12f32, f32::MAX)?.log()?;
         let cols = Tensor::cat(
             &[
                 &Tensor::zeros((b, layout.visual().start), DType::F32, dev)?,

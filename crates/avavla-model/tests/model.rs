@@ -2,14 +2,17 @@
 
 mod common;
 
+use std::collections::BTreeMap;
 use std::sync::Arc;
 
 use avavla_model::ava::{sincos_2d, SinCos};
 use avavla_model::checkpoint::{
     init_model, parameter_shapes, save_checkpoint, special_tokens, varmap_tensors,
 };
+use avavla_model::config::AvaConfig;
 use avavla_model::vla::{
-    attention_bias, kept_count, ForwardOptions, PruneRule, Pruning, SequenceLayout, StepInputs, Vla,
+    attention_bias, kept_count, ForwardOptions, PruneRule, Pruning, SequenceLayout, StepInputs,
+    Vla, AVA_PREFIX, STATE_MLP_PREFIX,
 };
 use avavla_model::{
     ops, EpisodeState, ModelError, Policy, PromptTokenizer, StepOptions, VlaConfig, VlaModel,
@@ -640,13 +643,22 @@ fn film_modulates_the_visual_features_by_the_language_embedding() {
     assert!(max_tensor_diff(&a, &with_film.forward(&pixels, Some(&lang(0.7))).unwrap()) == 0.0);
 }
 
-/// The tiny full model with FiLM on, its parameters variables (the training path), the
+/// The tiny full model with FiLM on and `ava` (the AVA module's departures; with its
+/// modulation gate, at g = tanh(0.3)), its parameters variables (the training path), the
 /// inputs of two observations (seeds `obs_seed`, `obs_seed + 1`) and r^{-1} = 0 for them.
-fn trainable_model(seed: u64, obs_seed: u64) -> (VlaModel, VarMap, StepInputs, Tensor) {
+fn trainable_model(
+    seed: u64,
+    obs_seed: u64,
+    ava: AvaConfig,
+) -> (VlaModel, VarMap, StepInputs, Tensor) {
     let mut cfg = tiny_config(true, true);
     cfg.film = true;
+    cfg.ava = ava;
     let tok = tokenizer();
     let (vla, varmap) = init_model(&cfg, &tok, seed, &Device::Cpu).unwrap();
+    if cfg.ava.gate {
+        set_gate(&varmap, 0.3);
+    }
     let model = VlaModel::new(cfg.clone(), vla, tok, Device::Cpu);
     let obs: Vec<_> = (0..2)
         .map(|i| observation(&cfg, obs_seed + i, "put the red block in the bowl"))
@@ -661,8 +673,12 @@ fn trainable_model(seed: u64, obs_seed: u64) -> (VlaModel, VarMap, StepInputs, T
 fn every_trainable_parameter_gets_a_gradient() {
     // Two recurrent steps so that B and the AVA state path are exercised: at t = 0 the
     // state is r^-1 = 0, at t = 1 it is B(h^0).
-    // FiLM on too, so that its projections are checked.
-    let (model, varmap, inputs, mut state) = trainable_model(4, 0);
+    // FiLM and the AVA modulation gate on too, so that their parameters are checked.
+    let ava = AvaConfig {
+        gate: true,
+        ..tiny_config(true, true).ava
+    };
+    let (model, varmap, inputs, mut state) = trainable_model(4, 0, ava);
     let mut loss = Tensor::new(0f32, &Device::Cpu).unwrap();
     for _ in 0..2 {
         let out = model
@@ -683,20 +699,86 @@ fn every_trainable_parameter_gets_a_gradient() {
         loss = (loss + out.omega.unwrap().mean_all().unwrap()).unwrap();
         state = out.r.unwrap();
     }
+    let missing: Vec<_> = gradient_norms(&varmap, &loss)
+        .into_iter()
+        .filter(|(_, norm)| norm.is_nan() || *norm <= 0.0)
+        .map(|(name, _)| name)
+        .collect();
+    assert!(missing.is_empty(), "no gradient for: {missing:?}");
+}
+
+/// The squared gradient norm of `loss` for every variable of `varmap`, by name (0 where it
+/// gets none).
+fn gradient_norms(varmap: &VarMap, loss: &Tensor) -> BTreeMap<String, f32> {
     let grads = loss.backward().unwrap();
     let vars = varmap.data().lock().unwrap();
-    let mut missing = Vec::new();
-    for (name, var) in vars.iter() {
-        let v: &Var = var;
-        let norm: f32 = grads.get(v.as_tensor()).map_or(0.0, |g| {
-            g.sqr().unwrap().sum_all().unwrap().to_vec0().unwrap()
-        });
-        if norm.is_nan() || norm <= 0.0 {
-            missing.push(name.clone());
+    vars.iter()
+        .map(|(name, var)| {
+            let v: &Var = var;
+            let norm = grads.get(v.as_tensor()).map_or(0.0, |g| {
+                g.sqr().unwrap().sum_all().unwrap().to_vec0().unwrap()
+            });
+            (name.clone(), norm)
+        })
+        .collect()
+}
+
+/// Purpose: with `ava.detach_inputs` the AVA module's losses train the module only. The
+/// mean omega of two recurrent steps (the second reads r^0 = B(h^0)) gives a gradient to
+/// AVA's parameters and to no other; without it, also to the vision tower, the LLM and B
+/// that it reads. The forward values are the same either way.
+#[test]
+fn detached_inputs_keep_the_omega_losses_in_the_ava_module() {
+    let omega_loss = |detach_inputs| {
+        let ava = AvaConfig {
+            detach_inputs,
+            ..tiny_config(true, true).ava
+        };
+        let (model, varmap, inputs, mut state) = trainable_model(6, 40, ava);
+        let opts = ForwardOptions {
+            tau: 1.0,
+            pruning: Pruning::NONE,
+            visual_hidden: false,
+            visual_attention: false,
+            omega_off: false,
+        };
+        let mut loss = Tensor::new(0f32, &Device::Cpu).unwrap();
+        for _ in 0..2 {
+            let out = model.vla().forward(&inputs, &state, &opts).unwrap();
+            loss = (loss + out.omega.unwrap().mean_all().unwrap()).unwrap();
+            state = out.r.unwrap();
         }
+        let value: f32 = loss.to_vec0().unwrap();
+        (value, gradient_norms(&varmap, &loss))
+    };
+    let ((attached, end_to_end), (detached, module_only)) = (omega_loss(false), omega_loss(true));
+    assert_eq!(attached, detached, "the forward values");
+    let outside = |norms: &BTreeMap<String, f32>| -> Vec<String> {
+        norms
+            .iter()
+            .filter(|(name, norm)| !name.starts_with(&format!("{AVA_PREFIX}.")) && **norm > 0.0)
+            .map(|(name, _)| name.clone())
+            .collect()
+    };
+    assert!(
+        outside(&module_only).is_empty(),
+        "{:?}",
+        outside(&module_only)
+    );
+    let reached = outside(&end_to_end);
+    for part in ["vision_backbone", "language_model", STATE_MLP_PREFIX] {
+        assert!(
+            reached.iter().any(|n| n.starts_with(part)),
+            "{part}: {reached:?}"
+        );
     }
-    missing.sort();
-    assert!(missing.is_empty(), "no gradient for: {missing:?}");
+    let ava_params = |norms: &BTreeMap<String, f32>| {
+        norms
+            .iter()
+            .filter(|(name, norm)| name.starts_with(&format!("{AVA_PREFIX}.")) && **norm > 0.0)
+            .count()
+    };
+    assert_eq!(ava_params(&module_only), ava_params(&end_to_end));
 }
 
 #[test]
@@ -704,7 +786,7 @@ fn training_forms_equal_the_inference_kernels_on_the_whole_model() {
     // The same weights as variables (the training path: `ops::kernels`) and as plain
     // tensors (the inference path: candle's fused kernels), two recurrent steps of the
     // full model: actions, omega and the next state r agree to float rounding.
-    let (model, varmap, inputs, zeros) = trainable_model(5, 30);
+    let (model, varmap, inputs, zeros) = trainable_model(5, 30, tiny_config(true, true).ava);
     let frozen = frozen_model(model.config(), &varmap, model.tokenizer());
     let opts = ForwardOptions {
         tau: 0.5,
@@ -1056,6 +1138,83 @@ fn neutral_start_leaves_the_first_step_unmodulated_and_ranked() {
     let survived: Vec<f32> = wb[0].iter().map(|&w| f32::from(w > 0.0)).collect();
     assert_eq!(wa[0], survived);
     assert!(wa[0].contains(&0.0));
+}
+
+/// Sets the AVA modulation gate's parameter a (`ava.gate`) of a model's variables.
+fn set_gate(varmap: &VarMap, a: f32) {
+    let vars = varmap.data().lock().unwrap();
+    let gate = Tensor::new(&[a], &Device::Cpu).unwrap();
+    vars["ava.gate"].set(&gate).unwrap();
+}
+
+/// Purpose: with `ava.gate`, the LLM's attention uses U = 1 + g (omega - 1), g = tanh(a).
+/// At a = 0 (a fresh module) the step is the model without modulation (`omega_off`) while
+/// omega still ranks and is reported; at g = 0.5 the step equals the ungated model of the
+/// same weights whose score config is the gate folded in (U = bias' + rho_0 s_pos' +
+/// rho_1 s_neg' with s' = 1 + g (bias + s - 1), bias' = 0), unpruned and pruned by both
+/// rules, with the same kept tokens.
+#[test]
+fn the_gate_scales_the_modulation_from_neutral() {
+    let mut cfg = tiny_config(true, true);
+    cfg.ava.gate = true;
+    let tok = tokenizer();
+    let (vla, varmap) = init_model(&cfg, &tok, 21, &Device::Cpu).unwrap();
+    let gated = VlaModel::new(cfg.clone(), vla, tok.clone(), Device::Cpu);
+    let obs = [
+        observation(&cfg, 80, "put the red block in the bowl"),
+        observation(&cfg, 81, "open the drawer"),
+    ];
+    let inputs = gated.inputs(&obs).unwrap();
+    let shape = (2, cfg.action_tokens(), cfg.llm.hidden);
+    let r_prev = Tensor::randn(0f32, 1.0, shape, &Device::Cpu).unwrap();
+    let opts = |ratio, rule, omega_off| ForwardOptions {
+        tau: 0.5,
+        pruning: Pruning::new(ratio, rule).unwrap(),
+        visual_hidden: false,
+        visual_attention: false,
+        omega_off,
+    };
+    let run = |m: &VlaModel, o: &ForwardOptions| m.vla().forward(&inputs, &r_prev, o).unwrap();
+
+    let neutral = run(&gated, &opts(0.0, PruneRule::Avavla, false));
+    let off = run(&gated, &opts(0.0, PruneRule::Avavla, true));
+    let diff = max_tensor_diff(&neutral.actions, &off.actions);
+    assert!(diff < 1e-5, "g = 0 against omega off: {diff}");
+    let omega = neutral.omega.unwrap().to_vec2::<f32>().unwrap();
+    assert!(omega.iter().flatten().any(|&w| (w - 1.0).abs() > 1e-3));
+
+    let g = 0.5f64;
+    set_gate(&varmap, g.atanh() as f32);
+    let mut folded_cfg = cfg.clone();
+    folded_cfg.ava.gate = false;
+    let a = &cfg.ava;
+    folded_cfg.ava.s_pos = 1.0 + g * (a.bias + a.s_pos - 1.0);
+    folded_cfg.ava.s_neg = 1.0 + g * (a.bias + a.s_neg - 1.0);
+    folded_cfg.ava.bias = 0.0;
+    let folded = VlaModel::new(
+        folded_cfg.clone(),
+        init_model(&folded_cfg, &tok, 21, &Device::Cpu).unwrap().0,
+        tok,
+        Device::Cpu,
+    );
+    for (ratio, rule) in [
+        (0.0, PruneRule::Avavla),
+        (0.5, PruneRule::Avavla),
+        (0.5, PruneRule::Released),
+    ] {
+        let (x, y) = (
+            run(&gated, &opts(ratio, rule, false)),
+            run(&folded, &opts(ratio, rule, false)),
+        );
+        let diff = max_tensor_diff(&x.actions, &y.actions);
+        assert!(
+            diff < 1e-5,
+            "{ratio} {rule:?}: gated against folded: {diff}"
+        );
+        assert_eq!(x.kept_tokens, y.kept_tokens, "{ratio} {rule:?}");
+        let diff = max_tensor_diff(&x.actions, &neutral.actions);
+        assert!(diff > 1e-4, "{ratio} {rule:?}: g = 0.5 modulates");
+    }
 }
 
 /// Purpose: frames of another size are resized by the model's processor, the same resize

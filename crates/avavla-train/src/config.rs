@@ -69,6 +69,14 @@ pub struct ModelSource {
     /// r^{t-1} is the start state).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub ava_neutral_start: Option<bool>,
+    /// Overrides the model config's `ava.gate` (the LLM uses U = 1 + g (omega - 1), g a
+    /// learned scalar starting at 0).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ava_gate: Option<bool>,
+    /// Overrides the model config's `ava.detach_inputs` (the AVA module's losses train the
+    /// module only).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ava_detach_inputs: Option<bool>,
 }
 
 impl ModelSource {
@@ -89,6 +97,12 @@ impl ModelSource {
         }
         if let Some(v) = self.ava_neutral_start {
             cfg.ava.neutral_start = v;
+        }
+        if let Some(v) = self.ava_gate {
+            cfg.ava.gate = v;
+        }
+        if let Some(v) = self.ava_detach_inputs {
+            cfg.ava.detach_inputs = v;
         }
         if let Some(v) = self.image_size {
             if v == 0 || !v.is_multiple_of(cfg.patch_size) {

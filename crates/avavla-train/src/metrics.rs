@@ -34,6 +34,9 @@ pub struct Metrics {
     /// L_follow^t (`loss` module), mean over the window's steps (when the run trains it).
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub l_follow: Option<f64>,
+    /// g = tanh(a) of the AVA module's modulation gate after the step (with `ava.gate`).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub ava_gate: Option<f64>,
     pub lr: f64,
     pub tau: f64,
     /// Global gradient norm before clipping.
@@ -110,6 +113,7 @@ impl Sums {
             omega_mean: ava.then_some(self.omega_mean / n),
             grounding: self.grounding.map(|g| g / n),
             l_follow: self.l_follow.map(|f| f / n),
+            ava_gate: None,
             lr,
             tau,
             grad_norm: self.grad_norm / n,

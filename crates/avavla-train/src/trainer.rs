@@ -21,7 +21,7 @@ use std::path::{Path, PathBuf};
 use std::time::{Duration, Instant};
 
 use avavla_data::{Dataset, DatasetStatistics};
-use avavla_model::vla::{PruneRule, Pruning};
+use avavla_model::vla::{PruneRule, Pruning, AVA_PREFIX};
 use candle_core::backprop::GradStore;
 use candle_core::{Device, Tensor, Var};
 use indicatif::{ProgressBar, ProgressStyle};
@@ -231,7 +231,8 @@ fn run_steps(
         })?;
         let done = step + 1;
         let rate = 1.0 / step_started.elapsed().as_secs_f64();
-        let step_metrics = sums.metrics(done, lr, tau, run.store.config().use_ava, rate);
+        let mut step_metrics = sums.metrics(done, lr, tau, run.store.config().use_ava, rate);
+        step_metrics.ava_gate = gate_value(&trained)?;
         if let Some(cb) = on_step.as_mut() {
             cb(&step_metrics);
         }
@@ -311,7 +312,8 @@ impl Interval {
     fn take(&mut self, now: &Metrics) -> Metrics {
         let rate = self.sums.n as f64 / self.started.elapsed().as_secs_f64();
         let ava = now.l_omega.is_some();
-        let m = self.sums.metrics(now.step, now.lr, now.tau, ava, rate);
+        let mut m = self.sums.metrics(now.step, now.lr, now.tau, ava, rate);
+        m.ava_gate = now.ava_gate;
         *self = Interval::default();
         m
     }
@@ -437,6 +439,14 @@ struct Trained<'a> {
     grounding: Option<&'a GroundingHead>,
     /// Every trained variable of both, by name.
     vars: &'a BTreeMap<String, Var>,
+}
+
+/// g = tanh(a) of the AVA module's modulation gate, when the model has one.
+fn gate_value(vars: &BTreeMap<String, Var>) -> Result<Option<f64>> {
+    let Some(a) = vars.get(&format!("{AVA_PREFIX}.gate")) else {
+        return Ok(None);
+    };
+    Ok(Some(f64::from(a.as_tensor().tanh()?.to_vec1::<f32>()?[0])))
 }
 
 fn trained_vars(store: &ParamStore, grounding: Option<&GroundingHead>) -> BTreeMap<String, Var> {

@@ -44,6 +44,7 @@ fn full_train_config() -> TrainConfig {
             action_dim: Some(4),
             ava_score_config: Some([1.0, -1.0, 1.0]),
             ava_neutral_start: Some(true),
+            ava_gate: Some(true),
         },
         data: DataConfig {
             features: FeatureMap {
@@ -160,6 +161,7 @@ fn full_model_config() -> VlaConfig {
             rope_theta: a.rope_theta,
             key_position_offset: a.key_position_offset,
             neutral_start: true,
+            gate: true,
         },
         action_head: ActionHeadConfig {
             hidden: d.action_head.hidden,

@@ -290,6 +290,8 @@ fn released_ava(llm: &LlmConfig, opts: &AvaOptions) -> AvaConfig {
         rope_theta: 10000.0,
         key_position_offset: RELEASED_KEY_POSITION_OFFSET,
         neutral_start: false,
+        gate: false,
+        detach_inputs: false,
     }
 }
 

@@ -249,6 +249,13 @@ fn ava_problems(cfg: &VlaConfig, p: &mut Vec<String>) {
             generator::ROPE_ROWS
         ));
     }
+    if a.gate || a.neutral_start {
+        p.push(format!(
+            "ava: gate = {}, neutral_start = {}: avavla's departures; the release's module \
+             modulates by omega at every step",
+            a.gate, a.neutral_start
+        ));
+    }
     if a.state_layer + 2 != cfg.llm.layers {
         p.push(format!(
             "ava.state_layer {}: the release's evaluation reads layer -2 ({} of {})",
