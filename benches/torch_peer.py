@@ -1,7 +1,8 @@
 """PyTorch benchmark peer of avavla's policy step (`avavla bench`).
 
 What it is: the AVA-VLA / OpenVLA-OFT network of a preset, rebuilt in eager PyTorch
-(CPU, float32, random weights from `torch.manual_seed`) with the shapes of the Rust model
+(float32 on the CPU by default, `--device` and `--dtype` for others; random weights
+from `torch.manual_seed`) with the shapes of the Rust model
 in `crates/avavla-model/src/`, read from the same `configs/<preset>.toml`. It exists to
 measure candle-vs-PyTorch speed at identical shapes; it is not a numerical replica (the
 weights are random and differ from the Rust model's), but every matrix product has the
@@ -31,6 +32,8 @@ Run, next to the Rust numbers:
 Options: `--json` prints one JSON object; `--train-iters 0` skips the training row;
 `--sdpa` uses `F.scaled_dot_product_attention` instead of the explicit
 softmax(q k^T / sqrt(d) + bias) v that `ops::attention` runs (same FLOPs counted).
+`--device cuda[:N]` and `--dtype bf16` run the model on a GPU and in bfloat16
+(benches/gpu.sh); the JSON report then has the GPU's peak allocated memory.
 """
 
 import argparse
@@ -90,10 +93,20 @@ def merge_heads(x):
     return x.transpose(1, 2).reshape(b, l, h * d)
 
 
+def real(t):
+    """`t` in the floating-point dtype the model runs in (`--dtype`)."""
+    return t.to(torch.get_default_dtype())
+
+
+def generator(seed):
+    """A seeded generator on the device the model runs on (`--device`)."""
+    return torch.Generator(device=torch.get_default_device()).manual_seed(seed)
+
+
 def rope_tables(positions, head_dim, theta):
     """`ops::rope_tables`: (cos, sin), each (B, L, head_dim / 2), rotate-half convention."""
     inv_freq = theta ** -(torch.arange(0, head_dim, 2, dtype=torch.float64) / head_dim)
-    angles = positions.float()[..., None] * inv_freq.float()
+    angles = real(positions)[..., None] * real(inv_freq)
     return angles.cos(), angles.sin()
 
 
@@ -313,13 +326,13 @@ def sincos_2d(grid, cameras, dim):
     pos = torch.arange(grid, dtype=torch.float64)[:, None] * freq
     one = torch.where(c % 2 == 0, pos.sin(), pos.cos())  # (grid, dim)
     table = (one[:, None, :] + one[None, :, :]).reshape(grid * grid, dim)
-    return table.repeat(cameras, 1).float()
+    return real(table.repeat(cameras, 1))
 
 
 def release_rope(start, length, head_dim, theta):
     """`ava::Rope`: (cos, sin) (L, head_dim), channel c at frequency index c mod head_dim/2."""
     inv_freq = 1.0 / theta ** (torch.arange(0, head_dim, 2) / head_dim)
-    angles = torch.outer(torch.arange(start, start + length).float(), inv_freq.repeat(2))
+    angles = torch.outer(real(torch.arange(start, start + length)), inv_freq.repeat(2))
     return angles.cos(), angles.sin()
 
 
@@ -517,7 +530,7 @@ def random_observation(cfg, gen, batch=1):
 def policy_step(model, obs, r_prev, prune_ratio):
     """`VlaModel::step_batch` for a batch of observations: u8 HWC -> f32 CHW in [0, 1],
     the forward, and the read-back of actions and omega. Returns (r, seq_len)."""
-    pixels = obs["images"].permute(0, 1, 4, 2, 3).float().div(255.0)
+    pixels = real(obs["images"].permute(0, 1, 4, 2, 3)).div(255.0)
     tau = model.cfg["ava"]["tau"]
     actions, omega, r, seq_len = model(
         pixels, obs["proprio"], obs["prompt_ids"], r_prev, tau, prune_ratio
@@ -557,7 +570,7 @@ def bench_rows(preset, iters, batch=1):
     """bench::run: both models built, then rounds of one step per row (the rows take
     turns, so that they share the machine's drift). Returns (rows, parameters, AVA over
     OFT: the median of the rounds' ratios of the unpruned AVA step to the OFT step)."""
-    obs = random_observation(load_config(preset), torch.Generator().manual_seed(0), batch)
+    obs = random_observation(load_config(preset), generator(0), batch)
     models = []
     for ava in (True, False):
         torch.manual_seed(0)
@@ -618,7 +631,7 @@ def train_row(preset, window, batch, detach_after, iters):
     cfg = load_config(preset, use_ava=True, state_init=True)
     model = Vla(cfg).train()
     opt = torch.optim.AdamW(model.parameters(), lr=5e-4, weight_decay=0.01)
-    gen, s, cams = torch.Generator().manual_seed(1), cfg["image_size"], len(cfg["cameras"])
+    gen, s, cams = generator(1), cfg["image_size"], len(cfg["cameras"])
     vocab = cfg["llm"]["vocab_size"]
     steps = [{
         "pixels": torch.rand(batch, cams, 3, s, s, generator=gen),
@@ -659,15 +672,23 @@ def main():
     p.add_argument("--window", type=int, default=6, help="TBPTT window T")
     p.add_argument("--batch", type=int, default=4, help="windows per optimiser step")
     p.add_argument("--detach-after", type=int, default=2, help="TrainConfig::detach_after")
+    p.add_argument("--device", default="cpu", help="where the model runs: cpu, cuda, cuda:N")
+    p.add_argument("--dtype", default="f32", choices=["f32", "bf16"],
+                   help="dtype of the weights and activations")
     args = p.parse_args()
     torch.set_num_threads(args.threads)
     torch.set_num_interop_threads(1)
+    torch.set_default_device(args.device)
+    torch.set_default_dtype({"f32": torch.float32, "bf16": torch.bfloat16}[args.dtype])
     USE_SDPA[0] = args.sdpa
 
     rows, params, ava_over_oft = bench_rows(args.preset, args.iters, args.policy_batch)
     report = {"preset": args.preset, "params": params, "threads": args.threads,
               "torch": torch.__version__, "attention": "sdpa" if args.sdpa else "explicit",
+              "device": args.device, "dtype": args.dtype,
               "ava_over_oft": ava_over_oft, "rows": rows}
+    if args.device.startswith("cuda"):
+        report["gpu_peak_memory_gb"] = torch.cuda.max_memory_allocated() / 1e9
     if args.train_iters > 0:
         report["train"] = train_row(
             args.train_preset, args.window, args.batch, args.detach_after, args.train_iters

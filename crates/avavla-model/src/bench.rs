@@ -88,15 +88,18 @@ pub fn random_observation(cfg: &VlaConfig, seed: u64) -> Observation {
     }
 }
 
-/// GFLOP/s of a plain (m x k) @ (k x n) f32 product, median of `iters`.
+/// GFLOP/s of a plain (m x k) @ (k x n) f32 product, median of `iters` (each timed to
+/// the device's end of the product: a GPU runs it asynchronously).
 pub fn gemm_gflops(m: usize, k: usize, n: usize, iters: usize, dev: &Device) -> Result<f64> {
     let a = Tensor::randn(0f32, 1.0, (m, k), dev)?;
     let b = Tensor::randn(0f32, 1.0, (k, n), dev)?;
     a.matmul(&b)?;
+    dev.synchronize()?;
     let times = (0..iters.max(3))
         .map(|_| {
             let t = Instant::now();
-            a.matmul(&b).map(|_| t.elapsed().as_secs_f64())
+            a.matmul(&b)?;
+            dev.synchronize().map(|_| t.elapsed().as_secs_f64())
         })
         .collect::<candle_core::Result<Vec<_>>>()?;
     Ok(2.0 * (m * k * n) as f64 / median(times) / 1e9)

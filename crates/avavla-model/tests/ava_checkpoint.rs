@@ -12,7 +12,9 @@ mod oft_fixture;
 
 use avavla_model::VlaModel;
 use candle_core::Device;
-use oft_fixture::{assert_plays_episode, ava_checkpoint, ava_fixture, ava_options, AvaStep};
+use oft_fixture::{
+    assert_plays_episode, ava_checkpoint, ava_fixture, ava_options, test_device, AvaStep,
+};
 use serde::Deserialize;
 
 /// The issue asks for 1e-4.
@@ -35,7 +37,7 @@ fn reference() -> Reference {
 fn ava_checkpoint_reproduces_the_reference_episode() {
     let r = reference();
     let dir = ava_checkpoint();
-    let model = VlaModel::load_with(dir.path(), &Device::Cpu, &ava_options()).unwrap();
+    let model = VlaModel::load_with(dir.path(), &test_device(), &ava_options()).unwrap();
     let cfg = model.config();
     assert!(cfg.use_ava && cfg.state_init);
     assert_eq!(
@@ -45,6 +47,12 @@ fn ava_checkpoint_reproduces_the_reference_episode() {
     assert_eq!(cfg.ava.sink_tokens, r.sink_tokens);
     let worst = assert_plays_episode(&model, &r.episode, TOLERANCE);
     eprintln!("worst difference over the episode: {worst:.2e}");
+}
+
+#[test]
+fn candle_ops_reproduce_the_reference_episode() {
+    // The forms every device but the CPU runs (`ops::with_candle_ops`), on the CPU.
+    avavla_model::ops::with_candle_ops(ava_checkpoint_reproduces_the_reference_episode);
 }
 
 fn load_error(dir: &std::path::Path, opts: &avavla_model::hf::HfOptions) -> String {

@@ -20,7 +20,7 @@ use avavla_model::hf::{HfCheckpoint, HfOptions};
 use avavla_model::vit::pixel_mean_std;
 use avavla_model::{EpisodeState, Observation, PolicyProcessor, RgbImage, StepOptions, VlaModel};
 use candle_core::{Device, Tensor};
-use oft_fixture::{copy_fixture, fixture, png};
+use oft_fixture::{copy_fixture, fixture, png, test_device};
 use serde::Deserialize;
 
 /// The issue asks for 1e-4; measured here 2.9e-6. A tighter bound keeps the test able to
@@ -78,7 +78,7 @@ fn load(center_crop: bool, step: Option<u64>) -> VlaModel {
         step,
         ..HfOptions::default()
     };
-    VlaModel::load_with(&fixture(), &Device::Cpu, &opts).unwrap()
+    VlaModel::load_with(&fixture(), &test_device(), &opts).unwrap()
 }
 
 /// The reference's `pixel_values` (12 channels: DINOv2 then SigLIP normalisation, per
@@ -198,6 +198,12 @@ fn oft_checkpoint_reproduces_the_reference_actions() {
         worst = worst.max(d).max(du);
     }
     eprintln!("worst difference over the observations: {worst:.2e}");
+}
+
+#[test]
+fn candle_ops_reproduce_the_reference_actions() {
+    // The forms every device but the CPU runs (`ops::with_candle_ops`), on the CPU.
+    avavla_model::ops::with_candle_ops(oft_checkpoint_reproduces_the_reference_actions);
 }
 
 #[test]

@@ -13,18 +13,14 @@ use avavla_model::checkpoint::{init_model, parameter_shapes, save_checkpoint, va
 use avavla_model::vla::{AVA_PREFIX, STATE_MLP_PREFIX};
 use avavla_model::{PromptTokenizer, VlaConfig};
 use avavla_train::config::OptimizerKind;
-use candle_core::Device;
 use clap::Args;
+
+use crate::device::DeviceArg;
 
 /// The word-level tokenizer of the presets trained from scratch: the simulator's
 /// instruction vocabulary plus the prompt template.
 pub fn default_tokenizer() -> anyhow::Result<PromptTokenizer> {
     Ok(PromptTokenizer::word_level(avavla_sim::vocabulary())?)
-}
-
-/// The device every command computes on: the CPU (a CUDA build chooses its device here).
-pub fn device() -> Device {
-    Device::Cpu
 }
 
 #[derive(Args)]
@@ -88,7 +84,7 @@ pub fn init(args: InitArgs) -> anyhow::Result<()> {
     }
     let out = args.out.expect("clap requires --out without --dry-run");
     let tokenizer = default_tokenizer()?;
-    let (_, varmap) = init_model(&cfg, &tokenizer, args.seed, &device())?;
+    let (_, varmap) = init_model(&cfg, &tokenizer, args.seed, &candle_core::Device::Cpu)?;
     save_checkpoint(&out, &cfg, &varmap_tensors(&varmap), &tokenizer)
         .with_context(|| format!("writing {}", out.display()))?;
     println!("wrote {}", out.display());
@@ -116,6 +112,8 @@ pub struct BenchArgs {
     /// step). Each gets its own random observation and recurrent state.
     #[arg(long, default_value_t = 1)]
     batch: usize,
+    #[command(flatten)]
+    device: DeviceArg,
 }
 
 /// The config and tokenizer `bench` times: a checkpoint's, else the preset's.
@@ -157,7 +155,7 @@ pub fn bench(args: BenchArgs) -> anyhow::Result<()> {
         BenchOptions {
             iters: args.iters,
             batch: args.batch,
-            device: device(),
+            device: args.device.open()?,
         },
         |done| bar.set_position(done as u64),
     )?;
@@ -459,11 +457,13 @@ pub struct EvalArgs {
     open_loop_steps: Option<usize>,
     #[command(flatten)]
     oft: avavla_serve::OftArgs,
+    #[command(flatten)]
+    device: DeviceArg,
 }
 
 pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
     let model =
-        avavla_model::VlaModel::load_with(&args.checkpoint, &device(), &args.oft.options())?;
+        avavla_model::VlaModel::load_with(&args.checkpoint, &args.device.open()?, &args.oft.options())?;
     let stats =
         avavla_eval::checkpoint_statistics_for(&args.checkpoint, args.unnorm_key.as_deref())?;
     let suites = parse_suites(&args.suite)?;
@@ -527,10 +527,12 @@ pub struct QuickstartArgs {
     /// Training seed of every variant (init of the parts the base lacks, window order).
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    #[command(flatten)]
+    device: DeviceArg,
 }
 
 pub fn quickstart(args: QuickstartArgs) -> anyhow::Result<()> {
-    let report = avavla_lab::quickstart::run(&args.out, args.quick, args.seed, &device())?;
+    let report = avavla_lab::quickstart::run(&args.out, args.quick, args.seed, &args.device.open()?)?;
     println!("{}", avavla_lab::report::markdown(&report));
     for path in avavla_lab::quickstart::outputs(&args.out) {
         println!("wrote {}", path.display());
@@ -552,13 +554,15 @@ pub struct TrainArgs {
     /// Continue from the newest checkpoint in --out.
     #[arg(long)]
     resume: bool,
+    #[command(flatten)]
+    device: DeviceArg,
 }
 
 pub fn train(args: TrainArgs) -> anyhow::Result<()> {
     let cfg = avavla_train::TrainConfig::load(&args.config)?;
     let opts = avavla_train::TrainOptions {
         resume: args.resume,
-        device: device(),
+        device: args.device.open()?,
         ..Default::default()
     };
     avavla_train::train(&cfg, &args.data, &args.out, &opts)?;
@@ -593,6 +597,8 @@ pub struct PretrainArgs {
     /// Seed of the init and of the scenes.
     #[arg(long, default_value_t = 0)]
     seed: u64,
+    #[command(flatten)]
+    device: DeviceArg,
 }
 
 pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
@@ -602,7 +608,7 @@ pub fn pretrain(args: PretrainArgs) -> anyhow::Result<()> {
         args.batch,
         args.seed,
         false,
-        &device(),
+        &args.device.open()?,
     )?;
     println!(
         "pretrained the quickstart base on reaching scenes: {} steps x batch {}, L1 {:.4} -> {:.4} \
@@ -668,6 +674,8 @@ pub struct ProbeArgs {
     /// Print one JSON object per read-out instead of a table.
     #[arg(long)]
     json: bool,
+    #[command(flatten)]
+    device: DeviceArg,
 }
 
 pub fn probe(args: ProbeArgs) -> anyhow::Result<()> {
@@ -686,7 +694,7 @@ pub fn probe(args: ProbeArgs) -> anyhow::Result<()> {
         grounding: args.grounding,
         save: args.out.clone(),
         quiet: args.json,
-        device: device(),
+        device: args.device.open()?,
     };
     if !args.json {
         println!(
@@ -724,4 +732,17 @@ pub fn probe(args: ProbeArgs) -> anyhow::Result<()> {
         }
     }
     Ok(())
+}
+
+#[derive(Args)]
+pub struct ServeArgs {
+    #[command(flatten)]
+    opts: avavla_serve::ServeOptions,
+    #[command(flatten)]
+    device: DeviceArg,
+}
+
+pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
+    let device = args.device.open()?;
+    tokio::runtime::Runtime::new()?.block_on(avavla_serve::serve(args.opts, device))
 }

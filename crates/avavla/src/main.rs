@@ -2,6 +2,7 @@
 //! crate that owns the work (model, simulator, data, training, evaluation, serving).
 
 mod commands;
+mod device;
 
 use clap::{Parser, Subcommand};
 
@@ -43,7 +44,7 @@ enum Command {
     /// Demonstrations -> four trained variants -> evaluation -> prune sweep -> report.
     Quickstart(commands::QuickstartArgs),
     /// Serve a checkpoint: openpi-compatible websocket, OFT `POST /act`, /healthz, /metrics.
-    Serve(avavla_serve::ServeOptions),
+    Serve(commands::ServeArgs),
 }
 
 #[derive(Subcommand)]
@@ -113,8 +114,6 @@ fn main() -> anyhow::Result<()> {
         Command::Data(DataCommand::DecodeBench(args)) => commands::decode_bench(args),
         Command::Eval(args) => commands::eval(args),
         Command::Quickstart(args) => commands::quickstart(args),
-        Command::Serve(opts) => {
-            tokio::runtime::Runtime::new()?.block_on(avavla_serve::serve(opts, commands::device()))
-        }
+        Command::Serve(args) => commands::serve(args),
     }
 }

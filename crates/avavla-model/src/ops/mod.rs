@@ -9,8 +9,9 @@
 //! inference and training alike (they are faster than candle's: vectorised `exp`, `erf`
 //! and `tanh`, the bias written into the product); the norms, rope and broadcasts are
 //! candle's fused kernels outside an autodiff graph and kernels of [`kernels`] with a
-//! backward of their own inside one; elsewhere (CUDA) candle's fused kernels, or in a
-//! graph the composite, differentiable forms (`kernels::matmul` says why the linear
+//! backward of their own inside one; elsewhere (CUDA, or another dtype than f32)
+//! candle's fused kernels, or in a graph the composite, differentiable forms
+//! ([`with_candle_ops`] takes those on the CPU too; `kernels::matmul` says why the linear
 //! layer and the scores are single kernels). Every matrix product goes through [`matmul`]
 //! or counts itself, adding its 2*m*n*k FLOPs to a process-wide counter: `bench` reports
 //! FLOPs measured from the shapes actually run (pruned sequences included), not from a
@@ -19,6 +20,7 @@
 use std::cell::Cell;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
+use std::thread::LocalKey;
 
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
@@ -42,7 +44,7 @@ pub fn flops_so_far() -> u64 {
 /// Inside a worker the same loops run in place (or are shared by work stealing). The pool
 /// is per calling thread, with candle's thread count, so that callers stepping side by
 /// side (the quickstart trains a variant per core) do not queue on one global pool. Wrap
-/// whole steps, not single ops.
+/// whole steps, not single ops. Inside [`with_candle_ops`], `f` runs inside it too.
 pub fn on_kernel_pool<T: Send>(f: impl FnOnce() -> T + Send) -> T {
     thread_local! {
         static POOL: Option<rayon::ThreadPool> = rayon::ThreadPoolBuilder::new()
@@ -53,6 +55,11 @@ pub fn on_kernel_pool<T: Send>(f: impl FnOnce() -> T + Send) -> T {
     if rayon::current_thread_index().is_some() {
         return f();
     }
+    let candle_ops = CANDLE_OPS.get();
+    let f = move || match candle_ops {
+        true => with_candle_ops(f),
+        false => f(),
+    };
     POOL.with(|pool| match pool {
         Some(pool) => pool.install(f),
         // No pool could be started (no threads left): run on the calling thread.
@@ -109,6 +116,20 @@ enum Weight {
 
 thread_local! {
     static PACK_WEIGHTS: Cell<bool> = const { Cell::new(false) };
+    static CANDLE_OPS: Cell<bool> = const { Cell::new(false) };
+}
+
+/// Runs `f` with `flag` set on this thread, restoring its value afterwards (also when
+/// `f` panics).
+fn with_flag<T>(flag: &'static LocalKey<Cell<bool>>, f: impl FnOnce() -> T) -> T {
+    struct Restore(&'static LocalKey<Cell<bool>>, bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            self.0.set(self.1);
+        }
+    }
+    let _restore = Restore(flag, flag.replace(true));
+    f()
 }
 
 /// Runs `build` with the linear layers it makes on this thread keeping their weights
@@ -117,14 +138,18 @@ thread_local! {
 /// whose values change in place). Only for models whose weights never change afterwards:
 /// the packed copy does not follow the tensor it was made from.
 pub fn with_packed_weights<T>(build: impl FnOnce() -> T) -> T {
-    struct Restore(bool);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            PACK_WEIGHTS.set(self.0);
-        }
-    }
-    let _restore = Restore(PACK_WEIGHTS.replace(true));
-    build()
+    with_flag(&PACK_WEIGHTS, build)
+}
+
+/// Runs `f` with the ops it calls on this thread taking the forms they take on every
+/// device other than the CPU (CUDA): candle's fused kernels outside an autodiff graph,
+/// its composite, differentiable forms inside one, no packed weights for the layers
+/// built. On the CPU in f32 that is the check that the kernels of [`kernels`] compute
+/// what a CUDA build computes (tests compare the two on the whole model); the choice
+/// itself is made by each op from its tensors' device and dtype. It holds on this thread
+/// and in [`on_kernel_pool`], not on other threads `f` starts.
+pub fn with_candle_ops<T>(f: impl FnOnce() -> T) -> T {
+    with_flag(&CANDLE_OPS, f)
 }
 
 impl Linear {
@@ -582,6 +607,20 @@ mod tests {
             let d = max_abs_diff(a, b);
             assert!(d < tol, "gradient of input {i} differs by {d}");
         }
+    }
+
+    #[test]
+    fn with_candle_ops_holds_in_its_scope_and_the_kernel_pool_only() {
+        let x = Tensor::zeros(4, DType::F32, &Device::Cpu).unwrap();
+        let runs_kernels = || kernels::supported(&[&x]);
+        assert!(runs_kernels());
+        assert!(!with_candle_ops(runs_kernels));
+        assert!(!with_candle_ops(|| on_kernel_pool(runs_kernels)));
+        assert!(with_candle_ops(|| std::thread::scope(|s| s.spawn(runs_kernels).join().unwrap())));
+        let panicked = std::panic::catch_unwind(|| with_candle_ops(|| panic!("inside")));
+        assert!(panicked.is_err());
+        assert!(runs_kernels(), "restored after a panic");
+        assert!(on_kernel_pool(runs_kernels));
     }
 
     #[test]

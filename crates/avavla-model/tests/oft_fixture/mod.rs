@@ -7,6 +7,21 @@ use std::path::{Path, PathBuf};
 
 use avavla_model::RgbImage;
 
+/// The device the reference tests run the model on: `AVAVLA_TEST_DEVICE` (`cpu`, the
+/// default, or `cuda:N` in a build with the `cuda` feature; `benches/gpu.sh` sets it).
+pub fn test_device() -> candle_core::Device {
+    let name = std::env::var("AVAVLA_TEST_DEVICE").unwrap_or_else(|_| "cpu".into());
+    let ordinal = match name.as_str() {
+        "cpu" => return candle_core::Device::Cpu,
+        "cuda" => Some(0),
+        other => other.strip_prefix("cuda:").and_then(|n| n.parse().ok()),
+    };
+    let ordinal = ordinal
+        .unwrap_or_else(|| panic!("AVAVLA_TEST_DEVICE={name:?}: expected cpu, cuda or cuda:N"));
+    candle_core::Device::new_cuda(ordinal)
+        .unwrap_or_else(|e| panic!("AVAVLA_TEST_DEVICE={name:?}: {e}"))
+}
+
 /// The fixture's checkpoint directory.
 pub fn fixture() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures/oft-tiny")

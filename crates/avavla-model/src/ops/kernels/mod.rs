@@ -21,10 +21,13 @@ mod packed;
 pub use matmul::{attention_probs, linear};
 pub use packed::{packed_linear, packs_weights, PackedWeight};
 
-/// Whether the kernels here can run on all of `ts`: f32 tensors on the CPU.
+/// Whether the kernels here run on all of `ts`: f32 tensors on the CPU, unless this
+/// thread is inside [`super::with_candle_ops`].
 pub fn supported(ts: &[&Tensor]) -> bool {
-    ts.iter()
-        .all(|t| t.device().is_cpu() && t.dtype() == DType::F32)
+    !super::CANDLE_OPS.get()
+        && ts
+            .iter()
+            .all(|t| t.device().is_cpu() && t.dtype() == DType::F32)
 }
 
 fn data<'a>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [f32]> {
