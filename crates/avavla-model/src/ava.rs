@@ -19,7 +19,7 @@
 //!    omega^t = bias + rho_0 * s_pos + rho_1 * s_neg (= rho^t . gamma for bias 0), then the
 //!    sink tokens are clamped to omega >= 1.
 
-use candle_core::{Device, Module, Result, Tensor, D};
+use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::VarBuilder;
 
 use crate::config::{AvaConfig, VlaConfig};
@@ -52,14 +52,15 @@ pub fn release_rope_angle(p: usize, c: usize, head_dim: usize, theta: f64) -> f3
 }
 
 impl Rope {
-    fn new(start: usize, len: usize, head_dim: usize, theta: f64, dev: &Device) -> Result<Self> {
+    /// The tables in f32, stored in `dtype` (the module's parameters').
+    fn new(start: usize, len: usize, head_dim: usize, theta: f64, dtype: DType, dev: &Device) -> Result<Self> {
         let angles: Vec<f32> = (start..start + len)
             .flat_map(|p| (0..head_dim).map(move |c| release_rope_angle(p, c, head_dim, theta)))
             .collect();
         let angles = Tensor::from_vec(angles, (len, head_dim), dev)?;
         Ok(Self {
-            cos: angles.cos()?,
-            sin: angles.sin()?,
+            cos: angles.cos()?.to_dtype(dtype)?,
+            sin: angles.sin()?.to_dtype(dtype)?,
         })
     }
 
@@ -194,7 +195,8 @@ impl AvaModule {
             sink[i] = 1.0;
         }
         let block = vb.pp("block");
-        let rope = |start, len| Rope::new(start, len, dp / a.heads, a.rope_theta, &dev);
+        let dtype = vb.dtype();
+        let rope = |start, len| Rope::new(start, len, dp / a.heads, a.rope_theta, dtype, &dev);
         Ok(Self {
             image2embed: SiluMlp::new(vb.pp("image2embed"), (d, a.encoder_hidden, dp), false)?,
             text2embed: SiluMlp::new(vb.pp("text2embed"), (d, a.encoder_hidden, dp), true)?,
@@ -216,10 +218,11 @@ impl AvaModule {
             ffn: SiluMlp::new(block.pp("ffn.proj"), (dp, 2 * dp, dp), false)?,
             head_norm: LayerNorm::new(vb.pp("head.pre_norm"), dp, HEAD_LN_EPS)?,
             head_proj: Linear::new(vb.pp("head.proj"), dp, 2, false)?,
-            pos_embed: sincos_2d(cfg.grid(), cfg.cameras.len(), dp, SinCos::Interleaved, &dev)?,
+            pos_embed: sincos_2d(cfg.grid(), cfg.cameras.len(), dp, SinCos::Interleaved, &dev)?
+                .to_dtype(dtype)?,
             image_rope: rope(0, l_i)?,
             state_rope: rope(l_i + a.key_position_offset, cfg.action_tokens())?,
-            sink_mask: Tensor::from_vec(sink, l_i, &dev)?,
+            sink_mask: Tensor::from_vec(sink, l_i, &dev)?.to_dtype(dtype)?,
             cfg: a.clone(),
             cameras: cfg.cameras.len(),
         })

@@ -1,6 +1,7 @@
 //! `avavla bench`: parameters, sequence length, FLOPs, latency and achieved throughput of
 //! the policy step, for several prune ratios with AVA on, and for the OFT baseline (AVA
-//! and state-init off), next to a plain f32 GEMM as this machine's practical peak.
+//! and state-init off), next to a plain GEMM in the models' dtype as this machine's
+//! practical peak.
 //!
 //! FLOPs are those of the matrix products actually run (counted by `ops::matmul` from the
 //! operand shapes), so pruned rows report the work they really did. Models are randomly
@@ -12,7 +13,7 @@
 
 use std::time::Instant;
 
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use rand::{Rng, SeedableRng};
 use serde::Serialize;
 
@@ -43,6 +44,8 @@ pub struct BenchRow {
 pub struct BenchReport {
     pub preset: String,
     pub params: usize,
+    /// The floating-point type of the models and of the GEMM (`f32`, `bf16`, `f16`).
+    pub dtype: String,
     pub gemm_peak_gflops: f64,
     /// Whether the models kept their linear weights packed for the inference product
     /// (`ops::kernels::PackedWeight`: AVX2 + FMA without AVX-512).
@@ -60,6 +63,8 @@ pub struct BenchOptions {
     pub batch: usize,
     /// Where the models and the GEMM run.
     pub device: Device,
+    /// The floating-point type they run in.
+    pub dtype: DType,
 }
 
 fn median(mut xs: Vec<f64>) -> f64 {
@@ -88,17 +93,22 @@ pub fn random_observation(cfg: &VlaConfig, seed: u64) -> Observation {
     }
 }
 
-/// GFLOP/s of a plain (m x k) @ (k x n) f32 product, median of `iters` (each timed to
-/// the device's end of the product: a GPU runs it asynchronously).
-pub fn gemm_gflops(m: usize, k: usize, n: usize, iters: usize, dev: &Device) -> Result<f64> {
-    let a = Tensor::randn(0f32, 1.0, (m, k), dev)?;
-    let b = Tensor::randn(0f32, 1.0, (k, n), dev)?;
-    a.matmul(&b)?;
+/// GFLOP/s of a plain (m x k) @ (k x n) product in `dtype`, median of `iters` (each timed
+/// to the device's end of the product: a GPU runs it asynchronously).
+pub fn gemm_gflops(
+    (m, k, n): (usize, usize, usize),
+    iters: usize,
+    dev: &Device,
+    dtype: DType,
+) -> Result<f64> {
+    let a = Tensor::randn(0f32, 1.0, (m, k), dev)?.to_dtype(dtype)?;
+    let b = Tensor::randn(0f32, 1.0, (k, n), dev)?.to_dtype(dtype)?;
+    ops::product(&a, &b)?;
     dev.synchronize()?;
     let times = (0..iters.max(3))
         .map(|_| {
             let t = Instant::now();
-            a.matmul(&b)?;
+            ops::product(&a, &b)?;
             dev.synchronize().map(|_| t.elapsed().as_secs_f64())
         })
         .collect::<candle_core::Result<Vec<_>>>()?;
@@ -205,7 +215,13 @@ pub fn run(
         let mut variant = full.clone();
         variant.use_ava = ava;
         variant.state_init = ava;
-        models.push(VlaModel::random(&variant, tokenizer.clone(), 0, dev)?);
+        models.push(VlaModel::random_as(
+            &variant,
+            tokenizer.clone(),
+            0,
+            dev,
+            opts.dtype,
+        )?);
     }
     let (ava, oft) = (&models[0], &models[1]);
     let mut timers = Vec::new();
@@ -229,18 +245,14 @@ pub fn run(
             .collect(),
     );
     let seq_len = rows.iter().map(|r| r.seq_len).max().unwrap_or(0);
-    let gemm_peak_gflops = gemm_gflops(
-        seq_len.max(256),
-        cfg.llm.hidden,
-        cfg.llm.mlp_hidden,
-        10,
-        dev,
-    )?;
+    let shape = (seq_len.max(256), cfg.llm.hidden, cfg.llm.mlp_hidden);
+    let gemm_peak_gflops = gemm_gflops(shape, 10, dev, opts.dtype)?;
     Ok(BenchReport {
         preset: cfg.name.clone(),
         params,
+        dtype: opts.dtype.as_str().to_string(),
         gemm_peak_gflops,
-        packed_weights: ops::kernels::packs_weights() && dev.is_cpu(),
+        packed_weights: ops::kernels::packs_weights() && dev.is_cpu() && opts.dtype == DType::F32,
         ava_over_oft,
         rows,
     })

@@ -212,16 +212,17 @@ pub fn init_model(
 }
 
 /// A model of the same random weights as [`init_model`]'s, as plain tensors that autodiff
-/// does not track ([`SeededInit::plain`]).
+/// does not track ([`SeededInit::plain`]), in `dtype` (rounded from the f32 draws).
 pub fn random_model(
     cfg: &VlaConfig,
     tokenizer: &PromptTokenizer,
     seed: u64,
     dev: &Device,
+    dtype: DType,
 ) -> Result<Vla> {
     check_vocab(cfg, tokenizer)?;
     let backend = Box::new(SeededInit::plain(seed));
-    let vb = VarBuilder::from_backend(backend, DType::F32, dev.clone());
+    let vb = VarBuilder::from_backend(backend, dtype, dev.clone());
     Ok(Vla::new(vb, cfg, special_tokens(tokenizer))?)
 }
 
@@ -379,8 +380,12 @@ fn validate_weights(dir: &Path, cfg: &VlaConfig, file: &MmapedSafetensors) -> Re
     }
 }
 
-/// Loads a checkpoint for inference (parameters memory-mapped, converted to f32).
-pub fn load_checkpoint(dir: &Path, dev: &Device) -> Result<(VlaConfig, Vla, PromptTokenizer)> {
+/// Loads a checkpoint for inference (parameters memory-mapped, converted to `dtype`).
+pub fn load_checkpoint(
+    dir: &Path,
+    dev: &Device,
+    dtype: DType,
+) -> Result<(VlaConfig, Vla, PromptTokenizer)> {
     let (cfg, tokenizer) = read_config_and_tokenizer(dir)?;
     let weights: PathBuf = dir.join(WEIGHTS_FILE);
     if !weights.exists() {
@@ -396,7 +401,7 @@ pub fn load_checkpoint(dir: &Path, dev: &Device) -> Result<(VlaConfig, Vla, Prom
         message: format!("{WEIGHTS_FILE} is not a readable safetensors file: {e}"),
     })?;
     validate_weights(dir, &cfg, &file)?;
-    let vb = VarBuilder::from_backend(Box::new(file), DType::F32, dev.clone());
+    let vb = VarBuilder::from_backend(Box::new(file), dtype, dev.clone());
     let vla = Vla::new(vb, &cfg, special_tokens(&tokenizer))?;
     Ok((cfg, vla, tokenizer))
 }

@@ -101,7 +101,7 @@ impl AttentionProbe {
             .contiguous()?;
         let k = k.detach();
         let scale = 1.0 / (q.dim(3)? as f64).sqrt();
-        let mut scores = (q.matmul(&k.t()?.contiguous()?)? * scale)?;
+        let mut scores = (ops::product(&q, &k.t()?.contiguous()?)? * scale)?;
         if let Some(b) = &self.bias {
             let b = b.narrow(2, self.rows.start, self.rows.len())?;
             scores = scores.broadcast_add(&b)?;
@@ -167,7 +167,8 @@ impl Llm {
         read: Range<usize>,
         probe: Option<&AttentionProbe>,
     ) -> Result<LlmOutput> {
-        let rope = ops::rope_tables(positions, self.cfg.head_dim(), self.cfg.rope_theta)?;
+        let (hd, theta) = (self.cfg.head_dim(), self.cfg.rope_theta);
+        let rope = ops::rope_tables(positions, hd, theta, x.dtype())?;
         let (all, last) = (0..x.dim(1)?, self.layers.len().saturating_sub(1));
         let mut x = x.clone();
         let mut tapped = None;

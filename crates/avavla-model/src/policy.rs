@@ -113,35 +113,56 @@ impl VlaModel {
         }
     }
 
-    /// A randomly initialised model for inference (benchmarks, tests, `init`).
+    /// A randomly initialised model for inference (benchmarks, tests, `init`), in f32.
     pub fn random(
         cfg: &VlaConfig,
         tokenizer: PromptTokenizer,
         seed: u64,
         device: &Device,
     ) -> Result<Self> {
-        let vla =
-            ops::with_packed_weights(|| checkpoint::random_model(cfg, &tokenizer, seed, device))?;
+        Self::random_as(cfg, tokenizer, seed, device, DType::F32)
+    }
+
+    /// [`VlaModel::random`] in `dtype`: the f32 draws, rounded to it.
+    pub fn random_as(
+        cfg: &VlaConfig,
+        tokenizer: PromptTokenizer,
+        seed: u64,
+        device: &Device,
+        dtype: DType,
+    ) -> Result<Self> {
+        check_dtype(dtype)?;
+        let vla = ops::with_packed_weights(|| {
+            checkpoint::random_model(cfg, &tokenizer, seed, device, dtype)
+        })?;
         Ok(Self::new(cfg.clone(), vla, tokenizer, device.clone()))
     }
 
     /// Loads avavla's checkpoint directory, or OpenVLA-OFT's with the default
-    /// [`HfOptions`].
+    /// [`HfOptions`], in f32.
     pub fn load(dir: &Path, device: &Device) -> Result<Self> {
         Self::load_with(dir, device, &HfOptions::default())
     }
 
     /// [`VlaModel::load`]; `hf` applies to an OpenVLA-OFT directory.
     pub fn load_with(dir: &Path, device: &Device, hf: &HfOptions) -> Result<Self> {
+        Self::load_as(dir, device, DType::F32, hf)
+    }
+
+    /// [`VlaModel::load_with`] with the parameters, and so every activation, in `dtype`
+    /// (f32, bf16 or f16): tensors stored in another dtype are converted on load, those
+    /// stored in it (an OpenVLA-OFT release's bf16 shards, loaded in bf16) are not.
+    pub fn load_as(dir: &Path, device: &Device, dtype: DType, hf: &HfOptions) -> Result<Self> {
+        check_dtype(dtype)?;
         if !hf::is_hf_checkpoint(dir) {
             let (cfg, vla, tokenizer) =
-                ops::with_packed_weights(|| checkpoint::load_checkpoint(dir, device))?;
+                ops::with_packed_weights(|| checkpoint::load_checkpoint(dir, device, dtype))?;
             return Ok(Self::new(cfg, vla, tokenizer, device.clone()));
         }
         let ckpt = HfCheckpoint::open(dir, hf)?;
         let (cfg, tokenizer, images) = (ckpt.cfg.clone(), ckpt.tokenizer.clone(), ckpt.images);
         tracing::info!(dir = %dir.display(), step = %ckpt.step, "OpenVLA-OFT checkpoint");
-        let vla = ops::with_packed_weights(|| ckpt.model(device))?;
+        let vla = ops::with_packed_weights(|| ckpt.model(device, dtype))?;
         Ok(Self {
             image_pipeline: Some(images),
             ..Self::new(cfg, vla, tokenizer, device.clone())
@@ -169,6 +190,11 @@ impl VlaModel {
 
     pub fn device(&self) -> &Device {
         &self.device
+    }
+
+    /// The floating-point type of the parameters and activations ([`Vla::dtype`]).
+    pub fn dtype(&self) -> DType {
+        self.vla.dtype()
     }
 
     /// Checks an observation against the config; the error names the camera / field.
@@ -277,7 +303,7 @@ impl VlaModel {
         }
         let inputs = self.inputs(obs)?;
         let (l_a, d) = (self.cfg.action_tokens(), self.cfg.llm.hidden);
-        let zero = Tensor::zeros((l_a, d), DType::F32, &self.device)?;
+        let zero = Tensor::zeros((l_a, d), self.dtype(), &self.device)?;
         let r_prev = states
             .iter()
             .map(|s| s.r.clone().unwrap_or_else(|| zero.clone()))
@@ -294,8 +320,12 @@ impl VlaModel {
                 omega_off: false,
             },
         )?;
-        let actions = fwd.actions.to_vec3::<f32>()?;
-        let rows = |t: &Option<Tensor>| t.as_ref().map(|o| o.to_vec2::<f32>()).transpose();
+        let actions = fwd.actions.to_dtype(DType::F32)?.to_vec3::<f32>()?;
+        let rows = |t: &Option<Tensor>| {
+            t.as_ref()
+                .map(|o| o.to_dtype(DType::F32)?.to_vec2::<f32>())
+                .transpose()
+        };
         let (omega, attention) = (rows(&fwd.omega)?, rows(&fwd.visual_attention)?);
         if let Some(r) = &fwd.r {
             for (i, s) in states.iter_mut().enumerate() {
@@ -327,6 +357,18 @@ impl VlaModel {
             })
             .collect())
     }
+}
+
+/// The floating-point types a model runs in.
+pub const DTYPES: [DType; 3] = [DType::F32, DType::BF16, DType::F16];
+
+fn check_dtype(dtype: DType) -> Result<()> {
+    if DTYPES.contains(&dtype) {
+        return Ok(());
+    }
+    Err(ModelError::Unsupported(format!(
+        "a model runs in f32, bf16 or f16, not {dtype:?}"
+    )))
 }
 
 /// One episode: a model handle plus that episode's recurrent state.

@@ -12,7 +12,7 @@
 //! `shift` (LLM width -> ViT width) of the mean prompt embedding. (OFT+'s wrapper nests
 //! the timm block under `blocks.N.block.`; here the block keeps its plain timm names.)
 
-use candle_core::{DType, Module, Result, Tensor};
+use candle_core::{Module, Result, Tensor};
 use candle_nn::{Init, VarBuilder};
 
 use crate::config::{Gelu, VitConfig, VitKind, VlaConfig};
@@ -191,7 +191,10 @@ impl Vit {
         let (n, c, h, w) = pixels.dims4()?;
         let p = self.patch;
         let (gh, gw) = (h / p, w / p);
+        // Normalised in the pixels' f32, then in the weights' dtype (as OFT's processor
+        // hands a bf16 model its pixel values).
         let x = pixels.broadcast_sub(&self.mean)?.broadcast_div(&self.std)?;
+        let x = x.to_dtype(self.patch_weight.dtype())?;
         // A stride-p convolution with a p x p kernel is a matmul over flattened patches;
         // the matmul form has a backward pass and runs at GEMM speed.
         let x = x
@@ -204,7 +207,7 @@ impl Vit {
         let mut x = match &self.prefix {
             Some(prefix) => {
                 let prefix = prefix.broadcast_as((n, prefix.dim(1)?, self.cfg.hidden))?;
-                Tensor::cat(&[&prefix.to_dtype(DType::F32)?, &x], 1)?
+                Tensor::cat(&[&prefix, &x], 1)?
             }
             None => x,
         };

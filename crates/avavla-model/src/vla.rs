@@ -189,6 +189,8 @@ pub struct Vla {
     /// B: the recurrent-state MLP, r^{t-1} = B(h^{t-1}).
     recurrent_state_mlp: Option<SiluMlp>,
     special: SpecialTokens,
+    /// The floating-point type of the parameters and of every activation (`vb`'s).
+    dtype: DType,
 }
 
 impl Vla {
@@ -227,6 +229,7 @@ impl Vla {
             ava,
             recurrent_state_mlp,
             special,
+            dtype: vb.dtype(),
         })
     }
 
@@ -234,8 +237,16 @@ impl Vla {
         &self.cfg
     }
 
+    /// The floating-point type the network runs in: its parameters', and that of its
+    /// outputs and recurrent state.
+    pub fn dtype(&self) -> DType {
+        self.dtype
+    }
+
     /// One policy step for a batch. `r_prev`: (B, L_A, d) r^{t-1} (zeros at an episode
-    /// start).
+    /// start), taken in [`Self::dtype`]. The inputs' pixels and proprio stay f32 (the
+    /// vision backbone normalises the pixels before it converts them); every output is in
+    /// [`Self::dtype`].
     pub fn forward(
         &self,
         inputs: &StepInputs,
@@ -245,10 +256,11 @@ impl Vla {
         let cfg = &self.cfg;
         let dev = inputs.pixels.device();
         let (l_i, l_a) = (cfg.visual_tokens(), cfg.action_tokens());
+        let r_prev = &r_prev.to_dtype(self.dtype)?;
 
         let prompt = self.llm.embed(&inputs.prompt_ids)?;
         let ls = inputs.prompt_ids.dim(1)?;
-        let prompt_mask = prompt_mask(&inputs.prompt_lens, ls, dev)?;
+        let prompt_mask = prompt_mask(&inputs.prompt_lens, ls, dev)?.to_dtype(self.dtype)?;
         let visual = self.visual_tokens(&inputs.pixels, &prompt, &prompt_mask)?;
         let (omega, omega_logit, kept_tokens) =
             self.score_visual_tokens(&visual, &prompt, &prompt_mask, r_prev, opts)?;
@@ -266,7 +278,9 @@ impl Vla {
         debug_assert_eq!(x.dim(1)?, seq_len);
         let positions = positions(&kept_tokens, &inputs.prompt_lens, &unpruned, dev)?;
         let lens = &inputs.prompt_lens;
-        let bias = attention_bias(kept_omega.as_ref(), lens, &layout, dev)?;
+        let bias = attention_bias(kept_omega.as_ref(), lens, &layout, dev)?
+            .map(|b| b.to_dtype(self.dtype))
+            .transpose()?;
         // The action head and B read the action rows. The visual tokens' outputs are most of
         // the sequence: with them the last layer computes every row.
         let action_rows = layout.action_rows();
@@ -278,7 +292,7 @@ impl Vla {
         let first_read = read.start;
         let probe = opts
             .visual_attention
-            .then(|| attention_probe(lens, &layout, dev))
+            .then(|| attention_probe(lens, &layout, self.dtype, dev))
             .transpose()?;
         let out = self.llm.forward(
             &x,
@@ -335,7 +349,7 @@ impl Vla {
         let start = if opts.omega_off {
             Some(Tensor::ones(
                 (visual.dim(0)?, 1),
-                DType::F32,
+                self.dtype,
                 visual.device(),
             )?)
         } else {
@@ -394,11 +408,12 @@ impl Vla {
             self.cfg.action_tokens(),
         );
         let special = |id: u32| self.special_embedding(id, b, dev);
-        let proprio = self.proprio_projector.forward(proprio)?.unsqueeze(1)?;
+        let proprio = proprio.to_dtype(self.dtype)?;
+        let proprio = self.proprio_projector.forward(&proprio)?.unsqueeze(1)?;
         let placeholders = if self.cfg.state_init {
             r_prev.clone()
         } else {
-            Tensor::zeros((b, l_a, d), DType::F32, dev)?
+            Tensor::zeros((b, l_a, d), self.dtype, dev)?
         };
         Tensor::cat(
             &[
@@ -434,7 +449,7 @@ impl Vla {
             ],
             1,
         )?;
-        let one = Tensor::ones((b, 1), DType::F32, dev)?;
+        let one = Tensor::ones((b, 1), self.dtype, dev)?;
         let mask = Tensor::cat(&[&one, prompt_mask, &one], 1)?;
         Ok((tokens, mask))
     }
@@ -500,7 +515,7 @@ fn at_start_state(r_prev: &Tensor) -> Result<Tensor> {
         .flatten_from(1)?
         .max_keepdim(1)?
         .eq(0f32)?
-        .to_dtype(DType::F32)
+        .to_dtype(r_prev.dtype())
 }
 
 /// omega as the LLM uses it and the visual tokens that stay in the sequence, per item, at
@@ -538,7 +553,8 @@ fn prune(
                     (0..l_i).map(|j| f32::from(u8::from(kept.binary_search(&j).is_ok())))
                 })
                 .collect();
-            let survive = Tensor::from_vec(survive, (b, l_i), out.omega.device())?;
+            let survive = Tensor::from_vec(survive, (b, l_i), out.omega.device())?
+                .to_dtype(out.omega.dtype())?;
             Ok((ava.sink_clamp(&(neutral(&out.unclamped)? * survive)?)?, all))
         }
     }
@@ -552,6 +568,7 @@ fn top_tokens(scores: &Tensor, keep: usize) -> Result<Vec<Vec<usize>>> {
         return Ok(vec![(0..visual_tokens).collect(); scores.dim(0)?]);
     }
     scores
+        .to_dtype(DType::F32)?
         .to_vec2::<f32>()?
         .into_iter()
         .map(|row| {
@@ -631,9 +648,11 @@ impl SequenceLayout {
 fn attention_probe(
     prompt_lens: &[usize],
     layout: &SequenceLayout,
+    dtype: DType,
     dev: &Device,
 ) -> Result<AttentionProbe> {
     let bias = attention_bias(None, prompt_lens, layout, dev)?;
+    let bias = bias.map(|b| b.to_dtype(dtype)).transpose()?;
     Ok(AttentionProbe {
         rows: layout.action_rows(),
         bias,
@@ -664,7 +683,8 @@ fn positions(
 }
 
 /// The additive score bias (B, 1, L, L) shared by all LLM layers for `layout`, or `None`
-/// when there is nothing to add (no AVA, no padding).
+/// when there is nothing to add (no AVA, no padding); in f32 whatever `kept_omega`'s
+/// dtype (the caller converts it to the scores').
 ///
 /// bias_ij = log U_ij + mask_j with U_ij = omega_j for a visual key j != i and 1 otherwise
 /// (the paper's diagonal rule: a token's weight on itself is never modulated), and
@@ -683,6 +703,7 @@ pub fn attention_bias(
     let mut bias = Tensor::zeros((b, seq_len, seq_len), DType::F32, dev)?;
     if let Some(omega) = kept_omega {
         // log omega, floored so that omega = 0 (allowed by some score configs) stays finite.
+        let omega = omega.to_dtype(DType::F32)?;
         let log_w = omega.clamp(1e-12f32, f32::MAX)?.log()?;
         let cols = Tensor::cat(
             &[

@@ -11,7 +11,7 @@
 mod oft_fixture;
 
 use avavla_model::VlaModel;
-use candle_core::Device;
+use candle_core::{DType, Device};
 use oft_fixture::{
     assert_plays_episode, ava_checkpoint, ava_fixture, ava_options, test_device, AvaStep,
 };
@@ -19,6 +19,12 @@ use serde::Deserialize;
 
 /// The issue asks for 1e-4.
 const TOLERANCE: f32 = 1e-4;
+
+/// The model in bf16, the generator included (as the release evaluates it), against the
+/// reference's f32 episode, whose actions reach 2.9 (bf16's spacing there: 1.6e-2):
+/// measured here 5.8e-2 at the first step, 0.23 at the third (the recurrent state carries
+/// the rounding forward; f16 stays within 8.9e-3 over the episode).
+const BF16_TOLERANCE: f32 = 0.3;
 
 #[derive(Deserialize)]
 struct Reference {
@@ -35,9 +41,19 @@ fn reference() -> Reference {
 
 #[test]
 fn ava_checkpoint_reproduces_the_reference_episode() {
+    reproduces_the_reference_episode(DType::F32, TOLERANCE);
+}
+
+#[test]
+fn ava_checkpoint_in_bf16_reproduces_the_reference_episode() {
+    reproduces_the_reference_episode(DType::BF16, BF16_TOLERANCE);
+}
+
+fn reproduces_the_reference_episode(dtype: DType, tolerance: f32) {
     let r = reference();
     let dir = ava_checkpoint();
-    let model = VlaModel::load_with(dir.path(), &test_device(), &ava_options()).unwrap();
+    let model = VlaModel::load_as(dir.path(), &test_device(), dtype, &ava_options()).unwrap();
+    assert_eq!(model.dtype(), dtype);
     let cfg = model.config();
     assert!(cfg.use_ava && cfg.state_init);
     assert_eq!(
@@ -45,7 +61,7 @@ fn ava_checkpoint_reproduces_the_reference_episode() {
         (r.embed_dim, r.embed_dim / 128, r.key_position_offset)
     );
     assert_eq!(cfg.ava.sink_tokens, r.sink_tokens);
-    let worst = assert_plays_episode(&model, &r.episode, TOLERANCE);
+    let worst = assert_plays_episode(&model, &r.episode, tolerance);
     eprintln!("worst difference over the episode: {worst:.2e}");
 }
 

@@ -1,13 +1,14 @@
 //! The CPU's kernels (`ops::kernels`, packed weights) against the forms every other
 //! device runs (`ops::with_candle_ops`: candle's fused and composite ops), on the whole
-//! tiny model: actions, omega, the next state and every parameter's gradient.
+//! tiny model: actions, omega, the next state and every parameter's gradient. And the
+//! model in bf16 and f16 (candle's forms, chosen by the dtype) against the f32 one.
 
 mod common;
 
 use avavla_model::checkpoint::init_model;
 use avavla_model::vla::{ForwardOptions, PruneRule, Pruning, StepInputs};
-use avavla_model::{ops, VlaModel};
-use candle_core::{Device, Tensor, Var};
+use avavla_model::{ops, EpisodeState, StepOptions, StepOutput, VlaModel};
+use candle_core::{DType, Device, Tensor, Var};
 use common::*;
 
 /// Outputs of two recurrent steps (actions, omega, r of each) and the gradient of every
@@ -138,4 +139,72 @@ fn candle_forms_give_the_packed_kernels_actions_and_omega_in_inference() {
         compare("", &kernels, &candle, 1e-4),
         "with_candle_ops changed no op"
     );
+}
+
+/// The actions and omega (one row per camera) of a step, for [`max_abs_diff`].
+fn rows(o: &StepOutput) -> Vec<Vec<f32>> {
+    let omega = o.omega.iter().flatten().map(|g| g.values.clone());
+    o.actions.iter().cloned().chain(omega).collect()
+}
+
+/// Largest |x - y| over the steps' actions and omega, and the largest |x| of the first.
+fn step_differences(a: &[Vec<StepOutput>], b: &[Vec<StepOutput>]) -> (f32, f32) {
+    let (mut worst, mut scale) = (0f32, 0f32);
+    for (x, y) in a.iter().flatten().zip(b.iter().flatten()) {
+        let (x, y) = (rows(x), rows(y));
+        assert_eq!(x.concat().len(), y.concat().len());
+        assert!(y.concat().iter().all(|v| v.is_finite()), "a value is not finite");
+        worst = worst.max(max_abs_diff(&x, &y));
+        scale = x.concat().iter().fold(scale, |m, v| m.max(v.abs()));
+    }
+    (worst, scale)
+}
+
+/// Three recurrent steps of two episodes through the policy step (what eval and serve
+/// run), unpruned: pruning keeps the tokens of highest omega, which rounding can reorder.
+fn policy_steps(model: &VlaModel) -> Vec<Vec<StepOutput>> {
+    let obs: Vec<_> = (0..2)
+        .map(|i| observation(model.config(), 40 + i, "put the red block in the bowl"))
+        .collect();
+    let mut states = vec![EpisodeState::default(); 2];
+    (0..3)
+        .map(|_| model.step_batch(&obs, &mut states, &StepOptions::default()).unwrap())
+        .collect()
+}
+
+/// The model in `dtype` (its f32 random weights rounded to it) against the same model in
+/// f32: actions and omega within `tolerance` times max(1, their largest |value|).
+fn follows_f32(dtype: DType, tolerance: f32) {
+    let (cfg, tok) = (tiny_with_film(), tokenizer());
+    let f32_model = build(&cfg, 11);
+    let model = VlaModel::random_as(&cfg, tok, 11, &Device::Cpu, dtype).unwrap();
+    assert_eq!(model.dtype(), dtype);
+    let (d, scale) = step_differences(&policy_steps(&f32_model), &policy_steps(&model));
+    eprintln!("{dtype:?}: worst difference from f32 {d:.2e} (largest |value| {scale:.2})");
+    assert!(
+        d <= tolerance * scale.max(1.0),
+        "{dtype:?}: actions or omega differ from f32 by {d} (largest |value| {scale})"
+    );
+    assert!(d > 0.0, "{dtype:?} gave f32's values to the bit: it did not run in {dtype:?}");
+}
+
+#[test]
+fn a_bf16_model_steps_as_the_f32_one_within_bf16_rounding() {
+    // bf16 keeps 8 significant bits (relative rounding 2^-9 = 2.0e-3): measured 2.8e-2
+    // at a largest |value| of 1.8 (the tiny model's random weights, three steps).
+    follows_f32(DType::BF16, 3e-2);
+}
+
+#[test]
+fn an_f16_model_steps_as_the_f32_one_within_f16_rounding() {
+    // f16 keeps 11 (2^-12 = 2.4e-4): measured 4.3e-3 there.
+    follows_f32(DType::F16, 5e-3);
+}
+
+#[test]
+fn other_dtypes_are_refused_by_name() {
+    let err = VlaModel::random_as(&tiny_with_film(), tokenizer(), 0, &Device::Cpu, DType::F64)
+        .unwrap_err()
+        .to_string();
+    assert!(err.contains("a model runs in f32, bf16 or f16, not F64"), "{err}");
 }

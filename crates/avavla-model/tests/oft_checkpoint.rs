@@ -19,13 +19,17 @@ use avavla_model::hf::weights::Step;
 use avavla_model::hf::{HfCheckpoint, HfOptions};
 use avavla_model::vit::pixel_mean_std;
 use avavla_model::{EpisodeState, Observation, PolicyProcessor, RgbImage, StepOptions, VlaModel};
-use candle_core::{Device, Tensor};
+use candle_core::{DType, Device, Tensor};
 use oft_fixture::{copy_fixture, fixture, png, test_device};
 use serde::Deserialize;
 
 /// The issue asks for 1e-4; measured here 2.9e-6. A tighter bound keeps the test able to
 /// fail on small mistakes: with SigLIP's GELU in its tanh form the actions differ by 8.8e-5.
 const TOLERANCE: f32 = 2e-5;
+
+/// The model in bf16 (weights and activations) against the reference's f32 actions, whose
+/// values reach 2.9 (bf16's spacing there: 2^-6 = 1.6e-2): measured here 6.1e-2.
+const BF16_TOLERANCE: f32 = 0.1;
 
 fn corrupt(name: &str) -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR"))
@@ -73,12 +77,16 @@ fn max_diff(a: &[Vec<f32>], b: &[Vec<f32>]) -> f32 {
 }
 
 fn load(center_crop: bool, step: Option<u64>) -> VlaModel {
+    load_as(center_crop, step, DType::F32)
+}
+
+fn load_as(center_crop: bool, step: Option<u64>, dtype: DType) -> VlaModel {
     let opts = HfOptions {
         center_crop,
         step,
         ..HfOptions::default()
     };
-    VlaModel::load_with(&fixture(), &test_device(), &opts).unwrap()
+    VlaModel::load_as(&fixture(), &test_device(), dtype, &opts).unwrap()
 }
 
 /// The reference's `pixel_values` (12 channels: DINOv2 then SigLIP normalisation, per
@@ -114,13 +122,22 @@ fn observation(i: usize, state: Vec<f32>, instruction: &str) -> Observation {
 
 #[test]
 fn oft_checkpoint_reproduces_the_reference_actions() {
+    reproduces_the_reference_actions(DType::F32, TOLERANCE);
+}
+
+#[test]
+fn oft_checkpoint_in_bf16_reproduces_the_reference_actions() {
+    reproduces_the_reference_actions(DType::BF16, BF16_TOLERANCE);
+}
+
+fn reproduces_the_reference_actions(dtype: DType, tolerance: f32) {
     let r = reference();
     let stats = DatasetStatistics::load(fixture().join("dataset_statistics.json")).unwrap();
     let stats = stats.get(&r.unnorm_key).unwrap();
     let reference_pixels =
         candle_core::safetensors::load(fixture().join("reference.safetensors"), &Device::Cpu)
             .unwrap();
-    let models = [load(false, None), load(true, None)];
+    let models = [load_as(false, None, dtype), load_as(true, None, dtype)];
     let step = r.newest_step.to_string();
     let mut worst = 0.0f32;
     for (i, o) in r.observations.iter().enumerate() {
@@ -192,7 +209,7 @@ fn oft_checkpoint_reproduces_the_reference_actions() {
         let du = max_diff(&actions, &want.actions);
         eprintln!("obs {i}: max |a - a_ref| normalised {d:.2e}, robot units {du:.2e}");
         assert!(
-            d < TOLERANCE && du < TOLERANCE,
+            d < tolerance && du < tolerance,
             "obs {i}: actions differ from the reference by {d} (normalised), {du} (robot units)"
         );
         worst = worst.max(d).max(du);

@@ -4,8 +4,9 @@
 //! - `config.json` (prismatic's `OpenVLAConfig`) and `preprocessor_config.json` -> a
 //!   [`VlaConfig`] ([`config`]);
 //! - the merged model, `model.safetensors` or `model-0000k-of-0000n.safetensors` with
-//!   `model.safetensors.index.json`, usually bf16 (converted to f32 on load), and the
-//!   separate `action_head--{step}_checkpoint.pt` / `proprio_projector--{step}_checkpoint.pt`
+//!   `model.safetensors.index.json`, usually bf16 (converted on load to the dtype the model
+//!   runs in, f32 unless asked, kept in bf16), and the separate
+//!   `action_head--{step}_checkpoint.pt` / `proprio_projector--{step}_checkpoint.pt`
 //!   ([`weights`], read by [`pickle`] without running pickle code), the newest step unless
 //!   [`HfOptions::step`] says otherwise;
 //! - the Llama `tokenizer.json` as shipped, with the prompt conventions of OFT's
@@ -134,10 +135,11 @@ impl HfCheckpoint {
         })
     }
 
-    /// The network for inference, its parameters converted to f32 on `dev`.
-    pub fn model(self, dev: &Device) -> Result<Vla> {
+    /// The network for inference, its parameters in `dtype` on `dev` (converted where
+    /// stored in another: a release's bf16 shards stay bf16 in bf16).
+    pub fn model(self, dev: &Device, dtype: DType) -> Result<Vla> {
         let special = special_tokens(&self.tokenizer);
-        let vb = VarBuilder::from_backend(Box::new(self.weights), DType::F32, dev.clone());
+        let vb = VarBuilder::from_backend(Box::new(self.weights), dtype, dev.clone());
         Ok(Vla::new(vb, &self.cfg, special)?)
     }
 

@@ -69,9 +69,20 @@ pub fn on_kernel_pool<T: Send>(f: impl FnOnce() -> T + Send) -> T {
 
 /// Batched matrix product `a @ b` over matching (or broadcast) leading dimensions.
 pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
-    let out = a.broadcast_matmul(b)?;
+    let out = product(a, b)?;
     count_flops(out.elem_count(), a.dim(D::Minus1)?);
     Ok(out)
+}
+
+/// `a @ b` (broadcast), not counted. candle's CPU matmul has no bf16 (its `gemm` takes
+/// f16, f32 and f64): on the CPU a bf16 product is taken of the bf16 values in f32 and
+/// rounded back to bf16 once, what a bf16 GEMM accumulating in f32 (cuBLAS's) computes.
+pub(crate) fn product(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if a.device().is_cpu() && a.dtype() == DType::BF16 {
+        let (a, b) = (a.to_dtype(DType::F32)?, b.to_dtype(DType::F32)?);
+        return a.broadcast_matmul(&b)?.to_dtype(DType::BF16);
+    }
+    a.broadcast_matmul(b)
 }
 
 /// Adds the 2 * outputs * k FLOPs of a matrix product to [`flops_so_far`].
@@ -349,10 +360,13 @@ fn differentiable(x: &Tensor, weight: &Tensor) -> bool {
     x.track_op() || weight.track_op()
 }
 
-/// Softmax over the last dimension.
+/// Softmax over the last dimension. In bf16 or f16 on the CPU it runs in f32, rounded
+/// once: candle's CPU softmax sums in the tensor's own dtype, its CUDA kernel in f32.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
     if kernels::supported(&[x]) {
         kernels::softmax_last_dim(x)
+    } else if x.device().is_cpu() && matches!(x.dtype(), DType::BF16 | DType::F16) {
+        softmax_last_dim(&x.to_dtype(DType::F32)?)?.to_dtype(x.dtype())
     } else if !x.track_op() {
         candle_nn::ops::softmax_last_dim(x)
     } else {
@@ -413,8 +427,14 @@ pub fn broadcast_mul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
 /// Rotary position tables for arbitrary (per-sequence) positions.
 ///
 /// `positions`: (B, L) u32. Returns `(cos, sin)` each (B, L, head_dim / 2), the
-/// non-interleaved ("rotate half") convention of HF Llama / Qwen2.
-pub fn rope_tables(positions: &Tensor, head_dim: usize, theta: f64) -> Result<(Tensor, Tensor)> {
+/// non-interleaved ("rotate half") convention of HF Llama / Qwen2, computed in f32 and
+/// stored in `dtype` (the queries' and keys').
+pub fn rope_tables(
+    positions: &Tensor,
+    head_dim: usize,
+    theta: f64,
+    dtype: DType,
+) -> Result<(Tensor, Tensor)> {
     let half = head_dim / 2;
     let inv_freq: Vec<f32> = (0..half)
         .map(|i| (1.0 / theta.powf(2.0 * i as f64 / head_dim as f64)) as f32)
@@ -422,7 +442,7 @@ pub fn rope_tables(positions: &Tensor, head_dim: usize, theta: f64) -> Result<(T
     let inv_freq = Tensor::from_vec(inv_freq, (1, 1, half), positions.device())?;
     let pos = positions.to_dtype(DType::F32)?.unsqueeze(2)?;
     let angles = pos.broadcast_mul(&inv_freq)?;
-    Ok((angles.cos()?, angles.sin()?))
+    Ok((angles.cos()?.to_dtype(dtype)?, angles.sin()?.to_dtype(dtype)?))
 }
 
 /// Applies rotary embeddings to `x` (B, H, L, head_dim) with tables from [`rope_tables`].
@@ -683,7 +703,7 @@ mod tests {
     #[test]
     fn rope_matches_the_composite() {
         let pos = Tensor::new(&[[0u32, 3, 1, 7, 2], [5, 5, 6, 0, 9]], &Device::Cpu).unwrap();
-        let (cos, sin) = rope_tables(&pos, 8, 10000.0).unwrap();
+        let (cos, sin) = rope_tables(&pos, 8, 10000.0, DType::F32).unwrap();
         check(
             &[var(&[2, 3, 5, 8], 5)],
             |t| kernels::rope(t[0], &cos, &sin),
@@ -854,7 +874,7 @@ mod tests {
             eps: 1e-5,
         };
         let pos = Tensor::new(&[[0u32, 3, 1, 7, 2], [5, 5, 6, 0, 9]], &Device::Cpu).unwrap();
-        let (cos, sin) = rope_tables(&pos, 8, 10000.0).unwrap();
+        let (cos, sin) = rope_tables(&pos, 8, 10000.0, DType::F32).unwrap();
         let pairs = [
             (rms.forward(xt).unwrap(), rms.forward(&xd).unwrap()),
             (ln.forward(xt).unwrap(), ln.forward(&xd).unwrap()),

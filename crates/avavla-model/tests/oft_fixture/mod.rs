@@ -167,7 +167,9 @@ pub fn assert_plays_episode(
             .collect();
         let mut actions = out.actions.clone();
         processor.actions(&mut actions).unwrap();
-        let next = state.recurrent_state().unwrap().to_vec2::<f32>().unwrap();
+        let next = state.recurrent_state().unwrap();
+        let next = next.to_dtype(candle_core::DType::F32).unwrap();
+        let next = next.to_vec2::<f32>().unwrap();
         let diffs = [
             ("omega", max_diff(&omega, &s.omega)),
             (
