@@ -53,7 +53,14 @@ pub fn release_rope_angle(p: usize, c: usize, head_dim: usize, theta: f64) -> f3
 
 impl Rope {
     /// The tables in f32, stored in `dtype` (the module's parameters').
-    fn new(start: usize, len: usize, head_dim: usize, theta: f64, dtype: DType, dev: &Device) -> Result<Self> {
+    fn new(
+        start: usize,
+        len: usize,
+        head_dim: usize,
+        theta: f64,
+        dtype: DType,
+        dev: &Device,
+    ) -> Result<Self> {
         let angles: Vec<f32> = (start..start + len)
             .flat_map(|p| (0..head_dim).map(move |c| release_rope_angle(p, c, head_dim, theta)))
             .collect();

@@ -45,7 +45,13 @@ fn compare(what: &str, a: &[(String, Tensor)], b: &[(String, Tensor)], tol: f32)
     let mut any_differs = false;
     for ((name, x), (name_b, y)) in a.iter().zip(b) {
         assert_eq!(name, name_b);
-        let scale = x.abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+        let scale = x
+            .abs()
+            .unwrap()
+            .max_all()
+            .unwrap()
+            .to_scalar::<f32>()
+            .unwrap();
         let d = max_tensor_diff(x, y);
         assert!(
             d <= tol * scale.max(1.0),
@@ -111,7 +117,10 @@ fn candle_forms_give_the_kernels_actions_omega_and_gradients_in_training() {
     let outputs_differ = compare("", &kernels.outputs, &candle.outputs, 1e-4);
     let grads_differ = compare("gradient of", &kernels.grads, &candle.grads, 1e-3);
     // Bit-equal everywhere would mean both runs took the same path.
-    assert!(outputs_differ || grads_differ, "with_candle_ops changed no op");
+    assert!(
+        outputs_differ || grads_differ,
+        "with_candle_ops changed no op"
+    );
 }
 
 #[test]
@@ -153,7 +162,10 @@ fn step_differences(a: &[Vec<StepOutput>], b: &[Vec<StepOutput>]) -> (f32, f32) 
     for (x, y) in a.iter().flatten().zip(b.iter().flatten()) {
         let (x, y) = (rows(x), rows(y));
         assert_eq!(x.concat().len(), y.concat().len());
-        assert!(y.concat().iter().all(|v| v.is_finite()), "a value is not finite");
+        assert!(
+            y.concat().iter().all(|v| v.is_finite()),
+            "a value is not finite"
+        );
         worst = worst.max(max_abs_diff(&x, &y));
         scale = x.concat().iter().fold(scale, |m, v| m.max(v.abs()));
     }
@@ -168,7 +180,11 @@ fn policy_steps(model: &VlaModel) -> Vec<Vec<StepOutput>> {
         .collect();
     let mut states = vec![EpisodeState::default(); 2];
     (0..3)
-        .map(|_| model.step_batch(&obs, &mut states, &StepOptions::default()).unwrap())
+        .map(|_| {
+            model
+                .step_batch(&obs, &mut states, &StepOptions::default())
+                .unwrap()
+        })
         .collect()
 }
 
@@ -185,7 +201,10 @@ fn follows_f32(dtype: DType, tolerance: f32) {
         d <= tolerance * scale.max(1.0),
         "{dtype:?}: actions or omega differ from f32 by {d} (largest |value| {scale})"
     );
-    assert!(d > 0.0, "{dtype:?} gave f32's values to the bit: it did not run in {dtype:?}");
+    assert!(
+        d > 0.0,
+        "{dtype:?} gave f32's values to the bit: it did not run in {dtype:?}"
+    );
 }
 
 #[test]
@@ -206,5 +225,8 @@ fn other_dtypes_are_refused_by_name() {
     let err = VlaModel::random_as(&tiny_with_film(), tokenizer(), 0, &Device::Cpu, DType::F64)
         .unwrap_err()
         .to_string();
-    assert!(err.contains("a model runs in f32, bf16 or f16, not F64"), "{err}");
+    assert!(
+        err.contains("a model runs in f32, bf16 or f16, not F64"),
+        "{err}"
+    );
 }

@@ -31,14 +31,14 @@ use anyhow::Context;
 use avavla_data::{DatasetStatistics, UnnormStatistics, STATISTICS_FILE};
 use avavla_model::hf::HfOptions;
 use avavla_model::VlaModel;
-use candle_core::Device;
+use candle_core::{DType, Device};
 
 pub use error::{RequestError, ServeError};
 pub use observation::ObservationMapping;
 pub use options::{OftArgs, ServeOptions, ServerConfig};
 pub use server::{Server, ShutdownHandle};
 
-/// Loads a checkpoint directory onto `device` and its statistics when present (see
+/// Loads a checkpoint directory onto `device` in f32 and its statistics when present (see
 /// [`DatasetStatistics::for_checkpoint`]; none is logged as a warning: actions are then
 /// served normalised).
 pub fn load_checkpoint(
@@ -46,20 +46,23 @@ pub fn load_checkpoint(
     unnorm_key: Option<&str>,
     device: &Device,
 ) -> Result<(Arc<VlaModel>, Option<UnnormStatistics>), ServeError> {
-    load_checkpoint_with(dir, unnorm_key, device, &HfOptions::default())
+    load_checkpoint_with(dir, unnorm_key, device, DType::F32, &HfOptions::default())
 }
 
-/// [`load_checkpoint`]; `hf` applies to an OpenVLA-OFT directory.
+/// [`load_checkpoint`], the model in `dtype` ([`VlaModel::load_as`]); `hf` applies to an
+/// OpenVLA-OFT directory.
 pub fn load_checkpoint_with(
     dir: &Path,
     unnorm_key: Option<&str>,
     device: &Device,
+    dtype: DType,
     hf: &HfOptions,
 ) -> Result<(Arc<VlaModel>, Option<UnnormStatistics>), ServeError> {
-    let model = VlaModel::load_with(dir, device, hf).map_err(|source| ServeError::Checkpoint {
-        dir: dir.to_path_buf(),
-        source: Box::new(source),
-    })?;
+    let model =
+        VlaModel::load_as(dir, device, dtype, hf).map_err(|source| ServeError::Checkpoint {
+            dir: dir.to_path_buf(),
+            source: Box::new(source),
+        })?;
     let found =
         DatasetStatistics::for_checkpoint(dir).map_err(|source| ServeError::Statistics {
             path: dir.join(STATISTICS_FILE),
@@ -115,16 +118,18 @@ pub async fn shutdown_signal() {
     }
 }
 
-/// `avavla serve`: loads `opts.checkpoint` onto `device`, listens on `opts.host:opts.port`
-/// and serves until SIGINT / SIGTERM, finishing the requests in flight.
-pub async fn serve(opts: ServeOptions, device: Device) -> anyhow::Result<()> {
-    serve_until(opts, device, shutdown_signal()).await
+/// `avavla serve`: loads `opts.checkpoint` onto `device` in `dtype`, listens on
+/// `opts.host:opts.port` and serves until SIGINT / SIGTERM, finishing the requests in
+/// flight.
+pub async fn serve(opts: ServeOptions, device: Device, dtype: DType) -> anyhow::Result<()> {
+    serve_until(opts, device, dtype, shutdown_signal()).await
 }
 
 /// [`serve`] with the stop condition given by the caller instead of the signals.
 pub async fn serve_until(
     opts: ServeOptions,
     device: Device,
+    dtype: DType,
     stop: impl std::future::Future<Output = ()> + Send + 'static,
 ) -> anyhow::Result<()> {
     let config = opts.server_config()?;
@@ -133,7 +138,7 @@ pub async fn serve_until(
     let key = opts.unnorm_key.clone();
     let hf = opts.oft.options();
     let (model, stats) = tokio::task::spawn_blocking(move || {
-        load_checkpoint_with(&dir, key.as_deref(), &device, &hf)
+        load_checkpoint_with(&dir, key.as_deref(), &device, dtype, &hf)
     })
     .await
     .context("checkpoint loading task failed")??;

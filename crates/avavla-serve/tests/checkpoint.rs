@@ -10,7 +10,7 @@ use avavla_data::{DatasetStatistics, STATISTICS_FILE};
 use avavla_model::checkpoint::{init_model, save_checkpoint, varmap_tensors};
 use avavla_model::{PromptTokenizer, VlaConfig};
 use avavla_serve::{load_checkpoint, serve_until, ServeError, ServeOptions, ServerConfig};
-use candle_core::Device;
+use candle_core::{DType, Device};
 use common::*;
 
 fn write_checkpoint(dir: &std::path::Path, keys: &[&str]) {
@@ -62,7 +62,7 @@ async fn serves_a_checkpoint_directory() {
         server: ServerConfig::default(),
     };
     let stop = tokio::time::sleep(std::time::Duration::from_millis(200));
-    tokio::time::timeout(TIMEOUT, serve_until(opts, Device::Cpu, stop))
+    tokio::time::timeout(TIMEOUT, serve_until(opts, Device::Cpu, DType::F32, stop))
         .await
         .unwrap()
         .unwrap();

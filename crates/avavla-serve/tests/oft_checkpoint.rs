@@ -9,7 +9,7 @@ use std::path::PathBuf;
 
 use avavla_model::hf::HfOptions;
 use avavla_serve::{load_checkpoint_with, ServerConfig};
-use candle_core::Device;
+use candle_core::{DType, Device};
 use common::*;
 
 fn fixture() -> PathBuf {
@@ -41,7 +41,8 @@ async fn serves_the_reference_actions_of_an_oft_checkpoint() {
             center_crop,
             ..HfOptions::default()
         };
-        let (model, stats) = load_checkpoint_with(&fixture(), None, &Device::Cpu, &opts).unwrap();
+        let (model, stats) =
+            load_checkpoint_with(&fixture(), None, &Device::Cpu, DType::F32, &opts).unwrap();
         assert!(stats.is_some(), "dataset_statistics.json is read");
         let srv = TestServer::start(model, stats, ServerConfig::default()).await;
         let (mut ws, _) = connect(&srv.url()).await;
@@ -90,7 +91,8 @@ async fn serves_the_reference_episode_of_an_ava_checkpoint() {
         },
         ..HfOptions::default()
     };
-    let (model, stats) = load_checkpoint_with(dir.path(), None, &Device::Cpu, &opts).unwrap();
+    let (model, stats) =
+        load_checkpoint_with(dir.path(), None, &Device::Cpu, DType::F32, &opts).unwrap();
     assert!(model.config().use_ava && model.config().state_init);
     let srv = TestServer::start(model, stats, ServerConfig::default()).await;
     let (mut ws, _) = connect(&srv.url()).await;

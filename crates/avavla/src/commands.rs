@@ -15,7 +15,7 @@ use avavla_model::{PromptTokenizer, VlaConfig};
 use avavla_train::config::OptimizerKind;
 use clap::Args;
 
-use crate::device::DeviceArg;
+use crate::device::{DeviceArg, DtypeArg};
 
 /// The word-level tokenizer of the presets trained from scratch: the simulator's
 /// instruction vocabulary plus the prompt template.
@@ -114,6 +114,8 @@ pub struct BenchArgs {
     batch: usize,
     #[command(flatten)]
     device: DeviceArg,
+    #[command(flatten)]
+    dtype: DtypeArg,
 }
 
 /// The config and tokenizer `bench` times: a checkpoint's, else the preset's.
@@ -156,6 +158,7 @@ pub fn bench(args: BenchArgs) -> anyhow::Result<()> {
             iters: args.iters,
             batch: args.batch,
             device: args.device.open()?,
+            dtype: args.dtype.get(),
         },
         |done| bar.set_position(done as u64),
     )?;
@@ -175,10 +178,11 @@ pub fn bench(args: BenchArgs) -> anyhow::Result<()> {
     } else {
         println!(
             "parameters {} ({}); AVA over OFT {:.3}x (the rows took turns, one step each); \
-             f32 GEMM peak {:.1} GFLOP/s; linear weights {}",
+             {} GEMM peak {:.1} GFLOP/s; linear weights {}",
             human(report.params),
             report.params,
             report.ava_over_oft,
+            report.dtype,
             report.gemm_peak_gflops,
             match report.packed_weights {
                 true => "packed once (AVX2 + FMA)",
@@ -459,11 +463,17 @@ pub struct EvalArgs {
     oft: avavla_serve::OftArgs,
     #[command(flatten)]
     device: DeviceArg,
+    #[command(flatten)]
+    dtype: DtypeArg,
 }
 
 pub fn eval(args: EvalArgs) -> anyhow::Result<()> {
-    let model =
-        avavla_model::VlaModel::load_with(&args.checkpoint, &args.device.open()?, &args.oft.options())?;
+    let model = avavla_model::VlaModel::load_as(
+        &args.checkpoint,
+        &args.device.open()?,
+        args.dtype.get(),
+        &args.oft.options(),
+    )?;
     let stats =
         avavla_eval::checkpoint_statistics_for(&args.checkpoint, args.unnorm_key.as_deref())?;
     let suites = parse_suites(&args.suite)?;
@@ -532,7 +542,8 @@ pub struct QuickstartArgs {
 }
 
 pub fn quickstart(args: QuickstartArgs) -> anyhow::Result<()> {
-    let report = avavla_lab::quickstart::run(&args.out, args.quick, args.seed, &args.device.open()?)?;
+    let report =
+        avavla_lab::quickstart::run(&args.out, args.quick, args.seed, &args.device.open()?)?;
     println!("{}", avavla_lab::report::markdown(&report));
     for path in avavla_lab::quickstart::outputs(&args.out) {
         println!("wrote {}", path.display());
@@ -740,9 +751,12 @@ pub struct ServeArgs {
     opts: avavla_serve::ServeOptions,
     #[command(flatten)]
     device: DeviceArg,
+    #[command(flatten)]
+    dtype: DtypeArg,
 }
 
 pub fn serve(args: ServeArgs) -> anyhow::Result<()> {
     let device = args.device.open()?;
-    tokio::runtime::Runtime::new()?.block_on(avavla_serve::serve(args.opts, device))
+    let serve = avavla_serve::serve(args.opts, device, args.dtype.get());
+    tokio::runtime::Runtime::new()?.block_on(serve)
 }

@@ -1,9 +1,10 @@
-//! `--device cpu|cuda[:N]`: the device a command runs its model on.
+//! `--device cpu|cuda[:N]`: the device a command runs its model on; `--dtype
+//! f32|bf16|f16`: the floating-point type it runs in.
 
 use std::fmt;
 use std::str::FromStr;
 
-use candle_core::Device;
+use candle_core::{DType, Device};
 use clap::Args;
 
 /// A device as the command line names it.
@@ -23,7 +24,9 @@ impl FromStr for DeviceChoice {
             "cuda" => Ok(Self::Cuda(0)),
             _ => match s.strip_prefix("cuda:") {
                 Some(n) => n.parse().map(Self::Cuda).map_err(|_| {
-                    format!("{s:?}: the GPU ordinal {n:?} is not a whole number (cuda:0, cuda:1, ...)")
+                    format!(
+                        "{s:?}: the GPU ordinal {n:?} is not a whole number (cuda:0, cuda:1, ...)"
+                    )
                 }),
                 None => Err(format!("{s:?}: expected cpu, cuda or cuda:N")),
             },
@@ -49,10 +52,11 @@ impl DeviceChoice {
             Self::Cpu => Ok(Device::Cpu),
             Self::Cuda(_) if !candle_core::utils::cuda_is_available() => anyhow::bail!(
                 "--device {self}: this avavla was built without its `cuda` feature; build it \
-                 with `cargo build --release --features cuda` (docs/installation.md)"
+                 with `cargo build --release -p avavla --features cuda` (docs/installation.md)"
             ),
-            Self::Cuda(n) => Device::new_cuda(n)
-                .map_err(|e| anyhow::anyhow!("--device {self}: CUDA device {n} could not be opened: {e}")),
+            Self::Cuda(n) => Device::new_cuda(n).map_err(|e| {
+                anyhow::anyhow!("--device {self}: CUDA device {n} could not be opened: {e}")
+            }),
         }
     }
 }
@@ -68,6 +72,33 @@ pub struct DeviceArg {
 impl DeviceArg {
     pub fn open(&self) -> anyhow::Result<Device> {
         self.device.open()
+    }
+}
+
+/// The floating-point type of a model's weights and activations.
+#[derive(Args, Debug, Clone)]
+pub struct DtypeArg {
+    /// Floating-point type of the model's weights and activations: f32, bf16 or f16.
+    /// Checkpoint tensors stored in another type are converted on load (an OpenVLA-OFT
+    /// release's bf16 shards stay bf16 in bf16). On the CPU a bf16 product runs as an f32
+    /// product of the bf16 values, rounded to bf16: there to check what a GPU computes, not
+    /// for speed.
+    #[arg(long, default_value = "f32", value_parser = parse_dtype)]
+    dtype: DType,
+}
+
+impl DtypeArg {
+    pub fn get(&self) -> DType {
+        self.dtype
+    }
+}
+
+fn parse_dtype(s: &str) -> Result<DType, String> {
+    match s {
+        "f32" => Ok(DType::F32),
+        "bf16" => Ok(DType::BF16),
+        "f16" => Ok(DType::F16),
+        _ => Err(format!("{s:?}: expected f32, bf16 or f16")),
     }
 }
 
@@ -103,6 +134,22 @@ mod tests {
     }
 
     #[test]
+    fn dtypes_parse_and_others_are_named() {
+        for (arg, dtype) in [
+            ("f32", DType::F32),
+            ("bf16", DType::BF16),
+            ("f16", DType::F16),
+        ] {
+            assert_eq!(parse_dtype(arg), Ok(dtype));
+            assert!(avavla_model::policy::DTYPES.contains(&dtype), "{arg}");
+        }
+        for arg in ["F32", "float32", "f64", "u8", ""] {
+            let err = parse_dtype(arg).unwrap_err();
+            assert_eq!(err, format!("{arg:?}: expected f32, bf16 or f16"));
+        }
+    }
+
+    #[test]
     fn the_cpu_opens() {
         assert!(DeviceChoice::Cpu.open().unwrap().is_cpu());
     }
@@ -121,6 +168,9 @@ mod tests {
     fn an_absent_gpu_is_named() {
         // No machine has a GPU of this ordinal.
         let err = DeviceChoice::Cuda(999).open().unwrap_err().to_string();
-        assert!(err.starts_with("--device cuda:999: CUDA device 999 could not be opened"), "{err}");
+        assert!(
+            err.starts_with("--device cuda:999: CUDA device 999 could not be opened"),
+            "{err}"
+        );
     }
 }

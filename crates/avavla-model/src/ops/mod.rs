@@ -442,7 +442,10 @@ pub fn rope_tables(
     let inv_freq = Tensor::from_vec(inv_freq, (1, 1, half), positions.device())?;
     let pos = positions.to_dtype(DType::F32)?.unsqueeze(2)?;
     let angles = pos.broadcast_mul(&inv_freq)?;
-    Ok((angles.cos()?.to_dtype(dtype)?, angles.sin()?.to_dtype(dtype)?))
+    Ok((
+        angles.cos()?.to_dtype(dtype)?,
+        angles.sin()?.to_dtype(dtype)?,
+    ))
 }
 
 /// Applies rotary embeddings to `x` (B, H, L, head_dim) with tables from [`rope_tables`].
@@ -636,7 +639,10 @@ mod tests {
         assert!(runs_kernels());
         assert!(!with_candle_ops(runs_kernels));
         assert!(!with_candle_ops(|| on_kernel_pool(runs_kernels)));
-        assert!(with_candle_ops(|| std::thread::scope(|s| s.spawn(runs_kernels).join().unwrap())));
+        assert!(with_candle_ops(|| std::thread::scope(|s| s
+            .spawn(runs_kernels)
+            .join()
+            .unwrap())));
         let panicked = std::panic::catch_unwind(|| with_candle_ops(|| panic!("inside")));
         assert!(panicked.is_err());
         assert!(runs_kernels(), "restored after a panic");
