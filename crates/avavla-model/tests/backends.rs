@@ -45,13 +45,7 @@ fn compare(what: &str, a: &[(String, Tensor)], b: &[(String, Tensor)], tol: f32)
     let mut any_differs = false;
     for ((name, x), (name_b, y)) in a.iter().zip(b) {
         assert_eq!(name, name_b);
-        let scale = x
-            .abs()
-            .unwrap()
-            .max_all()
-            .unwrap()
-            .to_scalar::<f32>()
-            .unwrap();
+        let scale = max_tensor_diff(x, &x.zeros_like().unwrap());
         let d = max_tensor_diff(x, y);
         assert!(
             d <= tol * scale.max(1.0),
@@ -81,13 +75,7 @@ fn candle_forms_give_the_kernels_actions_omega_and_gradients_in_training() {
     let (vla, varmap) = init_model(&cfg, &tokenizer(), 5, &Device::Cpu).unwrap();
     let model = VlaModel::new(cfg, vla, tokenizer(), Device::Cpu);
     let inputs = inputs(&model);
-    let opts = ForwardOptions {
-        tau: 0.5,
-        pruning: Pruning::NONE,
-        visual_hidden: false,
-        visual_attention: false,
-        omega_off: false,
-    };
+    let opts = forward_options(Pruning::NONE);
     let run = || {
         let outputs = two_steps(&model, &inputs, &opts);
         assert!(outputs[0].track_op(), "the training path builds a graph");
@@ -129,13 +117,7 @@ fn candle_forms_give_the_packed_kernels_actions_and_omega_in_inference() {
     // built inside `with_candle_ops` they keep plain tensors, as on a GPU. Pruning on, so
     // that the pruned sequence's bias takes both paths too.
     let (cfg, tok) = (tiny_with_film(), tokenizer());
-    let opts = ForwardOptions {
-        tau: 0.5,
-        pruning: Pruning::new(0.5, PruneRule::Avavla).unwrap(),
-        visual_hidden: false,
-        visual_attention: false,
-        omega_off: false,
-    };
+    let opts = forward_options(Pruning::new(0.5, PruneRule::Avavla).unwrap());
     let run = || {
         let model = VlaModel::random(&cfg, tok.clone(), 7, &Device::Cpu).unwrap();
         let outputs = two_steps(&model, &inputs(&model), &opts);

@@ -706,13 +706,7 @@ fn training_forms_equal_the_inference_kernels_on_the_whole_model() {
     // full model: actions, omega and the next state r agree to float rounding.
     let (model, varmap, inputs, zeros) = trainable_model(5, 30);
     let frozen = frozen_model(model.config(), &varmap, model.tokenizer());
-    let opts = ForwardOptions {
-        tau: 0.5,
-        pruning: Pruning::NONE,
-        visual_hidden: false,
-        visual_attention: false,
-        omega_off: false,
-    };
+    let opts = forward_options(Pruning::NONE);
     let (mut r_train, mut r_infer) = (zeros.clone(), zeros);
     for step in 0..2 {
         let a = model.vla().forward(&inputs, &r_train, &opts).unwrap();
@@ -888,13 +882,7 @@ fn released_pruning_zeroes_the_lowest_before_the_sink_clamp() {
     )
     .unwrap();
     let run = |prune_ratio| {
-        let opts = ForwardOptions {
-            tau: 0.5,
-            pruning: Pruning::new(prune_ratio, PruneRule::Released).unwrap(),
-            visual_hidden: false,
-            visual_attention: false,
-            omega_off: false,
-        };
+        let opts = forward_options(Pruning::new(prune_ratio, PruneRule::Released).unwrap());
         model.vla().forward(&inputs, &r_prev, &opts).unwrap()
     };
     let base = run(0.0);

@@ -33,6 +33,7 @@ fn bench_json_has_the_rows_side_by_side_reads() {
     let text = run(avavla().args(["bench", "--preset", "tiny", "--iters", "1", "--json"]));
     let report: Value = serde_json::from_str(&text).expect("one JSON object");
     assert_eq!(report["preset"], "tiny");
+    assert_eq!(report["dtype"], "f32", "the default --dtype");
     assert!(report["gemm_peak_gflops"].as_f64().unwrap() > 0.0);
     assert!(report["packed_weights"].is_boolean());
     assert!(report["ava_over_oft"].as_f64().unwrap() > 0.0);

@@ -2,6 +2,7 @@
 
 use std::sync::Arc;
 
+use avavla_model::vla::{ForwardOptions, Pruning};
 use avavla_model::{Observation, PromptTokenizer, VlaConfig, VlaModel};
 use candle_core::{Device, Tensor};
 
@@ -28,6 +29,17 @@ pub fn observation(cfg: &VlaConfig, seed: u64, instruction: &str) -> Observation
     let mut obs = avavla_model::bench::random_observation(cfg, seed);
     obs.instruction = instruction.to_string();
     obs
+}
+
+/// The forward options of the tests: tau 0.5, `pruning`, no extra read-outs, AVA on.
+pub fn forward_options(pruning: Pruning) -> ForwardOptions {
+    ForwardOptions {
+        tau: 0.5,
+        pruning,
+        visual_hidden: false,
+        visual_attention: false,
+        omega_off: false,
+    }
 }
 
 /// Largest |a - b| over two tensors of one shape.
