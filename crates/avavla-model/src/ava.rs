@@ -22,7 +22,7 @@
 //! With `ava.gate` (a departure from the release) the LLM's attention uses
 //! U = 1 + tanh(a) (omega - 1) instead of omega, a learned scalar a starting at 0.
 
-use candle_core::{Device, Module, Result, Tensor, D};
+use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
 
 use crate::config::{AvaConfig, VlaConfig};
@@ -55,14 +55,22 @@ pub fn release_rope_angle(p: usize, c: usize, head_dim: usize, theta: f64) -> f3
 }
 
 impl Rope {
-    fn new(start: usize, len: usize, head_dim: usize, theta: f64, dev: &Device) -> Result<Self> {
+    /// The tables in f32, stored in `dtype` (the module's parameters').
+    fn new(
+        start: usize,
+        len: usize,
+        head_dim: usize,
+        theta: f64,
+        dtype: DType,
+        dev: &Device,
+    ) -> Result<Self> {
         let angles: Vec<f32> = (start..start + len)
             .flat_map(|p| (0..head_dim).map(move |c| release_rope_angle(p, c, head_dim, theta)))
             .collect();
         let angles = Tensor::from_vec(angles, (len, head_dim), dev)?;
         Ok(Self {
-            cos: angles.cos()?,
-            sin: angles.sin()?,
+            cos: angles.cos()?.to_dtype(dtype)?,
+            sin: angles.sin()?.to_dtype(dtype)?,
         })
     }
 
@@ -199,7 +207,8 @@ impl AvaModule {
             sink[i] = 1.0;
         }
         let block = vb.pp("block");
-        let rope = |start, len| Rope::new(start, len, dp / a.heads, a.rope_theta, &dev);
+        let dtype = vb.dtype();
+        let rope = |start, len| Rope::new(start, len, dp / a.heads, a.rope_theta, dtype, &dev);
         Ok(Self {
             image2embed: SiluMlp::new(vb.pp("image2embed"), (d, a.encoder_hidden, dp), false)?,
             text2embed: SiluMlp::new(vb.pp("text2embed"), (d, a.encoder_hidden, dp), true)?,
@@ -221,10 +230,11 @@ impl AvaModule {
             ffn: SiluMlp::new(block.pp("ffn.proj"), (dp, 2 * dp, dp), false)?,
             head_norm: LayerNorm::new(vb.pp("head.pre_norm"), dp, HEAD_LN_EPS)?,
             head_proj: Linear::new(vb.pp("head.proj"), dp, 2, false)?,
-            pos_embed: sincos_2d(cfg.grid(), cfg.cameras.len(), dp, SinCos::Interleaved, &dev)?,
+            pos_embed: sincos_2d(cfg.grid(), cfg.cameras.len(), dp, SinCos::Interleaved, &dev)?
+                .to_dtype(dtype)?,
             image_rope: rope(0, l_i)?,
             state_rope: rope(l_i + a.key_position_offset, cfg.action_tokens())?,
-            sink_mask: Tensor::from_vec(sink, l_i, &dev)?,
+            sink_mask: Tensor::from_vec(sink, l_i, &dev)?.to_dtype(dtype)?,
             gate: a
                 .gate
                 .then(|| vb.get_with_hints(1, "gate", Init::Const(0.0)))

@@ -189,6 +189,8 @@ pub struct Vla {
     /// B: the recurrent-state MLP, r^{t-1} = B(h^{t-1}).
     recurrent_state_mlp: Option<SiluMlp>,
     special: SpecialTokens,
+    /// The floating-point type of the parameters and of every activation (`vb`'s).
+    dtype: DType,
 }
 
 impl Vla {
@@ -227,6 +229,7 @@ impl Vla {
             ava,
             recurrent_state_mlp,
             special,
+            dtype: vb.dtype(),
         })
     }
 
@@ -234,8 +237,16 @@ impl Vla {
         &self.cfg
     }
 
+    /// The floating-point type the network runs in: its parameters', and that of its
+    /// outputs and recurrent state.
+    pub fn dtype(&self) -> DType {
+        self.dtype
+    }
+
     /// One policy step for a batch. `r_prev`: (B, L_A, d) r^{t-1} (zeros at an episode
-    /// start).
+    /// start), taken in [`Self::dtype`]. The inputs' pixels and proprio stay f32 (the
+    /// vision backbone normalises the pixels before it converts them); every output is in
+    /// [`Self::dtype`].
     pub fn forward(
         &self,
         inputs: &StepInputs,
@@ -245,10 +256,11 @@ impl Vla {
         let cfg = &self.cfg;
         let dev = inputs.pixels.device();
         let (l_i, l_a) = (cfg.visual_tokens(), cfg.action_tokens());
+        let r_prev = &r_prev.to_dtype(self.dtype)?;
 
         let prompt = self.llm.embed(&inputs.prompt_ids)?;
         let ls = inputs.prompt_ids.dim(1)?;
-        let prompt_mask = prompt_mask(&inputs.prompt_lens, ls, dev)?;
+        let prompt_mask = prompt_mask(&inputs.prompt_lens, ls, dev)?.to_dtype(self.dtype)?;
         let visual = self.visual_tokens(&inputs.pixels, &prompt, &prompt_mask)?;
         let ScoredTokens {
             omega,
@@ -273,7 +285,9 @@ impl Vla {
         debug_assert_eq!(x.dim(1)?, seq_len);
         let positions = positions(&kept_tokens, &inputs.prompt_lens, &unpruned, dev)?;
         let lens = &inputs.prompt_lens;
-        let bias = attention_bias(kept_modulation.as_ref(), lens, &layout, dev)?;
+        let bias = attention_bias(kept_modulation.as_ref(), lens, &layout, dev)?
+            .map(|b| b.to_dtype(self.dtype))
+            .transpose()?;
         // The action head and B read the action rows. The visual tokens' outputs are most of
         // the sequence: with them the last layer computes every row.
         let action_rows = layout.action_rows();
@@ -285,7 +299,7 @@ impl Vla {
         let first_read = read.start;
         let probe = opts
             .visual_attention
-            .then(|| attention_probe(lens, &layout, dev))
+            .then(|| attention_probe(lens, &layout, self.dtype, dev))
             .transpose()?;
         let out = self.llm.forward(
             &x,
@@ -351,7 +365,7 @@ impl Vla {
         let start = if opts.omega_off {
             Some(Tensor::ones(
                 (visual.dim(0)?, 1),
-                DType::F32,
+                self.dtype,
                 visual.device(),
             )?)
         } else {
@@ -409,11 +423,12 @@ impl Vla {
             self.cfg.action_tokens(),
         );
         let special = |id: u32| self.special_embedding(id, b, dev);
-        let proprio = self.proprio_projector.forward(proprio)?.unsqueeze(1)?;
+        let proprio = proprio.to_dtype(self.dtype)?;
+        let proprio = self.proprio_projector.forward(&proprio)?.unsqueeze(1)?;
         let placeholders = if self.cfg.state_init {
             r_prev.clone()
         } else {
-            Tensor::zeros((b, l_a, d), DType::F32, dev)?
+            Tensor::zeros((b, l_a, d), self.dtype, dev)?
         };
         Tensor::cat(
             &[
@@ -449,7 +464,7 @@ impl Vla {
             ],
             1,
         )?;
-        let one = Tensor::ones((b, 1), DType::F32, dev)?;
+        let one = Tensor::ones((b, 1), self.dtype, dev)?;
         let mask = Tensor::cat(&[&one, prompt_mask, &one], 1)?;
         Ok((tokens, mask))
     }
@@ -515,7 +530,7 @@ fn at_start_state(r_prev: &Tensor) -> Result<Tensor> {
         .flatten_from(1)?
         .max_keepdim(1)?
         .eq(0f32)?
-        .to_dtype(DType::F32)
+        .to_dtype(r_prev.dtype())
 }
 
 /// What AVA decides for a batch's visual tokens (all `None` and every token kept without
@@ -560,7 +575,8 @@ fn prune(
                     (0..l_i).map(|j| f32::from(u8::from(kept.binary_search(&j).is_ok())))
                 })
                 .collect();
-            let survive = Tensor::from_vec(survive, (b, l_i), out.omega.device())?;
+            let survive = Tensor::from_vec(survive, (b, l_i), out.omega.device())?
+                .to_dtype(out.omega.dtype())?;
             // Every token stays in the sequence; the pruned ones get weight 0.
             let unclamped = neutral(&out.unclamped)?;
             let zeroed = |w: &Tensor| ava.sink_clamp(&(w * &survive)?);
@@ -589,6 +605,7 @@ fn top_tokens(scores: &Tensor, keep: usize) -> Result<Vec<Vec<usize>>> {
         return Ok(vec![(0..visual_tokens).collect(); scores.dim(0)?]);
     }
     scores
+        .to_dtype(DType::F32)?
         .to_vec2::<f32>()?
         .into_iter()
         .map(|row| {
@@ -668,9 +685,11 @@ impl SequenceLayout {
 fn attention_probe(
     prompt_lens: &[usize],
     layout: &SequenceLayout,
+    dtype: DType,
     dev: &Device,
 ) -> Result<AttentionProbe> {
     let bias = attention_bias(None, prompt_lens, layout, dev)?;
+    let bias = bias.map(|b| b.to_dtype(dtype)).transpose()?;
     Ok(AttentionProbe {
         rows: layout.action_rows(),
         bias,
@@ -701,7 +720,8 @@ fn positions(
 }
 
 /// The additive score bias (B, 1, L, L) shared by all LLM layers for `layout`, or `None`
-/// when there is nothing to add (no AVA, no padding).
+/// when there is nothing to add (no AVA, no padding); in f32 whatever `kept_omega`'s
+/// dtype (the caller converts it to the scores').
 ///
 /// bias_ij = log U_ij + mask_j with U_ij = u_j for a visual key j != i and 1 otherwise
 /// (the paper's diagonal rule: a token's weight on itself is never modulated), u the kept
@@ -721,6 +741,7 @@ pub fn attention_bias(
     let mut bias = Tensor::zeros((b, seq_len, seq_len), DType::F32, dev)?;
     if let Some(u) = modulation {
         // log u, floored so that u = 0 (allowed by some score configs) stays finite.
+        let u = u.to_dtype(DType::F32)?;
         let log_w = u.clamp(1e-12f32, f32::MAX)?.log()?;
         let cols = Tensor::cat(
             &[

@@ -9,8 +9,9 @@
 //! inference and training alike (they are faster than candle's: vectorised `exp`, `erf`
 //! and `tanh`, the bias written into the product); the norms, rope and broadcasts are
 //! candle's fused kernels outside an autodiff graph and kernels of [`kernels`] with a
-//! backward of their own inside one; elsewhere (CUDA) candle's fused kernels, or in a
-//! graph the composite, differentiable forms (`kernels::matmul` says why the linear
+//! backward of their own inside one; elsewhere (CUDA, or another dtype than f32)
+//! candle's fused kernels, or in a graph the composite, differentiable forms
+//! ([`with_candle_ops`] takes those on the CPU too; `kernels::matmul` says why the linear
 //! layer and the scores are single kernels). Every matrix product goes through [`matmul`]
 //! or counts itself, adding its 2*m*n*k FLOPs to a process-wide counter: `bench` reports
 //! FLOPs measured from the shapes actually run (pruned sequences included), not from a
@@ -19,6 +20,7 @@
 use std::cell::Cell;
 use std::sync::atomic::{AtomicU64, Ordering};
 use std::sync::Arc;
+use std::thread::LocalKey;
 
 use candle_core::{DType, Device, Module, Result, Tensor, D};
 use candle_nn::{Init, VarBuilder};
@@ -42,7 +44,7 @@ pub fn flops_so_far() -> u64 {
 /// Inside a worker the same loops run in place (or are shared by work stealing). The pool
 /// is per calling thread, with candle's thread count, so that callers stepping side by
 /// side (the quickstart trains a variant per core) do not queue on one global pool. Wrap
-/// whole steps, not single ops.
+/// whole steps, not single ops. Inside [`with_candle_ops`], `f` runs inside it too.
 pub fn on_kernel_pool<T: Send>(f: impl FnOnce() -> T + Send) -> T {
     thread_local! {
         static POOL: Option<rayon::ThreadPool> = rayon::ThreadPoolBuilder::new()
@@ -53,6 +55,11 @@ pub fn on_kernel_pool<T: Send>(f: impl FnOnce() -> T + Send) -> T {
     if rayon::current_thread_index().is_some() {
         return f();
     }
+    let candle_ops = CANDLE_OPS.get();
+    let f = move || match candle_ops {
+        true => with_candle_ops(f),
+        false => f(),
+    };
     POOL.with(|pool| match pool {
         Some(pool) => pool.install(f),
         // No pool could be started (no threads left): run on the calling thread.
@@ -62,9 +69,20 @@ pub fn on_kernel_pool<T: Send>(f: impl FnOnce() -> T + Send) -> T {
 
 /// Batched matrix product `a @ b` over matching (or broadcast) leading dimensions.
 pub fn matmul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
-    let out = a.broadcast_matmul(b)?;
+    let out = product(a, b)?;
     count_flops(out.elem_count(), a.dim(D::Minus1)?);
     Ok(out)
+}
+
+/// `a @ b` (broadcast), not counted. candle's CPU matmul has no bf16 (its `gemm` takes
+/// f16, f32 and f64): on the CPU a bf16 product is taken of the bf16 values in f32 and
+/// rounded back to bf16 once, what a bf16 GEMM accumulating in f32 (cuBLAS's) computes.
+pub(crate) fn product(a: &Tensor, b: &Tensor) -> Result<Tensor> {
+    if a.device().is_cpu() && a.dtype() == DType::BF16 {
+        let (a, b) = (a.to_dtype(DType::F32)?, b.to_dtype(DType::F32)?);
+        return a.broadcast_matmul(&b)?.to_dtype(DType::BF16);
+    }
+    a.broadcast_matmul(b)
 }
 
 /// Adds the 2 * outputs * k FLOPs of a matrix product to [`flops_so_far`].
@@ -109,6 +127,20 @@ enum Weight {
 
 thread_local! {
     static PACK_WEIGHTS: Cell<bool> = const { Cell::new(false) };
+    static CANDLE_OPS: Cell<bool> = const { Cell::new(false) };
+}
+
+/// Runs `f` with `flag` set on this thread, restoring its value afterwards (also when
+/// `f` panics).
+fn with_flag<T>(flag: &'static LocalKey<Cell<bool>>, f: impl FnOnce() -> T) -> T {
+    struct Restore(&'static LocalKey<Cell<bool>>, bool);
+    impl Drop for Restore {
+        fn drop(&mut self) {
+            self.0.set(self.1);
+        }
+    }
+    let _restore = Restore(flag, flag.replace(true));
+    f()
 }
 
 /// Runs `build` with the linear layers it makes on this thread keeping their weights
@@ -117,14 +149,18 @@ thread_local! {
 /// whose values change in place). Only for models whose weights never change afterwards:
 /// the packed copy does not follow the tensor it was made from.
 pub fn with_packed_weights<T>(build: impl FnOnce() -> T) -> T {
-    struct Restore(bool);
-    impl Drop for Restore {
-        fn drop(&mut self) {
-            PACK_WEIGHTS.set(self.0);
-        }
-    }
-    let _restore = Restore(PACK_WEIGHTS.replace(true));
-    build()
+    with_flag(&PACK_WEIGHTS, build)
+}
+
+/// Runs `f` with the ops it calls on this thread taking the forms they take on every
+/// device other than the CPU (CUDA): candle's fused kernels outside an autodiff graph,
+/// its composite, differentiable forms inside one, no packed weights for the layers
+/// built. On the CPU in f32 that is the check that the kernels of [`kernels`] compute
+/// what a CUDA build computes (tests compare the two on the whole model); the choice
+/// itself is made by each op from its tensors' device and dtype. It holds on this thread
+/// and in [`on_kernel_pool`], not on other threads `f` starts.
+pub fn with_candle_ops<T>(f: impl FnOnce() -> T) -> T {
+    with_flag(&CANDLE_OPS, f)
 }
 
 impl Linear {
@@ -324,10 +360,13 @@ fn differentiable(x: &Tensor, weight: &Tensor) -> bool {
     x.track_op() || weight.track_op()
 }
 
-/// Softmax over the last dimension.
+/// Softmax over the last dimension. In bf16 or f16 on the CPU it runs in f32, rounded
+/// once: candle's CPU softmax sums in the tensor's own dtype, its CUDA kernel in f32.
 pub fn softmax_last_dim(x: &Tensor) -> Result<Tensor> {
     if kernels::supported(&[x]) {
         kernels::softmax_last_dim(x)
+    } else if x.device().is_cpu() && matches!(x.dtype(), DType::BF16 | DType::F16) {
+        softmax_last_dim(&x.to_dtype(DType::F32)?)?.to_dtype(x.dtype())
     } else if !x.track_op() {
         candle_nn::ops::softmax_last_dim(x)
     } else {
@@ -388,8 +427,14 @@ pub fn broadcast_mul(a: &Tensor, b: &Tensor) -> Result<Tensor> {
 /// Rotary position tables for arbitrary (per-sequence) positions.
 ///
 /// `positions`: (B, L) u32. Returns `(cos, sin)` each (B, L, head_dim / 2), the
-/// non-interleaved ("rotate half") convention of HF Llama / Qwen2.
-pub fn rope_tables(positions: &Tensor, head_dim: usize, theta: f64) -> Result<(Tensor, Tensor)> {
+/// non-interleaved ("rotate half") convention of HF Llama / Qwen2, computed in f32 and
+/// stored in `dtype` (the queries' and keys').
+pub fn rope_tables(
+    positions: &Tensor,
+    head_dim: usize,
+    theta: f64,
+    dtype: DType,
+) -> Result<(Tensor, Tensor)> {
     let half = head_dim / 2;
     let inv_freq: Vec<f32> = (0..half)
         .map(|i| (1.0 / theta.powf(2.0 * i as f64 / head_dim as f64)) as f32)
@@ -397,7 +442,10 @@ pub fn rope_tables(positions: &Tensor, head_dim: usize, theta: f64) -> Result<(T
     let inv_freq = Tensor::from_vec(inv_freq, (1, 1, half), positions.device())?;
     let pos = positions.to_dtype(DType::F32)?.unsqueeze(2)?;
     let angles = pos.broadcast_mul(&inv_freq)?;
-    Ok((angles.cos()?, angles.sin()?))
+    Ok((
+        angles.cos()?.to_dtype(dtype)?,
+        angles.sin()?.to_dtype(dtype)?,
+    ))
 }
 
 /// Applies rotary embeddings to `x` (B, H, L, head_dim) with tables from [`rope_tables`].
@@ -585,6 +633,23 @@ mod tests {
     }
 
     #[test]
+    fn with_candle_ops_holds_in_its_scope_and_the_kernel_pool_only() {
+        let x = Tensor::zeros(4, DType::F32, &Device::Cpu).unwrap();
+        let runs_kernels = || kernels::supported(&[&x]);
+        assert!(runs_kernels());
+        assert!(!with_candle_ops(runs_kernels));
+        assert!(!with_candle_ops(|| on_kernel_pool(runs_kernels)));
+        assert!(with_candle_ops(|| std::thread::scope(|s| s
+            .spawn(runs_kernels)
+            .join()
+            .unwrap())));
+        let panicked = std::panic::catch_unwind(|| with_candle_ops(|| panic!("inside")));
+        assert!(panicked.is_err());
+        assert!(runs_kernels(), "restored after a panic");
+        assert!(on_kernel_pool(runs_kernels));
+    }
+
+    #[test]
     fn on_kernel_pool_runs_on_a_pool_worker_and_nests() {
         assert_eq!(rayon::current_thread_index(), None);
         let (outer, inner) = on_kernel_pool(|| {
@@ -644,7 +709,7 @@ mod tests {
     #[test]
     fn rope_matches_the_composite() {
         let pos = Tensor::new(&[[0u32, 3, 1, 7, 2], [5, 5, 6, 0, 9]], &Device::Cpu).unwrap();
-        let (cos, sin) = rope_tables(&pos, 8, 10000.0).unwrap();
+        let (cos, sin) = rope_tables(&pos, 8, 10000.0, DType::F32).unwrap();
         check(
             &[var(&[2, 3, 5, 8], 5)],
             |t| kernels::rope(t[0], &cos, &sin),
@@ -815,7 +880,7 @@ mod tests {
             eps: 1e-5,
         };
         let pos = Tensor::new(&[[0u32, 3, 1, 7, 2], [5, 5, 6, 0, 9]], &Device::Cpu).unwrap();
-        let (cos, sin) = rope_tables(&pos, 8, 10000.0).unwrap();
+        let (cos, sin) = rope_tables(&pos, 8, 10000.0, DType::F32).unwrap();
         let pairs = [
             (rms.forward(xt).unwrap(), rms.forward(&xd).unwrap()),
             (ln.forward(xt).unwrap(), ln.forward(&xd).unwrap()),
