@@ -45,6 +45,7 @@ fn full_train_config() -> TrainConfig {
             ava_score_config: Some([1.0, -1.0, 1.0]),
             ava_neutral_start: Some(true),
             ava_gate: Some(true),
+            ava_detach_inputs: Some(true),
         },
         data: DataConfig {
             features: FeatureMap {
@@ -162,6 +163,7 @@ fn full_model_config() -> VlaConfig {
             key_position_offset: a.key_position_offset,
             neutral_start: true,
             gate: true,
+            detach_inputs: true,
         },
         action_head: ActionHeadConfig {
             hidden: d.action_head.hidden,

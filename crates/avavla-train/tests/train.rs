@@ -339,12 +339,12 @@ fn follow_loss_and_pruned_steps_train_and_the_final_tau_is_kept() {
 }
 
 /// `model.ava_score_config` sets the score head's `[s_pos, s_neg, bias]` of the model a
-/// run trains, `model.ava_neutral_start` its `ava.neutral_start` and `model.ava_gate` its
-/// `ava.gate`.
+/// run trains, `model.ava_neutral_start` its `ava.neutral_start`, `model.ava_gate` its
+/// `ava.gate` and `model.ava_detach_inputs` its `ava.detach_inputs`.
 #[test]
 fn the_ava_overrides_reach_the_model() {
     let cfg = TrainConfig::from_toml(
-        "steps = 1\nbatch_size = 1\n[model]\npreset = \"tiny\"\nava_score_config = [1.0, -1.0, 1.0]\nava_neutral_start = true\nava_gate = true\n",
+        "steps = 1\nbatch_size = 1\n[model]\npreset = \"tiny\"\nava_score_config = [1.0, -1.0, 1.0]\nava_neutral_start = true\nava_gate = true\nava_detach_inputs = true\n",
         "t.toml",
     )
     .unwrap();
@@ -354,9 +354,10 @@ fn the_ava_overrides_reach_the_model() {
         (model.ava.s_pos, model.ava.s_neg, model.ava.bias),
         (1.0, -1.0, 1.0)
     );
-    assert!(model.ava.neutral_start && model.ava.gate);
+    assert!(model.ava.neutral_start && model.ava.gate && model.ava.detach_inputs);
     let preset = VlaConfig::preset("tiny").unwrap();
-    assert!(preset.ava.s_neg != -1.0 && !preset.ava.neutral_start && !preset.ava.gate);
+    assert!(!preset.ava.neutral_start && !preset.ava.gate && !preset.ava.detach_inputs);
+    assert!(preset.ava.s_neg != -1.0);
 }
 
 /// `train_prune_from` holds the pruned steps back until its share of the run.
