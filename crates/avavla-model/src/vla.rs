@@ -269,15 +269,7 @@ impl Vla {
             kept: kept_tokens,
         } = self.score_visual_tokens(&visual, &prompt, &prompt_mask, r_prev, opts)?;
         let keep = kept_tokens[0].len();
-        let (visual, kept_modulation) = if keep == l_i {
-            (visual, modulation)
-        } else {
-            let gather = |x: &Tensor| gather_tokens(x, &kept_tokens);
-            (
-                gather(&visual)?,
-                modulation.as_ref().map(gather).transpose()?,
-            )
-        };
+        let (visual, kept_modulation) = kept_only(visual, modulation, &kept_tokens)?;
         let unpruned = SequenceLayout::new(l_i, ls, l_a);
         let layout = SequenceLayout::new(keep, ls, l_a);
         let x = self.sequence(&visual, &inputs.proprio, &prompt, r_prev)?;
@@ -595,6 +587,23 @@ fn prune(
         omega_logit: Some(out.enhance_logit.clone()),
         kept,
     })
+}
+
+/// The visual tokens (B, L_I, d) and their weights U (B, L_I) of `kept` alone, in order
+/// (as they are when every token is kept).
+fn kept_only(
+    visual: Tensor,
+    modulation: Option<Tensor>,
+    kept: &[Vec<usize>],
+) -> Result<(Tensor, Option<Tensor>)> {
+    if kept[0].len() == visual.dim(1)? {
+        return Ok((visual, modulation));
+    }
+    let gather = |x: &Tensor| gather_tokens(x, kept);
+    Ok((
+        gather(&visual)?,
+        modulation.as_ref().map(gather).transpose()?,
+    ))
 }
 
 /// The `keep` visual tokens of highest `scores` (B, L_I) per item (ties to the lower

@@ -289,6 +289,7 @@ fn a_checkpoint_trained_here_exports_in_f32_exactly() {
 fn models_the_reference_cannot_rebuild_are_refused_before_writing() {
     let mut cfg = VlaConfig::preset("tiny").unwrap();
     cfg.use_ava = true;
+    cfg.ava.gate = true;
     let tokenizer = PromptTokenizer::word_level(["pick", "up", "the", "block"]).unwrap();
     let (_, varmap) = init_model(&cfg, &tokenizer, 0, &Device::Cpu).unwrap();
     let tmp = tempfile::tempdir().unwrap();
@@ -308,6 +309,7 @@ fn models_the_reference_cannot_rebuild_are_refused_before_writing() {
         "{e}"
     );
     assert!(e.contains("Llama-2 tokenizer"), "{e}");
+    assert!(e.contains("ava: gate = true"), "{e}");
     assert!(!out.exists(), "nothing is written");
     // The source cannot be its own output.
     let e = export(&fixture(), &fixture(), &ExportOptions::default())
