@@ -314,14 +314,6 @@ impl AvaModule {
         }
     }
 
-    /// g = tanh(a), the gate's value, with `ava.gate`.
-    pub fn gate(&self) -> Result<Option<f32>> {
-        self.gate
-            .as_ref()
-            .map(|a| a.tanh()?.to_vec1::<f32>().map(|v| v[0]))
-            .transpose()
-    }
-
     /// The sink clamp: omega (B, L_I) with the sink tokens lifted to at least 1.
     pub fn sink_clamp(&self, omega: &Tensor) -> Result<Tensor> {
         // Sink clamp omega >= 1 as the release writes it, a straight-through lift:
