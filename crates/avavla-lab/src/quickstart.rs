@@ -111,6 +111,7 @@ pub fn run(out: &Path, quick: bool, seed: u64, device: &Device) -> anyhow::Resul
         prune_sweep,
         seed,
         kernel_threads: candle_core::utils::get_num_threads(),
+        host: avavla_model::host::Host::this(),
     };
     report::write(out, &report)?;
     Ok(report)

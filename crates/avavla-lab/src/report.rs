@@ -13,6 +13,7 @@ use serde::Serialize;
 
 use crate::ablation::{Plan, Variant};
 use avavla_eval::closed_loop::{Localisation, SuiteResult};
+use avavla_model::host::Host;
 
 #[derive(Debug, Clone, Serialize)]
 pub struct PruneRow {
@@ -47,6 +48,10 @@ pub struct Report {
     /// Threads of candle's kernels during the run (the prune sweep's `step_ms` is a
     /// latency on this many threads).
     pub kernel_threads: usize,
+    /// The CPU it ran on: training is deterministic per binary and host kind, not across
+    /// hosts (`avavla_model::host`), so two reports' rates compare bit for bit only when
+    /// their hosts match.
+    pub host: Host,
 }
 
 const SUITES: [&str; 2] = ["mdp", "memory"];
@@ -85,7 +90,8 @@ pub fn markdown(r: &Report) -> String {
     let _ = writeln!(
         s,
         "Preset `{}`; {} demonstration episodes{}; every variant trained {} steps at batch {} \
-         on the same windows; {} evaluation episodes per task (prune sweep: {}). Wall time {:.0} s.\n",
+         on the same windows; {} evaluation episodes per task (prune sweep: {}). Wall time {:.0} s \
+         on {} ({} kernel threads).\n",
         r.preset,
         r.plan.demo_episodes,
         demo_mix(&r.plan),
@@ -93,7 +99,9 @@ pub fn markdown(r: &Report) -> String {
         r.plan.batch_size,
         r.plan.eval_episodes_per_task,
         r.plan.prune_episodes_per_task,
-        r.wall_seconds
+        r.wall_seconds,
+        r.host.summary(),
+        r.kernel_threads
     );
     let _ = writeln!(s, "## Success rate (%)\n");
     let _ = writeln!(

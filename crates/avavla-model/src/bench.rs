@@ -53,6 +53,8 @@ pub struct BenchReport {
     /// The unpruned AVA step's time over the OFT step's: the median of the rounds' ratios.
     pub ava_over_oft: f64,
     pub rows: Vec<BenchRow>,
+    /// The CPU it ran on: the GEMM's speed and its sums' order are the host's.
+    pub host: crate::host::Host,
 }
 
 #[derive(Debug, Clone)]
@@ -255,5 +257,6 @@ pub fn run(
         packed_weights: ops::kernels::packs_weights() && dev.is_cpu() && opts.dtype == DType::F32,
         ava_over_oft,
         rows,
+        host: crate::host::Host::this(),
     })
 }

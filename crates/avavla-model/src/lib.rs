@@ -16,6 +16,7 @@ pub mod checkpoint;
 pub mod config;
 pub mod error;
 pub mod hf;
+pub mod host;
 pub mod llm;
 pub mod ops;
 pub mod policy;

@@ -382,6 +382,11 @@ pub struct TrainConfig {
     /// been learned and its temperature annealed. 0 (default): from the first step.
     #[serde(default, skip_serializing_if = "is_zero")]
     pub train_prune_from: f64,
+    /// A pruned step also runs its micro-batches unpruned and averages the two losses, so
+    /// the unpruned action loss is trained at every step (a pruned step otherwise takes an
+    /// unpruned step's place). false (default): the pruned pass alone.
+    #[serde(default, skip_serializing_if = "std::ops::Not::not")]
+    pub train_prune_paired: bool,
     /// The share of the steps, in [0, 1), during which the variants with AVA train with
     /// omega = 1 on every token (AVA's modulation off; the score head is still trained by
     /// L_follow and still ranks the tokens for pruned steps), as the paper continues a

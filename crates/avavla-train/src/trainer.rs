@@ -541,34 +541,43 @@ fn optimiser_step(
     lr: f64,
     tau: f64,
 ) -> Result<Sums> {
-    let loss_opts = LossOptions {
-        tau,
-        detach_after: cfg.detach_after,
-        lambda_omega: cfg.lambda_omega,
-        omega_target: cfg.omega_target,
-        grounding_weight: cfg.grounding.as_ref().map_or(0.0, |g| g.weight),
-        omega_follow: cfg.omega_follow,
-        pruning: Pruning::new(cfg.prune_ratio_at(step), PruneRule::Avavla)?,
-        omega_off: !cfg.ava_on_at(step),
+    let ratio = cfg.prune_ratio_at(step);
+    // The prunings this step's micro-batches run with, their losses averaged.
+    let passes = match cfg.train_prune_paired && ratio > 0.0 {
+        true => vec![0.0, ratio],
+        false => vec![ratio],
     };
     let vla = model.store.build_vla()?;
     let mut grads = BTreeMap::new();
     let mut sums = Sums::one_step();
-    let accum = cfg.grad_accum as f64;
-    for k in 0..cfg.grad_accum {
-        let index = (step * cfg.grad_accum + k) as u64;
-        let refs = batcher.micro_batch(index, cfg.batch_size);
-        let batch = batcher.load(index, &refs)?;
-        let values = run_window(&vla, &batch, &loss_opts, model.grounding, |segment| {
-            // No gradient crosses a segment boundary: back-propagate it now, free its graph.
-            let mut total = segment[0].total.clone();
-            for s in &segment[1..] {
-                total = (total + &s.total)?;
-            }
-            let g = (total / accum)?.backward()?;
-            accumulate(&mut grads, model.vars, &g)
-        })?;
-        sums.add_window(&values, accum);
+    let accum = (cfg.grad_accum * passes.len()) as f64;
+    for ratio in passes {
+        let loss_opts = LossOptions {
+            tau,
+            detach_after: cfg.detach_after,
+            lambda_omega: cfg.lambda_omega,
+            omega_target: cfg.omega_target,
+            grounding_weight: cfg.grounding.as_ref().map_or(0.0, |g| g.weight),
+            omega_follow: cfg.omega_follow,
+            pruning: Pruning::new(ratio, PruneRule::Avavla)?,
+            omega_off: !cfg.ava_on_at(step),
+        };
+        for k in 0..cfg.grad_accum {
+            let index = (step * cfg.grad_accum + k) as u64;
+            let refs = batcher.micro_batch(index, cfg.batch_size);
+            let batch = batcher.load(index, &refs)?;
+            let values = run_window(&vla, &batch, &loss_opts, model.grounding, |segment| {
+                // No gradient crosses a segment boundary: back-propagate it now, free its
+                // graph.
+                let mut total = segment[0].total.clone();
+                for s in &segment[1..] {
+                    total = (total + &s.total)?;
+                }
+                let g = (total / accum)?.backward()?;
+                accumulate(&mut grads, model.vars, &g)
+            })?;
+            sums.add_window(&values, accum);
+        }
     }
     sums.grad_norm = clip_grad_norm(&mut grads, cfg.max_grad_norm)?;
     optimizer.step(model.vars, &grads, lr)?;

@@ -89,6 +89,7 @@ fn full_train_config() -> TrainConfig {
         omega_follow: 1.0,
         train_prune_ratios: vec![0.0, 0.5],
         train_prune_from: 0.5,
+        train_prune_paired: true,
         ava_from: 0.25,
         lora: LoraConfig {
             enabled: true,

@@ -379,6 +379,31 @@ fn pruned_steps_start_where_train_prune_from_says() {
     assert!(bad.contains("train_prune_from"), "{bad}");
 }
 
+/// A paired pruned step (`train_prune_paired`) runs its batch unpruned and pruned and
+/// averages the two: its first step's loss is the mean of an unpruned-only and a
+/// pruned-only run's first step from the same init and batch.
+#[test]
+fn a_paired_pruned_step_averages_the_unpruned_and_pruned_losses() {
+    let tmp = tempfile::tempdir().unwrap();
+    let ds = open(&sim_dataset(&tmp.path().join("ds"), 2, 25, 32));
+    let first_loss = |ratios: Vec<f64>, paired: bool, name: &str| {
+        let mut cfg = tiny_config(1, 2);
+        cfg.train_prune_ratios = ratios;
+        cfg.train_prune_paired = paired;
+        let summary = train_dataset(&cfg, &ds, &tmp.path().join(name), &quiet(), None).unwrap();
+        avavla_train::metrics::read_metrics(&summary.metrics).unwrap()[0].loss
+    };
+    let unpruned = first_loss(vec![0.0], false, "unpruned");
+    let pruned = first_loss(vec![0.5], false, "pruned");
+    let paired = first_loss(vec![0.5], true, "paired");
+    assert!((unpruned - pruned).abs() > 1e-4, "{unpruned} {pruned}");
+    let mean = (unpruned + pruned) / 2.0;
+    assert!(
+        (paired - mean).abs() < 1e-5 * mean.abs().max(1.0),
+        "{paired} vs {mean}"
+    );
+}
+
 /// Purpose: before `ava_from` of the steps, AVA's modulation is off (omega = 1 on every
 /// token, so the logged mean is exactly 1), after it on; a share outside [0, 1) is refused.
 #[test]

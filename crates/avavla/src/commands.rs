@@ -178,7 +178,7 @@ pub fn bench(args: BenchArgs) -> anyhow::Result<()> {
     } else {
         println!(
             "parameters {} ({}); AVA over OFT {:.3}x (the rows took turns, one step each); \
-             {} GEMM peak {:.1} GFLOP/s; linear weights {}",
+             {} GEMM peak {:.1} GFLOP/s; linear weights {}\nhost: {}",
             human(report.params),
             report.params,
             report.ava_over_oft,
@@ -187,7 +187,8 @@ pub fn bench(args: BenchArgs) -> anyhow::Result<()> {
             match report.packed_weights {
                 true => "packed once (AVX2 + FMA)",
                 false => "packed by gemm at every product",
-            }
+            },
+            report.host.summary()
         );
     }
     Ok(())
