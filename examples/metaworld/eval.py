@@ -4,8 +4,9 @@ client (`openpi_client.websocket_client_policy.WebsocketClientPolicy`), on held-
 
 For each task and K episodes: the episode's env is made from its seed (from --seed-start,
 default 10000: never a training seed), the observation is built exactly as record.py recorded
-it (mwcommon: the same two cameras, the same flip of `corner`, the same image size, the same
-state: end-effector position + gripper opening),
+it (mwcommon: the cameras the server reads, `observation/<camera>` in its observation map,
+the same flip of `corner`, the same image size, the same state: end-effector position +
+gripper opening),
 the server is queried, and the first --replan actions of the returned chunk (default: all of
 it) are executed open loop; the episode stops at success or after --max-steps steps.
 
@@ -31,7 +32,6 @@ import mwcommon as mw  # sets MUJOCO_GL before mujoco is imported
 import numpy as np
 from openpi_client import websocket_client_policy
 
-IMAGE_KEYS = ["observation/corner", "observation/gripper_pov"]  # serve_observation_map.json
 STATE_KEY = "observation/state"
 PROMPT_KEY = "prompt"
 
@@ -48,23 +48,35 @@ def connect(host: str, port: int, timeout_s: float) -> websocket_client_policy.W
             time.sleep(0.5)
 
 
-def observation(images: list[np.ndarray], state: np.ndarray, prompt: str) -> dict:
-    obs = {key: img for key, img in zip(IMAGE_KEYS, images)}
+def served_cameras(meta: dict) -> list[str]:
+    """The cameras the server reads, from its image keys (`observation/<camera>`, the
+    observation map's `images`), in its order."""
+    keys = meta.get("image_keys") or [mw.request_key(c) for c in mw.DEFAULT_CAMERAS]
+    cameras = [k.removeprefix("observation/") for k in keys]
+    if any(mw.request_key(c) != k or c not in mw.CAMERAS for c, k in zip(cameras, keys)):
+        raise SystemExit(f"the server reads images {keys}; expected observation/<camera> with cameras of "
+                         f"{list(mw.CAMERAS)}: start it with --observation-map examples/metaworld/"
+                         f"serve_observation_map.json (or the map run.sh writes for its CAMERAS)")
+    return cameras
+
+
+def observation(images: list[np.ndarray], cameras: list[str], state: np.ndarray, prompt: str) -> dict:
+    obs = {mw.request_key(c): img for c, img in zip(cameras, images)}
     obs[STATE_KEY] = np.asarray(state, np.float32)
     obs[PROMPT_KEY] = prompt
     return obs
 
 
-def run_episode(client, task: str, seed: int, args, chunk_len: int) -> dict:
+def run_episode(client, task: str, seed: int, args, chunk_len: int, cameras: list[str]) -> dict:
     env, obs = mw.make_env(task, seed)
-    renderer = mw.FastRenderer(env, args.image_size)
+    renderer = mw.FastRenderer(env, args.image_size, cameras)
     prompt = mw.INSTRUCTIONS[task]
     episode_id = f"{task}/{seed}"
     replan = chunk_len if args.replan <= 0 else min(args.replan, chunk_len)
     steps, success, latencies_ms, server_ms = 0, False, [], []
     try:
         while steps < args.max_steps and not success:
-            request = observation(renderer.images(), mw.state_of(obs), prompt)
+            request = observation(renderer.images(), cameras, mw.state_of(obs), prompt)
             request["episode_id"] = episode_id
             request["reset"] = steps == 0  # the first query of the episode starts a new episode
             t0 = time.perf_counter()
@@ -146,15 +158,16 @@ def main() -> int:
         raise SystemExit(f"the served model's proprio_dim is {proprio_dim}; the recorded state has "
                          f"{len(mw.STATE_NAMES)} dimensions ({', '.join(mw.STATE_NAMES)})")
     chunk_len = int(meta.get("action_chunk", 8))
-    if meta.get("image_keys", IMAGE_KEYS)[:2] != IMAGE_KEYS or meta.get("state_key", STATE_KEY) != STATE_KEY:
-        raise SystemExit(f"the server reads images {meta.get('image_keys')} and state {meta.get('state_key')}; "
+    cameras = served_cameras(meta)
+    if meta.get("state_key", STATE_KEY) != STATE_KEY:
+        raise SystemExit(f"the server reads the state from {meta.get('state_key')}, not {STATE_KEY}: "
                          f"start it with --observation-map examples/metaworld/serve_observation_map.json")
     if meta.get("image_size") not in (None, args.image_size):
         print(f"[eval] note: the model runs at {meta['image_size']} px; sending {args.image_size} px "
               f"(the recorded size), which the server resizes", flush=True)
     replan = chunk_len if args.replan <= 0 else min(args.replan, chunk_len)
     print(f"[eval] server: model {meta.get('model')}, chunk {chunk_len}, proprio_dim {proprio_dim}, "
-          f"recurrent {meta.get('recurrent')}; executing {replan} actions per chunk, "
+          f"recurrent {meta.get('recurrent')}, cameras {cameras}; executing {replan} actions per chunk, "
           f"{len(tasks)} tasks x {args.episodes_per_task} episodes, seeds {args.seed_start}..", flush=True)
 
     episodes = []
@@ -163,7 +176,7 @@ def main() -> int:
     for task in tasks:
         for i in range(args.episodes_per_task):
             seed = args.seed_start + i
-            ep = run_episode(client, task, seed, args, chunk_len)
+            ep = run_episode(client, task, seed, args, chunk_len, cameras)
             episodes.append(ep)
             lat = np.mean(ep["latency_ms"]) if ep["latency_ms"] else float("nan")
             print(f"[eval] {task} seed {seed}: {'success' if ep['success'] else 'failure'} after "
@@ -189,7 +202,7 @@ def main() -> int:
               + (f"; server infer mean {s['mean']:.1f} ms" if s else ""))
     result = {"label": args.label, "server": meta, "settings": {
         "tasks": tasks, "episodes_per_task": args.episodes_per_task, "seed_start": args.seed_start,
-        "image_size": args.image_size, "replan": replan, "max_steps": args.max_steps},
+        "image_size": args.image_size, "cameras": cameras, "replan": replan, "max_steps": args.max_steps},
         **summary, "wall_s": wall, "episodes": episodes}
     args.out.parent.mkdir(parents=True, exist_ok=True)
     args.out.write_text(json.dumps(result, indent=2))

@@ -1,7 +1,8 @@
 """What record.py and eval.py share, so that the evaluation client builds every observation
 exactly as the dataset recorded it: the MT10 task list (metaworld's own), one instruction per
-task, how an episode's environment is made from its seed, the fast renderer and its two
-cameras (the flipped `corner` view and `gripperPOV`), the state (end-effector position and
+task, how an episode's environment is made from its seed, the fast renderer and its
+cameras (by default the flipped `corner` view and `gripperPOV`; `CAMERAS` lists the choices),
+the state (end-effector position and
 gripper opening, nothing else).
 
 Meta-World 3.1.1's 39-D observation (`SawyerXYZEnv._get_obs`):
@@ -45,9 +46,40 @@ INSTRUCTIONS: dict[str, str] = {
 }
 assert set(INSTRUCTIONS) == set(MT10_TASKS), "metaworld's MT10 list changed"
 
+# The cameras a recording may hold: name -> (MuJoCo camera, flipped 180 degrees). `corner`
+# renders upside down and is flipped upright (as Meta-World's users do); the others render
+# upright. Dataset feature `observation.images.<name>`, serve request key `observation/<name>`.
+CAMERAS: dict[str, tuple[str, bool]] = {
+    "corner": ("corner", True),
+    "corner2": ("corner2", False),
+    "corner3": ("corner3", False),
+    "topview": ("topview", False),
+    "behind_gripper": ("behindGripper", False),
+    "gripper_pov": ("gripperPOV", False),
+}
+DEFAULT_CAMERAS = ["corner", "gripper_pov"]
+
+
+def camera_key(name: str) -> str:
+    """The dataset feature of camera `name` (LeRobot naming)."""
+    return f"observation.images.{name}"
+
+
+def request_key(name: str) -> str:
+    """The `avavla serve` request key of camera `name` (openpi's slash naming)."""
+    return f"observation/{name}"
+
+
+def parse_cameras(spec: str) -> list[str]:
+    """A comma-separated list of `CAMERAS` names."""
+    names = [c.strip() for c in spec.split(",") if c.strip()]
+    unknown = [c for c in names if c not in CAMERAS]
+    if not names or unknown:
+        raise SystemExit(f"unknown camera(s) {unknown or spec!r}; the choices are {list(CAMERAS)}")
+    return names
+
+
 # Dataset feature keys (LeRobot naming) and the avavla serve observation keys.
-CAMERA_KEYS = ["observation.images.corner", "observation.images.gripper_pov"]
-MUJOCO_CAMERAS = ["corner", "gripperPOV"]  # `corner` renders upside down: flipped below
 STATE_KEY = "observation.state"
 ACTION_KEY = "action"
 STATE_NAMES = ["ee_x", "ee_y", "ee_z", "gripper_opening"]
@@ -92,9 +124,10 @@ class FastRenderer:
     """`mujoco.Renderer` without MSAA, shadows, reflections or skybox: about 10x the frame rate
     of `env.render()` on a software GL. One per environment (it holds that env's model)."""
 
-    def __init__(self, env: gym.Env, size: int):
+    def __init__(self, env: gym.Env, size: int, cameras: list[str]):
         self.model = env.unwrapped.model
         self.data = env.unwrapped.data
+        self.cameras = [CAMERAS[c] for c in cameras]
         self.model.vis.quality.offsamples = 0  # read when the GL context is made
         self.renderer = mujoco.Renderer(self.model, size, size)
         for flag in (mujoco.mjtRndFlag.mjRND_SHADOW, mujoco.mjtRndFlag.mjRND_REFLECTION,
@@ -102,12 +135,12 @@ class FastRenderer:
             self.renderer.scene.flags[flag] = 0
 
     def images(self) -> list[np.ndarray]:
-        """The two camera images (H, W, 3) uint8, in CAMERA_KEYS order, `corner` flipped."""
+        """The camera images (H, W, 3) uint8, in the order given, `corner` flipped upright."""
         out = []
-        for cam in MUJOCO_CAMERAS:
+        for cam, flip in self.cameras:
             self.renderer.update_scene(self.data, camera=cam)
             img = self.renderer.render()
-            if cam.startswith("corner"):
+            if flip:
                 img = img[::-1, ::-1]
             out.append(np.ascontiguousarray(img))
         return out

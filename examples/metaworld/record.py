@@ -2,8 +2,8 @@
 """Records Meta-World's scripted experts on MT10 tasks as ONE LeRobot v3.0 dataset, written
 by the real lerobot (0.6.1) with video camera features at lerobot's defaults (AV1).
 
-Per frame: two cameras (`observation.images.corner`: the `corner` view flipped upright;
-`observation.images.gripper_pov`), `observation.state` = end-effector position (3) + gripper
+Per frame: the --cameras (`observation.images.<name>`; by default `corner`, the `corner`
+view flipped upright, and `gripper_pov`; mwcommon.CAMERAS lists the choices), `observation.state` = end-effector position (3) + gripper
 opening (1) (the obs vector's first 4 entries; never object or goal positions), `action` =
 the expert's 4-D action, and the task's instruction as the frame's task string.
 
@@ -42,21 +42,30 @@ av.logging.set_level(av.logging.ERROR)
 warnings.filterwarnings("ignore", message=r"Constant\(s\) may be too high")
 
 
-def features(size: int) -> dict:
+def features(size: int, cameras: list[str]) -> dict:
     video = {"dtype": "video", "shape": (size, size, 3), "names": ["height", "width", "channels"]}
-    out = {key: dict(video) for key in mw.CAMERA_KEYS}
+    out = {mw.camera_key(c): dict(video) for c in cameras}
     out[mw.STATE_KEY] = {"dtype": "float32", "shape": (4,), "names": mw.STATE_NAMES}
     out[mw.ACTION_KEY] = {"dtype": "float32", "shape": (4,), "names": mw.ACTION_NAMES}
     return out
 
 
-def rollout(task: str, seed: int, size: int, max_steps: int) -> tuple[bool, list[dict], float, float]:
+def normal_priority() -> None:
+    """Back to the default time-sharing policy. Run as root, lerobot's AV1 encoder (SVT-AV1
+    through PyAV) leaves this thread at SCHED_FIFO priority 99 after an episode is encoded
+    (seen with `ps -o cls,rtprio`): the recording then holds a whole core against every other
+    job, its own renderer's threads included."""
+    if hasattr(os, "sched_setscheduler") and os.sched_getscheduler(0) != os.SCHED_OTHER:
+        os.sched_setscheduler(0, os.SCHED_OTHER, os.sched_param(0))
+
+
+def rollout(task: str, seed: int, size: int, cameras: list[str], max_steps: int) -> tuple[bool, list[dict], float, float]:
     """One expert episode; frames (observation before each action, and the action) up to and
     including the step that succeeded. Returns (success, frames, seconds stepping and
     rendering, seconds making the env and its renderer)."""
     t0 = time.perf_counter()
     env, obs = mw.make_env(task, seed)
-    renderer = mw.FastRenderer(env, size)
+    renderer = mw.FastRenderer(env, size, cameras)
     policy = ENV_POLICY_MAP[task]()
     t1 = time.perf_counter()
     frames, success = [], False
@@ -87,12 +96,15 @@ def main() -> int:
     ap.add_argument("--max-attempts-factor", type=float, default=2.0,
                     help="at most this many times --episodes-per-task seeds are tried per task")
     ap.add_argument("--image-size", type=int, default=64, help="camera image side, px")
+    ap.add_argument("--cameras", default=",".join(mw.DEFAULT_CAMERAS),
+                    help=f"comma-separated cameras, of {list(mw.CAMERAS)}")
     ap.add_argument("--max-steps", type=int, default=mw.MAX_PATH_LENGTH, help="step limit of an expert episode")
     ap.add_argument("--repo-id", default="avavla/metaworld-mt10", help="the dataset's repo id (metadata only)")
     ap.add_argument("--overwrite", action="store_true", help="replace --out if it exists")
     args = ap.parse_args()
 
     tasks = mw.parse_tasks(args.tasks)
+    cameras = mw.parse_cameras(args.cameras)
     max_attempts = max(args.episodes_per_task, int(np.ceil(args.episodes_per_task * args.max_attempts_factor)))
     last_seed = args.seed_start + max_attempts - 1
     if args.seed_start < 0 or last_seed >= mw.EVAL_SEED_START:
@@ -109,13 +121,13 @@ def main() -> int:
     fps = mw.control_fps(probe_env)
     probe_env.close()
     # One encoder thread and no encoding process pool: about one core in all.
-    ds = LeRobotDataset.create(args.repo_id, fps=fps, features=features(args.image_size),
+    ds = LeRobotDataset.create(args.repo_id, fps=fps, features=features(args.image_size, cameras),
                                root=args.out, robot_type="sawyer", use_videos=True, encoder_threads=1,
                                # lerobot's reader default, torchcodec, needs a system FFmpeg; PyAV
                                # (its fallback) is what it would pick here anyway, without the probe.
                                video_backend="pyav")
 
-    report = {"tasks": {}, "image_size": args.image_size, "fps": fps, "cameras": mw.CAMERA_KEYS,
+    report = {"tasks": {}, "image_size": args.image_size, "fps": fps, "cameras": [mw.camera_key(c) for c in cameras],
               "seed_start": args.seed_start, "eval_seed_start": mw.EVAL_SEED_START}
     sim_steps = sim_s = make_s = encode_s = 0.0
     t_start = time.perf_counter()
@@ -127,7 +139,7 @@ def main() -> int:
         for seed in range(args.seed_start, args.seed_start + max_attempts):
             if len(kept) == args.episodes_per_task:
                 break
-            success, frames, secs, secs_make = rollout(task, seed, args.image_size, args.max_steps)
+            success, frames, secs, secs_make = rollout(task, seed, args.image_size, cameras, args.max_steps)
             sim_steps += len(frames)
             sim_s += secs
             make_s += secs_make
@@ -138,12 +150,13 @@ def main() -> int:
                 continue
             t0 = time.perf_counter()
             for f in frames:
-                frame = {key: img for key, img in zip(mw.CAMERA_KEYS, f["images"])}
+                frame = {mw.camera_key(c): img for c, img in zip(cameras, f["images"])}
                 frame[mw.STATE_KEY] = f["state"]
                 frame[mw.ACTION_KEY] = f["action"]
                 frame["task"] = instruction
                 ds.add_frame(frame)
             ds.save_episode(parallel_encoding=False)
+            normal_priority()
             encode_s += time.perf_counter() - t0
             kept.append(seed)
             lengths.append(len(frames))
@@ -170,7 +183,7 @@ def main() -> int:
     (args.out / "meta" / "metaworld_recording.json").write_text(json.dumps(report, indent=2))
     print(f"[record] wrote {args.out}: {total_kept} episodes, {ds.meta.total_frames} frames, "
           f"{len(tasks)} tasks; dropped {total_dropped} failed expert episodes", flush=True)
-    print(f"[record] expert step+render (2 cameras) {report['step_render_steps_per_s']:.1f} steps/s "
+    print(f"[record] expert step+render ({len(cameras)} cameras) {report['step_render_steps_per_s']:.1f} steps/s "
           f"({sim_s:.1f} s), env making {make_s:.1f} s, encode+write {encode_s:.1f} s; overall "
           f"{report['recorded_frames_per_s']:.1f} recorded frames/s, wall {wall:.1f} s", flush=True)
     return 0 if total_kept else 1

@@ -12,6 +12,8 @@
 #   TASKS           mt10 | comma list    (mt10)
 #   EPISODES        expert episodes kept per task (50)
 #   IMAGE_SIZE      camera side, px      (64; also the model's image_size)
+#   CAMERAS         comma list of mwcommon.CAMERAS names, recorded, trained on and served
+#                   (corner,gripper_pov)
 #   STEPS           training steps, both variants (the configs': 4000)
 #   VARIANTS        which configs        ("oft full": train_oft.toml, train_full.toml)
 #   EVAL_EPISODES   evaluation episodes per task (20)
@@ -40,6 +42,7 @@ if ((SMOKE)); then
     : "${EVAL_EPISODES:=2}" "${THREADS:=1}"
 fi
 : "${OUT:=$HERE/out/run}" "${TASKS:=mt10}" "${EPISODES:=50}" "${IMAGE_SIZE:=64}" "${STEPS:=}"
+: "${CAMERAS:=corner,gripper_pov}"
 : "${VARIANTS:=oft full}" "${EVAL_EPISODES:=20}" "${REPLAN:=0}" "${MAX_STEPS:=500}" "${PORT:=8000}"
 : "${FORCE:=0}"
 if [[ -z "${AVAVLA:-}" ]]; then
@@ -86,22 +89,33 @@ wait_for_server() {  # until /healthz answers; fails if the server exits first
 
 echo "avavla: $AVAVLA ($("$AVAVLA" --version)); out: $OUT; RAYON_NUM_THREADS=${RAYON_NUM_THREADS:-all}"
 
+# The dataset features and serve request keys of $CAMERAS, and the serve map that reads them.
+CAMERA_KEYS="$(echo "$CAMERAS" | sed -e 's/[^,][^,]*/observation.images.&/g')"
+SERVE_MAP="$OUT/configs/serve_observation_map.json"
+"$PY" - "$CAMERAS" "$HERE/serve_observation_map.json" > "$SERVE_MAP" <<'PY'
+import json, sys
+m = json.load(open(sys.argv[2]))
+m["images"] = ["observation/" + c for c in sys.argv[1].split(",")]
+print(json.dumps(m, indent=2))
+PY
+
 # 1. Record.
 DATA="$OUT/data"
 if [[ -f "$DATA/meta/info.json" && "$FORCE" != 1 ]]; then
     echo "== record: reusing $DATA (FORCE=1 to redo)"
 else
     stage record "$PY" "$HERE/record.py" --out "$DATA" --overwrite --tasks "$TASKS" \
-        --episodes-per-task "$EPISODES" --image-size "$IMAGE_SIZE"
-    stage data-check "$AVAVLA" data check "$DATA" \
-        --cameras observation.images.corner,observation.images.gripper_pov \
+        --episodes-per-task "$EPISODES" --image-size "$IMAGE_SIZE" --cameras "$CAMERAS"
+    stage data-check "$AVAVLA" data check "$DATA" --cameras "$CAMERA_KEYS" \
         --state observation.state --action action
 fi
 
 # 2. Train each variant (config copies with STEPS / IMAGE_SIZE applied to both alike).
 for v in $VARIANTS; do
     cfg="$OUT/configs/train_$v.toml"
-    sed -e "s/^image_size = .*/image_size = $IMAGE_SIZE/" "$HERE/train_$v.toml" > "$cfg"
+    toml_cameras="\"${CAMERA_KEYS//,/\", \"}\""
+    sed -e "s/^image_size = .*/image_size = $IMAGE_SIZE/" \
+        -e "s/cameras = \[[^]]*\]/cameras = [$toml_cameras]/" "$HERE/train_$v.toml" > "$cfg"
     if [[ -n "$STEPS" ]]; then
         sed -i -e "s/^steps = .*/steps = $STEPS/" "$cfg"
         if ((STEPS < 100)); then sed -i -e "s/^log_every = .*/log_every = 5/" "$cfg"; fi
@@ -117,7 +131,7 @@ done
 # 3. Serve each and evaluate it.
 for v in $VARIANTS; do
     "$AVAVLA" serve --checkpoint "$OUT/runs/$v/final" --port "$PORT" \
-        --observation-map "$HERE/serve_observation_map.json" > "$OUT/logs/serve-$v.log" 2>&1 &
+        --observation-map "$SERVE_MAP" > "$OUT/logs/serve-$v.log" 2>&1 &
     SERVER_PID=$!
     wait_for_server "$OUT/logs/serve-$v.log"
     stage "eval-$v" "$PY" "$HERE/eval.py" --port "$PORT" --tasks "$TASKS" \
