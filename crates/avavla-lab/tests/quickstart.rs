@@ -171,6 +171,7 @@ fn quick_quickstart_writes_the_report_files_with_the_documented_schema() {
             "prune_sweep",
             "seed",
             "kernel_threads",
+            "host",
         ],
         "report",
     );
@@ -288,6 +289,25 @@ fn quick_quickstart_writes_the_report_files_with_the_documented_schema() {
     }
 
     assert!(uint(&report["kernel_threads"], "kernel_threads") >= 1);
+
+    let host = object(&report["host"], "host");
+    assert_keys(host, &["cpu", "logical_cpus", "simd", "caches"], "host");
+    assert!(host["cpu"].is_string(), "host.cpu");
+    assert!(uint(&host["logical_cpus"], "host.logical_cpus") >= 1);
+    assert!(
+        host["simd"]
+            .as_array()
+            .is_some_and(|a| a.iter().all(Value::is_string)),
+        "host.simd"
+    );
+    for cache in host["caches"].as_array().expect("host.caches is an array") {
+        assert_keys(
+            object(cache, "host.caches[]"),
+            &["level", "kind", "size_kib", "ways"],
+            "host.caches[]",
+        );
+        assert!(uint(&cache["size_kib"], "host.caches[].size_kib") > 0);
+    }
 }
 
 /// The committed recipe (`configs/train/quickstart.toml`) parses, its grounding loss

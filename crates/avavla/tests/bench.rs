@@ -37,6 +37,11 @@ fn bench_json_has_the_rows_side_by_side_reads() {
     assert!(report["gemm_peak_gflops"].as_f64().unwrap() > 0.0);
     assert!(report["packed_weights"].is_boolean());
     assert!(report["ava_over_oft"].as_f64().unwrap() > 0.0);
+    assert!(
+        report["host"]["logical_cpus"].as_u64().unwrap() >= 1,
+        "the host"
+    );
+    assert!(report["host"]["simd"].is_array() && report["host"]["caches"].is_array());
     let rows = report["rows"].as_array().expect("rows");
     let key = |r: &Value| {
         (
