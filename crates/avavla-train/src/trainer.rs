@@ -542,31 +542,36 @@ fn optimiser_step(
     tau: f64,
 ) -> Result<Sums> {
     let ratio = cfg.prune_ratio_at(step);
-    // The prunings this step's micro-batches run with, their losses averaged.
+    // The prunings each micro-batch runs with, their losses averaged.
     let passes = match cfg.train_prune_paired && ratio > 0.0 {
         true => vec![0.0, ratio],
         false => vec![ratio],
     };
+    let loss_opts = passes
+        .iter()
+        .map(|&r| {
+            Ok(LossOptions {
+                tau,
+                detach_after: cfg.detach_after,
+                lambda_omega: cfg.lambda_omega,
+                omega_target: cfg.omega_target,
+                grounding_weight: cfg.grounding.as_ref().map_or(0.0, |g| g.weight),
+                omega_follow: cfg.omega_follow,
+                pruning: Pruning::new(r, PruneRule::Avavla)?,
+                omega_off: !cfg.ava_on_at(step),
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
     let vla = model.store.build_vla()?;
     let mut grads = BTreeMap::new();
     let mut sums = Sums::one_step();
     let accum = (cfg.grad_accum * passes.len()) as f64;
-    for ratio in passes {
-        let loss_opts = LossOptions {
-            tau,
-            detach_after: cfg.detach_after,
-            lambda_omega: cfg.lambda_omega,
-            omega_target: cfg.omega_target,
-            grounding_weight: cfg.grounding.as_ref().map_or(0.0, |g| g.weight),
-            omega_follow: cfg.omega_follow,
-            pruning: Pruning::new(ratio, PruneRule::Avavla)?,
-            omega_off: !cfg.ava_on_at(step),
-        };
-        for k in 0..cfg.grad_accum {
-            let index = (step * cfg.grad_accum + k) as u64;
-            let refs = batcher.micro_batch(index, cfg.batch_size);
-            let batch = batcher.load(index, &refs)?;
-            let values = run_window(&vla, &batch, &loss_opts, model.grounding, |segment| {
+    for k in 0..cfg.grad_accum {
+        let index = (step * cfg.grad_accum + k) as u64;
+        let refs = batcher.micro_batch(index, cfg.batch_size);
+        let batch = batcher.load(index, &refs)?;
+        for opts in &loss_opts {
+            let values = run_window(&vla, &batch, opts, model.grounding, |segment| {
                 // No gradient crosses a segment boundary: back-propagate it now, free its
                 // graph.
                 let mut total = segment[0].total.clone();
